@@ -1,0 +1,167 @@
+"""One A2C update on a batch of whole episodes: (AIS step), critic step(s), actor step.
+
+Losses as in the reference: per episode, the critic loss is sum_t (V(x_t) - y_t)^2 with targets
+from the target critic, and the actor loss is sum_t gamma^t A_t (-log pi(a_t | h_t)) plus the
+entropy bonus; both are averaged over the episodes of the batch.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from agents.agent import Agent
+from agents.config import TrainConfig
+from agents.critics import Critic
+from agents.returns import next_values, q_estimates
+from agents.rollout import EpisodeBatch
+
+
+@dataclass
+class Learner:
+    """The agent with its optimisers and target critics: everything an update changes."""
+
+    agent: Agent
+    actor_opt: torch.optim.Adam
+    critic_opt: torch.optim.Adam
+    shadow_opt: torch.optim.Adam | None
+    ais_opt: torch.optim.Adam | None
+    target: Critic
+    target_shadow: Critic | None
+
+    @classmethod
+    def build(cls, agent: Agent, cfg: TrainConfig) -> "Learner":
+        enc = list(agent.actor_encoder.parameters())
+        critic_params = list(agent.critic.parameters()) + (enc if agent.shared else [])
+
+        def adam(params: list[nn.Parameter], lr: float, eps: float) -> torch.optim.Adam:
+            return torch.optim.Adam(_unique(params), lr=lr, eps=eps)
+
+        return cls(
+            agent=agent,
+            actor_opt=adam(enc + list(agent.policy.parameters()), cfg.actor_lr, cfg.actor_eps),
+            critic_opt=adam(critic_params, cfg.critic_lr, cfg.critic_eps),
+            shadow_opt=adam(list(agent.shadow.parameters()), cfg.critic_lr, cfg.critic_eps)
+            if agent.shadow is not None else None,
+            ais_opt=adam(list(agent.ais.parameters()) + enc, cfg.ais_lr, cfg.ais_eps)
+            if agent.ais is not None else None,
+            target=_frozen_copy(agent.critic),
+            target_shadow=_frozen_copy(agent.shadow) if agent.shadow is not None else None,
+        )
+
+    def sync_targets(self) -> None:
+        """Copy the online critics into the target critics."""
+        self.target.load_state_dict(self.agent.critic.state_dict())
+        if self.target_shadow is not None:
+            self.target_shadow.load_state_dict(self.agent.shadow.state_dict())
+
+    def optimisers(self) -> dict[str, torch.optim.Adam]:
+        named = {"actor": self.actor_opt, "critic": self.critic_opt, "shadow": self.shadow_opt,
+                 "ais": self.ais_opt}
+        return {k: v for k, v in named.items() if v is not None}
+
+
+def _unique(params: list[nn.Parameter]) -> list[nn.Parameter]:
+    seen: dict[int, nn.Parameter] = {}
+    for p in params:
+        seen.setdefault(id(p), p)
+    return list(seen.values())
+
+
+def _frozen_copy(module: nn.Module) -> nn.Module:
+    target = copy.deepcopy(module)
+    for p in target.parameters():
+        p.requires_grad_(False)
+    return target
+
+
+def _grad_norm(opt: torch.optim.Optimizer) -> float:
+    grads = [p.grad.norm() for g in opt.param_groups for p in g["params"] if p.grad is not None]
+    return float(torch.stack(grads).norm()) if grads else 0.0
+
+
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> float:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = _grad_norm(opt)
+    opt.step()
+    return norm
+
+
+def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """Q_hat(r, V)_t for every step of the batch, bootstrapping with ``values`` (B, T+1)."""
+    nxt = next_values(values, batch.lengths, batch.terminated, cfg.bootstrap_truncation)
+    return q_estimates(batch.rewards, nxt, batch.lengths, cfg.gamma, cfg.q_estimator,
+                       n=cfg.td_n, lam=cfg.td_lambda)
+
+
+def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainConfig,
+                 features: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, float]]:
+    """One critic step; returns the values before the step (no grad) and its metrics."""
+    agent = learner.agent
+    crit = agent.critic_named(which)
+    target = learner.target if which == "critic" else learner.target_shadow
+    opt = learner.critic_opt if which == "critic" else learner.shadow_opt
+    values = crit(batch, features)
+    with torch.no_grad():
+        # a shared-encoder critic reads the current encoder's features through its target head
+        tgt_features = features.detach() if features is not None else None
+        y = q_hat(batch, target(batch, tgt_features), cfg)
+    T = batch.horizon
+    loss = (((values[:, :T] - y) ** 2) * batch.mask).sum(1).mean()
+    norm = _step(opt, loss)
+    return values.detach(), {f"{which}_loss": float(loss.detach()), f"{which}_grad_norm": norm}
+
+
+def advantages(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """A_t = Q_hat(r, V)_t - V(x_t) with the online critic's values (B, T+1), no grad."""
+    return (q_hat(batch, values, cfg) - values[:, : batch.horizon]) * batch.mask
+
+
+def actor_objective(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor,
+                    features: torch.Tensor | None = None,
+                    entropy_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss, mean entropy): mean over episodes of sum_t gamma^t psi_t (-log pi) - w H.
+
+    ``weights`` is gamma^t psi_t (B, T), already discounted and masked.
+    """
+    logp, entropy = agent.log_probs(batch, features)
+    mask = batch.mask
+    pg = (weights * -logp * mask).sum(1).mean()
+    ent = (entropy * mask).sum(1).mean()
+    return pg - entropy_weight * ent, ent
+
+
+def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
+           entropy_weight: float) -> dict[str, float]:
+    """One update: AIS step (if any), critic and shadow steps, then the actor step."""
+    agent = learner.agent
+    metrics: dict[str, float] = {}
+    if agent.ais is not None:
+        z = agent.features(batch)
+        phi_s = agent.critic.state_encoder(batch.states) if agent.ais.asymmetric else None
+        losses = agent.ais.losses(z, agent.actor_encoder.phi_a(batch.actions), phi_s,
+                                  batch.rewards, batch.lengths, cfg.detach_ais_targets,
+                                  cfg.ais_weight_z, cfg.ais_weight_s)
+        metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"])
+        metrics.update({f"ais_loss_{k}": float(v.detach()) for k, v in losses.items()})
+
+    shared_features = agent.features(batch) if agent.shared and "h" in agent.critic.kind else None
+    values, m = _critic_step(learner, "critic", batch, cfg, shared_features)
+    metrics.update(m)
+    if agent.shadow is not None:
+        metrics.update(_critic_step(learner, "shadow", batch, cfg, None)[1])
+
+    with torch.no_grad():
+        if cfg.advantage_after_critic_step:
+            values = agent.values(batch, "critic")
+        adv = advantages(batch, values, cfg)
+    disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
+    loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
+    metrics["actor_grad_norm"] = _step(learner.actor_opt, loss)
+    metrics.update({"actor_loss": float(loss.detach()), "entropy": float(ent / batch.lengths.float().mean()),
+                    "advantage_mean": float(adv.sum() / batch.mask.sum())})
+    return metrics

@@ -1,0 +1,96 @@
+"""The agent: a recurrent actor, its critic, an optional shadow critic and the AIS block."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import torch
+from torch import nn
+
+from agents.ais import AISPredictor
+from agents.config import TrainConfig
+from agents.critics import CRITIC_OF_AGENT, SHADOW_OF, Critic
+from agents.networks import HistoryEncoder, mlp, space_encoder
+from agents.rollout import EpisodeBatch
+
+
+class Agent(nn.Module):
+    """pi(a_t | h_t) with a GRU history encoder, plus V from the agent's critic kind.
+
+    Without AIS the actor and the critic have separate encoders (the reference); with AIS (or
+    ``shared_encoder=True``) one encoder feeds actor, critic and AIS predictor. The shadow critic
+    always has its own encoder, so training it never changes the policy.
+    """
+
+    def __init__(self, cfg: TrainConfig, obs_space: gym.Space, action_space: gym.Space,
+                 state_space: gym.Space):
+        super().__init__()
+        if not isinstance(action_space, gym.spaces.Discrete):
+            raise TypeError(f"agents need a Discrete action space, got {action_space}")
+        self.num_actions = int(action_space.n)
+        self.hidden_size = cfg.hidden_size
+        self.shared = cfg.encoder_shared
+
+        def history() -> HistoryEncoder:
+            return HistoryEncoder(obs_space, self.num_actions, cfg.embed_size, cfg.hidden_size,
+                                  with_reward=cfg.uses_ais)
+
+        def critic(kind: str, shared: bool) -> Critic:
+            return Critic(kind, history() if "h" in kind and not shared else None,
+                          space_encoder(state_space, cfg.embed_size) if "s" in kind else None,
+                          cfg.hidden_size, cfg.head_sizes)
+
+        self.actor_encoder = history()
+        self.policy = mlp(cfg.hidden_size, cfg.head_sizes, self.num_actions)
+        self.critic = critic(CRITIC_OF_AGENT[cfg.agent], self.shared)
+        self.shadow = critic(SHADOW_OF[self.critic.kind], False) if cfg.shadow_critic else None
+        self.ais: AISPredictor | None = None
+        if cfg.uses_ais:
+            state_size = self.critic.state_encoder.size if self.critic.state_encoder else None
+            self.ais = AISPredictor(cfg.hidden_size, self.actor_encoder.phi_a.size, state_size,
+                                    cfg.ais_hidden)
+
+    def initial_hidden(self, batch: int) -> torch.Tensor:
+        return self.actor_encoder.initial(batch)
+
+    def policy_step(self, prev_actions: torch.Tensor, obs: torch.Tensor,
+                    prev_rewards: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step of the actor for running episodes: (logits (B, A), next hidden)."""
+        h = self.actor_encoder.step(prev_actions, obs, prev_rewards, h)
+        return self.policy(h), h
+
+    def features(self, batch: EpisodeBatch) -> torch.Tensor:
+        """(B, T+1, H) actor history features (shared with the critic when the encoder is)."""
+        return self.actor_encoder(batch.prev_actions, batch.obs, batch.prev_rewards)
+
+    def log_probs(self, batch: EpisodeBatch,
+                  features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log pi(a_t | h_t), entropy of pi(. | h_t)), both (B, T)."""
+        features = self.features(batch) if features is None else features
+        logp_all = torch.log_softmax(self.policy(features[:, : batch.horizon]), dim=-1)
+        logp = logp_all.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
+        entropy = -(logp_all.exp() * logp_all).sum(-1)
+        return logp, entropy
+
+    def values(self, batch: EpisodeBatch, which: str = "critic",
+               features: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T+1) values of the agent's critic (``critic``) or of the ``shadow`` critic."""
+        crit = self.critic_named(which)
+        if crit.history is None and "h" in crit.kind and features is None:
+            features = self.features(batch)
+        return crit(batch, features)
+
+    def critic_named(self, which: str) -> Critic:
+        if which == "critic":
+            return self.critic
+        if which == "shadow" and self.shadow is not None:
+            return self.shadow
+        raise ValueError(f"no critic {which!r}; this agent has: "
+                         f"{'critic, shadow' if self.shadow is not None else 'critic'}")
+
+    def critic_of_kind(self, kind: str) -> tuple[str, Critic] | None:
+        """The critic (``critic`` or ``shadow``) estimating V of ``kind`` (h, hs, s), if any."""
+        for which in ("critic", "shadow"):
+            crit = self.critic if which == "critic" else self.shadow
+            if crit is not None and crit.kind == kind:
+                return which, crit
+        return None

@@ -1,0 +1,79 @@
+"""Atomic checkpoint files that load with ``torch.load(weights_only=True)``.
+
+A checkpoint holds tensors, numbers, strings and plain containers only (the config and the numpy
+RNG state travel as JSON strings), so loading never unpickles code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+
+FORMAT = "gradvar-checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupt, or not a gradvar checkpoint."""
+
+
+def atomic_write(path: Path, write: Any) -> None:
+    """Write through ``write(tmp_path)`` to a temporary file, then rename it over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+    atomic_write(path, write)
+
+
+def atomic_write_parquet(path: Path, frame: pd.DataFrame) -> None:
+    atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
+
+
+def save(path: Path, payload: dict[str, Any]) -> None:
+    """Save ``payload`` (tensors and plain data) with the format marker, atomically."""
+    data = {"format": FORMAT, "format_version": FORMAT_VERSION, **payload}
+    atomic_write(path, lambda tmp: torch.save(data, tmp))
+
+
+def load(path: Path | str) -> dict[str, Any]:
+    """Load a checkpoint safely; a missing, corrupt or foreign file raises :class:`CheckpointError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for truncated or foreign files
+        raise CheckpointError(f"{path} is not a readable checkpoint ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0][:200]})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a gradvar checkpoint (no '{FORMAT}' marker)")
+    if data.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint format {data.get('format_version')}, "
+                              f"this gradvar reads format {FORMAT_VERSION}")
+    return data
+
+
+def config_of(data: dict[str, Any]) -> dict[str, Any]:
+    return json.loads(data["config"])

@@ -1,0 +1,221 @@
+"""The typed training config: every field documented, per-env defaults shipped as JSON.
+
+Defaults follow the reference implementation's networks and losses with its known quirks
+corrected; :meth:`TrainConfig.reference_quirks` switches every quirk back on for replication.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, fields
+from importlib import resources
+from typing import Any
+
+AGENTS = ("sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais")
+Q_ESTIMATORS = ("td0", "mc", "td-n", "td-lambda")
+
+
+class ConfigError(ValueError):
+    """A config value or key that is not valid."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines one training run (the resolved copy lands in ``config.json``)."""
+
+    env: str = "heavenhell-3"
+    """Env name (see ``envs.names()``) or path to a ``.pomdp`` file."""
+    agent: str = "asym-ac"
+    """One of sym-ac (V(h)), asym-ac (V(h,s)), state-ac (V(s)), asym-ac-ais, sym-ac-ais."""
+    steps: int = 200_000
+    """Training budget in env steps (the run stops at the first update that reaches it)."""
+    seed: int = 0
+    """Fixes everything: network init, action sampling, env randomness."""
+
+    gamma: float = 0.99
+    """Training discount (logged returns are undiscounted)."""
+    episodes_per_update: int = 16
+    """Whole on-policy episodes per update, sampled in parallel (the reference used 1)."""
+    q_estimator: str = "td0"
+    """Q estimator for targets and advantages: td0, mc, td-n or td-lambda."""
+    td_n: int = 5
+    """n of the td-n estimator."""
+    td_lambda: float = 0.7
+    """lambda of the td-lambda estimator."""
+    max_episode_steps: int | None = 1000
+    """Episode cap for envs with no natural end (the reference's 1000); None: no cap."""
+    bootstrap_truncation: bool = True
+    """Bootstrap V at a time-limit cut (correct); False treats the cut as terminal (reference)."""
+
+    actor_lr: float = 1e-4
+    """Adam learning rate of the actor."""
+    actor_eps: float = 1e-4
+    """Adam epsilon of the actor."""
+    critic_lr: float = 1e-4
+    """Adam learning rate of the critic (and of the shadow critic)."""
+    critic_eps: float = 1e-4
+    """Adam epsilon of the critic."""
+    ais_lr: float = 2e-4
+    """Adam learning rate of the AIS loss's own optimiser."""
+    ais_eps: float = 2e-4
+    """Adam epsilon of the AIS optimiser."""
+    entropy_start: float = 1.0
+    """Entropy weight at step 0 (linear schedule)."""
+    entropy_end: float = 0.01
+    """Entropy weight at ``entropy_steps`` and after (the AIS script of the reference used 0.1)."""
+    entropy_steps: int = 2_000_000
+    """Env steps over which the entropy weight decays linearly."""
+    target_update_steps: int = 10_000
+    """Copy the critic into the target critic every this many env steps (first update included)."""
+    advantage_after_critic_step: bool = False
+    """Compute advantages with the critic after its step (the AIS fork) instead of before (Baisero)."""
+
+    hidden_size: int = 128
+    """GRU hidden size of the history encoders."""
+    embed_size: int = 64
+    """Embedding size of actions, observations and states in tabular envs."""
+    head_sizes: tuple[int, ...] = (512, 256)
+    """Hidden layer sizes of the policy and value MLPs."""
+    ais_hidden: int = 128
+    """Hidden size of the AIS predictor's MLPs."""
+    shared_encoder: bool | None = None
+    """One encoder for actor and critic; None: shared with AIS, separate without (reference)."""
+    detach_ais_targets: bool = True
+    """Detach Z_{t+1} and phi_s(s_t) in the AIS losses (the reference did not: L_s unbounded)."""
+    ais_weight_z: float = 1.0
+    """Weight of the next-Z loss in the AIS loss."""
+    ais_weight_s: float = 1.0
+    """Weight of the state loss in the AIS loss."""
+    shadow_critic: bool = False
+    """Also train the critic the agent does not use (V(h) beside V(h,s) or the reverse)."""
+    time_in_state: bool = False
+    """Cleaner only: append the elapsed-time fraction to the state (the reference omits it)."""
+    seed_before_init: bool = True
+    """Seed before building the networks (the reference initialised first: not reproducible)."""
+
+    checkpoint_every: int = 50
+    """Write the latest checkpoint every this many updates (and at the end)."""
+    milestones: tuple[float, ...] = (0.0, 0.1, 0.5, 1.0)
+    """Fractions of ``steps`` at which a checkpoint is kept for the measurement harness."""
+    eval_every: int = 0
+    """Evaluate every this many env steps (0: only at the end); greedy and sampled returns."""
+    eval_episodes: int = 32
+    """Episodes per evaluation."""
+    threads: int = 1
+    """torch intra-op threads."""
+    log_gradients: bool = False
+    """Log HOPG and SHPG estimates of every update into gradients.parquet (needs a shadow critic)."""
+    log_gradients_ref_every: int = 10
+    """With ``log_gradients``: every this many updates, also the cosine to a side-bank reference."""
+    log_gradients_ref_episodes: int = 256
+    """Episodes of the side bank for the reference gradient of ``log_gradients``."""
+    tensorboard: bool = False
+    """Also log metrics to TensorBoard under ``<out>/tb`` (needs the tensorboard extra)."""
+
+    @property
+    def uses_ais(self) -> bool:
+        return self.agent.endswith("-ais")
+
+    @property
+    def encoder_shared(self) -> bool:
+        return self.uses_ais if self.shared_encoder is None else self.shared_encoder
+
+    def validate(self) -> "TrainConfig":
+        """Raise :class:`ConfigError` naming the first bad field and its valid values."""
+        if self.agent not in AGENTS:
+            raise ConfigError(f"unknown agent {self.agent!r}; valid: {', '.join(AGENTS)}")
+        if self.q_estimator not in Q_ESTIMATORS:
+            raise ConfigError(
+                f"unknown q_estimator {self.q_estimator!r}; valid: {', '.join(Q_ESTIMATORS)}")
+        positive = ("steps", "episodes_per_update", "td_n", "hidden_size", "embed_size",
+                    "ais_hidden", "checkpoint_every", "eval_episodes", "threads",
+                    "target_update_steps", "entropy_steps", "log_gradients_ref_every",
+                    "log_gradients_ref_episodes")
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0.0 <= self.td_lambda <= 1.0:
+            raise ConfigError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ConfigError(f"max_episode_steps must be >= 1 or null, got {self.max_episode_steps}")
+        if any(not 0.0 <= m <= 1.0 for m in self.milestones):
+            raise ConfigError(f"milestones must be fractions in [0, 1], got {self.milestones}")
+        if self.log_gradients and not self.shadow_critic:
+            raise ConfigError("log_gradients needs shadow_critic=true (both critics are logged)")
+        if self.log_gradients and self.agent.startswith("state"):
+            raise ConfigError("log_gradients compares V(h) and V(h,s): use sym-ac or asym-ac(-ais)")
+        for name in ("actor_lr", "critic_lr", "ais_lr", "actor_eps", "critic_eps", "ais_eps"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        """Build from a dict, rejecting unknown keys with the list of valid ones."""
+        valid = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(valid))
+        if unknown:
+            raise ConfigError(f"unknown config key(s) {unknown}; valid: {', '.join(valid)}")
+        values = {}
+        for key, value in data.items():
+            if key in ("head_sizes", "milestones") and value is not None:
+                value = tuple(value)
+            values[key] = value
+        return cls(**values).validate()
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return TrainConfig.from_dict({**self.to_dict(), **changes})
+
+    def reference_quirks(self) -> "TrainConfig":
+        """This config with every reference quirk switched back on (for replication)."""
+        return self.replace(
+            bootstrap_truncation=False, detach_ais_targets=False, seed_before_init=False,
+            episodes_per_update=1, entropy_end=0.1 if self.uses_ais else self.entropy_end,
+            advantage_after_critic_step=self.uses_ais,
+        )
+
+
+def env_defaults(env: str) -> dict[str, Any]:
+    """The shipped per-env overrides (``agents/configs/<env>.json``); {} for .pomdp files."""
+    name = "tabular" if env.endswith(".pomdp") else env
+    path = resources.files("agents") / "configs" / f"{name}.json"
+    if not path.is_file():
+        return {}
+    return json.loads(path.read_text())
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key=value`` with a JSON value (bare words are strings): ``--set critic_lr=3e-4``."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def resolve(env: str, agent: str, overrides: dict[str, Any] | None = None,
+            config_file: str | None = None) -> TrainConfig:
+    """Defaults < per-env JSON < config file < explicit overrides, validated."""
+    data: dict[str, Any] = {**env_defaults(env)}
+    if config_file is not None:
+        try:
+            with open(config_file) as fh:
+                data.update(json.load(fh))
+        except (OSError, json.JSONDecodeError) as err:
+            raise ConfigError(f"cannot read config file {config_file!r}: {err}") from None
+    data.update({"env": env, "agent": agent})
+    data.update(overrides or {})
+    return TrainConfig.from_dict(data)
+
+
+__all__ = ["TrainConfig", "ConfigError", "AGENTS", "Q_ESTIMATORS", "resolve", "env_defaults",
+           "parse_override"]

@@ -1,0 +1,47 @@
+"""The value functions: V(h), V(h, s) and V(s), and which one each agent uses."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from agents.networks import HistoryEncoder, mlp
+from agents.rollout import EpisodeBatch
+
+#: The critic each agent trains and uses for its actor: h = history, hs = history and state,
+#: s = state only.
+CRITIC_OF_AGENT = {"sym-ac": "h", "asym-ac": "hs", "state-ac": "s", "asym-ac-ais": "hs",
+                   "sym-ac-ais": "h"}
+#: The shadow critic beside each critic kind: the one the agent does not use.
+SHADOW_OF = {"h": "hs", "hs": "h", "s": "h"}
+
+
+class Critic(nn.Module):
+    """V(x_t) for x_t = h_t, (h_t, s_t) or s_t, over all T + 1 positions of an episode batch.
+
+    With ``history=None`` the history features come from outside (a shared encoder).
+    """
+
+    def __init__(self, kind: str, history: HistoryEncoder | None, state_encoder: nn.Module | None,
+                 hidden_size: int, head_sizes: tuple[int, ...]):
+        super().__init__()
+        if kind not in ("h", "hs", "s"):
+            raise ValueError(f"unknown critic kind {kind!r}; valid: h, hs, s")
+        self.kind = kind
+        self.history = history
+        self.state_encoder = state_encoder
+        in_size = (hidden_size if "h" in kind else 0) + (state_encoder.size if "s" in kind else 0)
+        self.head = mlp(in_size, head_sizes, 1)
+
+    def forward(self, batch: EpisodeBatch, features: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T+1) values; ``features`` are the shared history features when ``history`` is None."""
+        parts = []
+        if "h" in self.kind:
+            if self.history is not None:
+                features = self.history(batch.prev_actions, batch.obs, batch.prev_rewards)
+            if features is None:
+                raise ValueError("this critic shares its encoder: pass the history features")
+            parts.append(features)
+        if "s" in self.kind:
+            parts.append(self.state_encoder(batch.states))
+        return self.head(torch.cat(parts, dim=-1)).squeeze(-1)

@@ -1,0 +1,72 @@
+"""The Q estimators of the A2C targets and advantages: td0, mc, td-n and td-lambda.
+
+All work on padded (B, T) batches. ``next_values[b, t]`` is V(x_{t+1}); at an episode's last step
+it is the bootstrap value (0 when the episode terminated, or was cut and the cut is treated as
+terminal), and it is ignored past the end.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def next_values(values: torch.Tensor, lengths: torch.Tensor, terminated: torch.Tensor,
+                bootstrap_truncation: bool) -> torch.Tensor:
+    """(B, T+1) values V(x_0..x_T) -> (B, T) values of the next step, 0 where nothing follows."""
+    nxt = values[:, 1:]
+    T = nxt.shape[1]
+    t = torch.arange(T)[None, :]
+    last = t == (lengths[:, None] - 1)
+    zero_last = terminated if bootstrap_truncation else torch.ones_like(terminated)
+    keep = (t < lengths[:, None]) & ~(last & zero_last[:, None])
+    return torch.where(keep, nxt, torch.zeros_like(nxt))
+
+
+def lambda_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,
+                   gamma: float, lam: float) -> torch.Tensor:
+    """G_t = r_t + gamma [(1 - lam) V_{t+1} + lam G_{t+1}], with G_{T} = V_T (the bootstrap).
+
+    lam = 0 is td0, lam = 1 is the Monte-Carlo return (plus the bootstrap at a cut).
+    """
+    B, T = rewards.shape
+    out = torch.zeros_like(rewards)
+    g = torch.zeros(B, dtype=rewards.dtype)
+    for t in range(T - 1, -1, -1):
+        g_next = torch.where(lengths - 1 == t, next_vals[:, t], g)
+        g = rewards[:, t] + gamma * ((1.0 - lam) * next_vals[:, t] + lam * g_next)
+        g = torch.where(t < lengths, g, torch.zeros_like(g))
+        out[:, t] = g
+    return out
+
+
+def n_step_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,
+                   gamma: float, n: int) -> torch.Tensor:
+    """sum_{k<m} gamma^k r_{t+k} + gamma^m V_{t+m}, m = min(n, T - t)."""
+    B, T = rewards.shape
+    t = torch.arange(T)[None, :]
+    remaining = (lengths[:, None] - t).clamp(min=0)
+    m = remaining.clamp(max=n)
+    out = torch.zeros_like(rewards)
+    for k in range(n):
+        shifted = torch.zeros_like(rewards)
+        if k < T:
+            shifted[:, : T - k] = rewards[:, k:]
+        out = out + torch.where(k < m, gamma ** k * shifted, torch.zeros_like(shifted))
+    boot_idx = (t + m - 1).clamp(min=0, max=T - 1).expand(B, T)
+    boot = next_vals.gather(1, boot_idx)
+    out = out + torch.where(m > 0, gamma ** m.to(rewards.dtype) * boot, torch.zeros_like(boot))
+    return out
+
+
+def q_estimates(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,
+                gamma: float, estimator: str, n: int = 5, lam: float = 0.7) -> torch.Tensor:
+    """Q_hat(h_t, a_t) for every step by the named estimator (td0, mc, td-n, td-lambda)."""
+    if estimator == "td0":
+        return lambda_returns(rewards, next_vals, lengths, gamma, 0.0)
+    if estimator == "mc":
+        return lambda_returns(rewards, next_vals, lengths, gamma, 1.0)
+    if estimator == "td-lambda":
+        return lambda_returns(rewards, next_vals, lengths, gamma, lam)
+    if estimator == "td-n":
+        return n_step_returns(rewards, next_vals, lengths, gamma, n)
+    raise ValueError(f"unknown Q estimator {estimator!r}; valid: td0, mc, td-n, td-lambda")

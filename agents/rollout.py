@@ -1,0 +1,195 @@
+"""Batched on-policy sampling of whole episodes into padded episode batches.
+
+Each copy of the batched env contributes exactly its first episode after a reset, so a batch of B
+episodes is B i.i.d. episodes of the current policy (collecting the first B episodes to finish
+from a pool of copies would over-represent short episodes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Callable
+
+import numpy as np
+import torch
+
+from envs.core import BatchedEnv
+
+#: (prev_actions (B,), obs (B,...), prev_rewards (B,), hidden) -> (logits (B, A), next hidden)
+PolicyStep = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+                      tuple[torch.Tensor, torch.Tensor]]
+
+
+@dataclass
+class EpisodeBatch:
+    """B whole episodes, padded to the longest (T steps).
+
+    ``obs`` and ``states`` have T + 1 positions: o_0..o_{T_b} with o_{T_b} the observation after
+    the last action (used to bootstrap at a time-limit cut); positions past an episode's end are
+    padding (zeros) and every loss masks them.
+    """
+
+    obs: torch.Tensor
+    states: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    lengths: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    num_actions: int
+    beliefs: torch.Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.actions.shape[1])
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """(B, T) float: 1 on real steps."""
+        t = torch.arange(self.horizon)
+        return (t[None, :] < self.lengths[:, None]).float()
+
+    @property
+    def prev_actions(self) -> torch.Tensor:
+        """(B, T+1): a_{t-1}, with ``num_actions`` ("nothing yet") at t = 0."""
+        first = torch.full((self.batch_size, 1), self.num_actions, dtype=torch.long)
+        return torch.cat([first, self.actions], dim=1)
+
+    @property
+    def prev_rewards(self) -> torch.Tensor:
+        """(B, T+1): r_{t-1}, 0 at t = 0."""
+        return torch.cat([torch.zeros(self.batch_size, 1), self.rewards], dim=1)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.lengths.sum())
+
+    def returns(self, gamma: float = 1.0) -> torch.Tensor:
+        """(B,) discounted return of each episode (undiscounted by default)."""
+        disc = gamma ** torch.arange(self.horizon, dtype=torch.float64)
+        return (self.rewards.double() * self.mask.double() * disc).sum(1)
+
+    def select(self, idx: torch.Tensor | np.ndarray | slice) -> "EpisodeBatch":
+        """A sub-batch of episodes, trimmed to its own longest episode."""
+        lengths = self.lengths[idx]
+        T = int(lengths.max()) if len(lengths) else 0
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, torch.Tensor) and f.name != "lengths":
+                value = value[idx]
+                if value.dim() >= 2 and f.name not in ("terminated", "truncated"):
+                    value = value[:, : T + 1] if f.name in ("obs", "states", "beliefs") \
+                        else value[:, :T]
+            out[f.name] = value
+        out["lengths"] = lengths
+        return replace(self, **out)
+
+    @staticmethod
+    def concat(batches: list["EpisodeBatch"]) -> "EpisodeBatch":
+        """Episodes of several batches in one (padded to the longest)."""
+        T = max(b.horizon for b in batches)
+
+        def pad(x: torch.Tensor, length: int) -> torch.Tensor:
+            extra = length - x.shape[1]
+            if extra == 0:
+                return x
+            return torch.cat([x, x.new_zeros(x.shape[0], extra, *x.shape[2:])], dim=1)
+
+        first = batches[0]
+        beliefs = None
+        if first.beliefs is not None:
+            beliefs = torch.cat([pad(b.beliefs, T + 1) for b in batches])
+        return EpisodeBatch(
+            obs=torch.cat([pad(b.obs, T + 1) for b in batches]),
+            states=torch.cat([pad(b.states, T + 1) for b in batches]),
+            actions=torch.cat([pad(b.actions, T) for b in batches]),
+            rewards=torch.cat([pad(b.rewards, T) for b in batches]),
+            lengths=torch.cat([b.lengths for b in batches]),
+            terminated=torch.cat([b.terminated for b in batches]),
+            truncated=torch.cat([b.truncated for b in batches]),
+            num_actions=first.num_actions, beliefs=beliefs,
+        )
+
+
+def _as_tensor(x: np.ndarray) -> torch.Tensor:
+    if x.dtype.kind in "iu":
+        return torch.from_numpy(x.astype(np.int64))
+    if x.dtype == np.bool_:
+        return torch.from_numpy(x)
+    return torch.from_numpy(x.astype(np.float32))
+
+
+@torch.no_grad()
+def sample_episodes(env: BatchedEnv, policy_step: PolicyStep, initial_hidden: torch.Tensor,
+                    generator: torch.Generator, greedy: bool = False) -> EpisodeBatch:
+    """Play the first episode of every copy of ``env`` (after a reset) with the policy.
+
+    All copies step together; a copy that has finished keeps stepping (auto-reset) but its data
+    is ignored, which costs less than reshaping the batch every step.
+    """
+    n = env.num_envs
+    num_actions = int(env.single_action_space.n)
+    obs, info = env.reset()
+    track_belief = "belief" in info
+    obs_buf, state_buf, act_buf, rew_buf = [obs], [info["state"]], [], []
+    belief_buf = [info["belief"]] if track_belief else []
+    lengths = np.zeros(n, dtype=np.int64)
+    terminated = np.zeros(n, dtype=bool)
+    truncated = np.zeros(n, dtype=bool)
+    running = np.ones(n, dtype=bool)
+    h = initial_hidden
+    prev_a = torch.full((n,), num_actions, dtype=torch.long)
+    prev_r = torch.zeros(n)
+    while running.any():
+        logits, h = policy_step(prev_a, _as_tensor(obs), prev_r, h)
+        if greedy:
+            actions = logits.argmax(-1)
+        else:
+            actions = torch.multinomial(torch.softmax(logits, -1), 1, generator=generator)[:, 0]
+        obs, rewards, term, trunc, info = env.step(actions.numpy())
+        done = term | trunc
+        # the copies ending now report their last observation and state in the final_* entries
+        next_obs, next_state = obs, info["state"]
+        next_belief = info.get("belief")
+        if done.any():
+            next_obs = np.where(_expand(done, obs), info["final_obs"], obs)
+            next_state = np.where(_expand(done, next_state), info["final_state"], next_state)
+            if track_belief:
+                next_belief = np.where(done[:, None], info["final_belief"], next_belief)
+        act_buf.append(actions.numpy())
+        rew_buf.append(rewards)
+        obs_buf.append(next_obs)
+        state_buf.append(next_state)
+        if track_belief:
+            belief_buf.append(next_belief)
+        lengths += running
+        ending = running & done
+        terminated |= ending & term
+        truncated |= ending & trunc & ~term
+        running &= ~done
+        prev_a, prev_r = actions, torch.from_numpy(rewards.astype(np.float32))
+    T = len(act_buf)
+    valid_next = np.arange(T + 1)[None, :] <= lengths[:, None]
+    valid = np.arange(T)[None, :] < lengths[:, None]
+
+    def stack(buf: list[np.ndarray], keep: np.ndarray) -> torch.Tensor:
+        arr = np.stack(buf, axis=1)
+        return _as_tensor(np.where(_expand(keep, arr), arr, 0))
+
+    return EpisodeBatch(
+        obs=stack(obs_buf, valid_next), states=stack(state_buf, valid_next),
+        actions=stack(act_buf, valid), rewards=stack(rew_buf, valid),
+        lengths=torch.from_numpy(lengths), terminated=torch.from_numpy(terminated),
+        truncated=torch.from_numpy(truncated), num_actions=num_actions,
+        beliefs=stack(belief_buf, valid_next) if track_belief else None,
+    )
+
+
+def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """Broadcast a mask over the trailing dims of ``like``."""
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))

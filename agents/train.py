@@ -1,0 +1,275 @@
+"""The training loop: sample whole episodes in parallel, update, log, checkpoint, resume.
+
+A run directory holds ``config.json`` (resolved config, package version), ``metrics.parquet``
+(one ``kind="train"`` row per update, ``kind="eval"`` rows at evaluations), ``checkpoints/``
+(``latest.pt`` and the kept milestones ``step_<env steps>.pt``) and ``DONE`` once finished.
+Checkpoints and metrics are written together, atomically, so a killed run resumes from the last
+checkpoint and reproduces exactly what an uninterrupted run with the same seed would have done.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+import envs
+from agents import checkpoint as ckpt
+from agents.a2c import Learner, update
+from agents.agent import Agent
+from agents.config import TrainConfig
+from agents.rollout import EpisodeBatch, sample_episodes
+
+
+class RunExistsError(RuntimeError):
+    """The output directory already holds a run that this call would overwrite."""
+
+
+def package_version() -> str:
+    try:
+        return metadata.version("gradvar")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+class TrainHook(Protocol):
+    """Something that observes every update (e.g. gradvar's gradient logger)."""
+
+    def after_update(self, learner: Learner, batch: EpisodeBatch, update: int,
+                     env_steps: int) -> None: ...
+
+    def write(self, run_dir: Path) -> None:
+        """Flush what was collected, atomically (called with every checkpoint)."""
+
+    def restore(self, run_dir: Path, update: int) -> None:
+        """Drop what was collected after ``update`` (called on resume)."""
+
+
+def env_options(cfg: TrainConfig) -> dict[str, Any]:
+    """The env options a config implies."""
+    return {"time_in_state": True} if cfg.time_in_state else {}
+
+
+def make_env(cfg: TrainConfig, num_envs: int, seed: int | None, belief: bool = False):
+    """The batched env of a config (its episode cap and options)."""
+    return envs.make_batched(cfg.env, num_envs, seed=seed, belief=belief,
+                             max_steps=cfg.max_episode_steps, **env_options(cfg))
+
+
+def build_agent(cfg: TrainConfig) -> Agent:
+    """The agent for ``cfg``'s env (networks initialised from torch's current RNG)."""
+    probe = envs.make(cfg.env, **env_options(cfg))
+    return Agent(cfg, probe.observation_space, probe.action_space, probe.state_space)
+
+
+def entropy_weight(cfg: TrainConfig, env_steps: int) -> float:
+    frac = min(1.0, env_steps / cfg.entropy_steps)
+    return cfg.entropy_start + (cfg.entropy_end - cfg.entropy_start) * frac
+
+
+def _seeds(seed: int) -> tuple[int, int, int]:
+    env_ss, act_ss, eval_ss = np.random.SeedSequence(seed).spawn(3)
+    return tuple(int(s.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+                 for s in (env_ss, act_ss, eval_ss))  # type: ignore[return-value]
+
+
+@torch.no_grad()
+def evaluate(agent: Agent, cfg: TrainConfig, index: int) -> dict[str, float]:
+    """Mean undiscounted return of ``eval_episodes`` greedy and sampled episodes.
+
+    Uses its own env and generator seeded by (seed, index) so evaluating never changes training.
+    """
+    eval_seed = _seeds(cfg.seed)[2] + index
+    out = {}
+    for mode in ("greedy", "sampled"):
+        env = make_env(cfg, cfg.eval_episodes, seed=eval_seed)
+        gen = torch.Generator().manual_seed(eval_seed)
+        batch = sample_episodes(env, agent.policy_step, agent.initial_hidden(cfg.eval_episodes),
+                                gen, greedy=(mode == "greedy"))
+        out[f"eval_return_{mode}"] = float(batch.returns().mean())
+        out[f"eval_length_{mode}"] = float(batch.lengths.float().mean())
+    return out
+
+
+@dataclass
+class Counters:
+    env_steps: int = 0
+    update: int = 0
+    episodes: int = 0
+    last_target_sync: int | None = None
+    evals_done: int = 0
+    milestones_done: list[int] = field(default_factory=list)
+
+
+def _payload(cfg: TrainConfig, learner: Learner, gen: torch.Generator, env, counters: Counters,
+             ) -> dict[str, Any]:
+    return {
+        "config": json.dumps(cfg.to_dict()),
+        "package_version": package_version(),
+        "agent": learner.agent.state_dict(),
+        "target": learner.target.state_dict(),
+        "target_shadow": learner.target_shadow.state_dict() if learner.target_shadow else None,
+        "optimisers": {k: v.state_dict() for k, v in learner.optimisers().items()},
+        "action_rng": gen.get_state(),
+        "env_rng": json.dumps(env.rng.bit_generator.state),
+        "counters": json.dumps(counters.__dict__),
+    }
+
+
+def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) -> Counters:
+    learner.agent.load_state_dict(data["agent"])
+    learner.target.load_state_dict(data["target"])
+    if learner.target_shadow is not None:
+        learner.target_shadow.load_state_dict(data["target_shadow"])
+    for name, opt in learner.optimisers().items():
+        opt.load_state_dict(data["optimisers"][name])
+    gen.set_state(data["action_rng"])
+    env.rng.bit_generator.state = json.loads(data["env_rng"])
+    return Counters(**json.loads(data["counters"]))
+
+
+def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
+    done, latest = out / "DONE", out / "checkpoints" / "latest.pt"
+    if force or resume:
+        return
+    if done.exists():
+        raise RunExistsError(f"{out} holds a finished run; choose another --out or pass --force")
+    if latest.exists():
+        raise RunExistsError(f"{out} holds an unfinished run; pass --resume to continue it "
+                             "or --force to start over")
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force: bool = False,
+          hooks: tuple[TrainHook, ...] = (), progress: bool | None = None) -> Path:
+    """Train ``cfg`` into ``out_dir``; returns the run directory."""
+    cfg.validate()
+    out = Path(out_dir)
+    _check_out_dir(out, resume, force)
+    if cfg.log_gradients and not hooks:
+        raise ValueError("log_gradients needs the gradient logger of `gradvar train` "
+                         "(gradvar.training_log.GradientLogger) passed as a hook")
+    latest = out / "checkpoints" / "latest.pt"
+    resuming = resume and latest.exists()
+    if resume and (out / "DONE").exists():
+        return out
+    torch.set_num_threads(cfg.threads)
+    env_seed, act_seed, _ = _seeds(cfg.seed)
+    if cfg.seed_before_init:
+        torch.manual_seed(cfg.seed)
+    agent = build_agent(cfg)
+    if not cfg.seed_before_init:  # the reference quirk: init first, seed afterwards
+        torch.manual_seed(cfg.seed)
+    learner = Learner.build(agent, cfg)
+    env = make_env(cfg, cfg.episodes_per_update, seed=env_seed)
+    gen = torch.Generator().manual_seed(act_seed)
+    rows: list[dict[str, Any]] = []
+    counters = Counters()
+    if resuming:
+        data = ckpt.load(latest)
+        stored = ckpt.config_of(data)
+        if stored != json.loads(json.dumps(cfg.to_dict())):
+            diff = {k: (stored.get(k), v) for k, v in cfg.to_dict().items() if stored.get(k) != v}
+            raise RunExistsError(f"--resume with a different config than the run's: {diff}")
+        counters = _restore(data, learner, gen, env)
+        if (out / "metrics.parquet").exists():
+            frame = pd.read_parquet(out / "metrics.parquet")
+            rows = frame[frame["update"] <= counters.update].to_dict("records")
+        for hook in hooks:
+            hook.restore(out, counters.update)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in (out / "DONE", out / "metrics.parquet"):
+            stale.unlink(missing_ok=True)
+    ckpt.atomic_write_text(out / "config.json", json.dumps(
+        {**cfg.to_dict(), "package_version": package_version()}, indent=2))
+
+    writer = _tensorboard(out) if cfg.tensorboard else None
+    milestone_steps = sorted({int(round(m * cfg.steps)) for m in cfg.milestones})
+
+    def save_checkpoint() -> None:
+        payload = _payload(cfg, learner, gen, env, counters)
+        ckpt.save(latest, payload)
+        ckpt.atomic_write_parquet(out / "metrics.parquet", pd.DataFrame(rows))
+        for hook in hooks:
+            hook.write(out)
+
+    def keep_milestones(final: bool) -> None:
+        for m in milestone_steps:
+            due = counters.env_steps >= m or (final and m >= cfg.steps)
+            if due and m not in counters.milestones_done:
+                counters.milestones_done.append(m)
+                ckpt.save(out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
+                          _payload(cfg, learner, gen, env, counters))
+
+    def eval_row() -> None:
+        row = {"kind": "eval", "env_steps": counters.env_steps, "update": counters.update,
+               "episodes": counters.episodes, **evaluate(agent, cfg, counters.evals_done)}
+        counters.evals_done += 1
+        rows.append(row)
+
+    if not resuming:
+        keep_milestones(final=False)
+    bar = tqdm(total=cfg.steps, initial=min(counters.env_steps, cfg.steps), unit="step",
+               disable=not (sys.stderr.isatty() if progress is None else progress),
+               desc=f"{cfg.agent} {cfg.env}")
+    start = time.perf_counter()
+    steps_at_start = counters.env_steps
+    while counters.env_steps < cfg.steps:
+        if (counters.last_target_sync is None
+                or counters.env_steps - counters.last_target_sync >= cfg.target_update_steps):
+            learner.sync_targets()
+            counters.last_target_sync = counters.env_steps
+        batch = sample_episodes(env, agent.policy_step, agent.initial_hidden(env.num_envs), gen)
+        weight = entropy_weight(cfg, counters.env_steps)
+        metrics = update(learner, batch, cfg, weight)
+        for hook in hooks:
+            hook.after_update(learner, batch, counters.update, counters.env_steps)
+        counters.env_steps += batch.num_steps
+        counters.update += 1
+        counters.episodes += batch.batch_size
+        elapsed = time.perf_counter() - start
+        row = {"kind": "train", "env_steps": counters.env_steps, "update": counters.update,
+               "episodes": counters.episodes, "return_mean": float(batch.returns().mean()),
+               "length_mean": float(batch.lengths.float().mean()), "entropy_weight": weight,
+               **metrics, "wall_time": elapsed,
+               "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9)}
+        rows.append(row)
+        if writer is not None:
+            for k, v in row.items():
+                if isinstance(v, float):
+                    writer.add_scalar(k, v, counters.env_steps)
+        if cfg.eval_every and counters.env_steps >= (counters.evals_done + 1) * cfg.eval_every:
+            eval_row()
+        keep_milestones(final=False)
+        if counters.update % cfg.checkpoint_every == 0:
+            save_checkpoint()
+        bar.update(min(batch.num_steps, max(cfg.steps - bar.n, 0)))
+        bar.set_postfix(ret=f"{row['return_mean']:.2f}", sps=f"{row['steps_per_second']:.0f}")
+    bar.close()
+    eval_row()
+    keep_milestones(final=True)
+    save_checkpoint()
+    if writer is not None:
+        writer.close()
+    summary = {"env_steps": counters.env_steps, "updates": counters.update,
+               "final_eval_return_greedy": rows[-1]["eval_return_greedy"],
+               "final_eval_return_sampled": rows[-1]["eval_return_sampled"]}
+    ckpt.atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
+    return out
+
+
+def _tensorboard(out: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as err:
+        raise RuntimeError("tensorboard=true needs `pip install gradvar[tensorboard]`") from err
+    return SummaryWriter(str(out / "tb"))

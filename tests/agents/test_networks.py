@@ -1,0 +1,47 @@
+"""The hand-written GRU equals nn.GRU, steps equal the sequence, and the init follows the spec."""
+
+import math
+
+import torch
+from torch import nn
+
+from agents.networks import GRU, mlp
+
+
+def test_gru_matches_torch_gru_and_steps_match_sequence():
+    torch.manual_seed(0)
+    ours = GRU(7, 16)
+    ref = nn.GRU(7, 16, batch_first=True)
+    with torch.no_grad():
+        ref.weight_ih_l0.copy_(ours.weight_ih)
+        ref.weight_hh_l0.copy_(ours.weight_hh)
+        ref.bias_ih_l0.copy_(ours.bias_ih)
+        ref.bias_hh_l0.copy_(ours.bias_hh)
+    x = torch.randn(5, 11, 7)
+    out = ours(x)
+    expect, _ = ref(x)
+    assert torch.allclose(out, expect, atol=1e-6)
+    h = torch.zeros(5, 16)
+    for t in range(11):
+        h = ours.step(x[:, t], h)
+        assert torch.allclose(h, out[:, t], atol=1e-6)
+
+
+def test_gru_vmaps_over_episodes():
+    torch.manual_seed(1)
+    gru = GRU(3, 8)
+    x = torch.randn(4, 6, 3)
+    batched = torch.func.vmap(lambda xi: gru(xi[None])[0])(x)
+    assert torch.allclose(batched, gru(x), atol=1e-6)
+
+
+def test_mlp_init_xavier_gains_and_zero_bias():
+    torch.manual_seed(2)
+    net = mlp(128, (512, 256), 4)
+    layers = [m for m in net if isinstance(m, nn.Linear)]
+    assert [tuple(l.weight.shape) for l in layers] == [(512, 128), (256, 512), (4, 256)]
+    for layer, gain in zip(layers, (math.sqrt(2), math.sqrt(2), 1.0)):
+        fan_in, fan_out = layer.weight.shape[1], layer.weight.shape[0]
+        expect_std = gain * math.sqrt(2.0 / (fan_in + fan_out))
+        assert abs(layer.weight.std().item() - expect_std) < 0.15 * expect_std
+        assert torch.all(layer.bias == 0)

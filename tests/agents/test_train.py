@@ -1,0 +1,134 @@
+"""The real training entry point with tiny budgets: outputs, determinism, resume, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+import agents
+from agents.config import AGENTS, ConfigError, TrainConfig, resolve
+from gradvar.cli import main
+
+TIMING = ["wall_time", "steps_per_second"]
+
+
+def tiny(env="heavenhell-3", agent="asym-ac", **kw) -> TrainConfig:
+    small = dict(steps=600, episodes_per_update=4, hidden_size=16, embed_size=8, head_sizes=(32,),
+                 ais_hidden=16, max_episode_steps=50, checkpoint_every=2, eval_episodes=4,
+                 seed=3)
+    small.update(kw)
+    return resolve(env, agent, small)
+
+
+def metrics(run: Path) -> pd.DataFrame:
+    return pd.read_parquet(run / "metrics.parquet").drop(columns=TIMING)
+
+
+@pytest.mark.parametrize("agent", AGENTS)
+def test_every_agent_trains_and_writes_its_outputs(tmp_path, agent):
+    run = agents.train(tiny(agent=agent, shadow_critic=True), tmp_path / agent)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["agent"] == agent and cfg["seed"] == 3 and "package_version" in cfg
+    frame = pd.read_parquet(run / "metrics.parquet")
+    train_rows = frame[frame.kind == "train"]
+    assert train_rows["env_steps"].is_monotonic_increasing
+    assert train_rows["env_steps"].iloc[-1] >= 600
+    for col in ("update", "episodes", "return_mean", "length_mean", "actor_loss", "critic_loss",
+                "shadow_loss", "entropy", "actor_grad_norm", "entropy_weight"):
+        assert train_rows[col].notna().all(), col
+    if agent.endswith("-ais"):
+        assert train_rows["ais_loss_total"].notna().all()
+    assert (frame.kind == "eval").sum() >= 1
+    assert {"eval_return_greedy", "eval_return_sampled"} <= set(frame.columns)
+    assert (run / "DONE").exists()
+    kept = agents.list_checkpoints(run)
+    assert kept[0][0] == 0 and len(kept) >= 3
+    loaded = agents.load(run)
+    assert loaded.config.agent == agent
+    batch = loaded.sample(5, seed=0)
+    logp, _ = loaded.agent.log_probs(batch)
+    assert logp.shape == batch.actions.shape and torch.all(logp <= 0)
+    assert loaded.agent.values(batch).shape == batch.obs.shape[:2]
+
+
+def test_same_seed_same_run(tmp_path):
+    a = agents.train(tiny(), tmp_path / "a")
+    b = agents.train(tiny(), tmp_path / "b")
+    pd.testing.assert_frame_equal(metrics(a), metrics(b))
+    wa, wb = agents.load(a).agent.state_dict(), agents.load(b).agent.state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    c = agents.train(tiny(seed=4), tmp_path / "c")
+    assert not metrics(a)["return_mean"].equals(metrics(c)["return_mean"])
+
+
+def test_one_step_episodes_give_no_nan(tmp_path):
+    # Shopping with the item at the start cell ends after one buy; force length-1 cuts too
+    run = agents.train(tiny("shopping-5", "asym-ac-ais", max_episode_steps=1,
+                            bootstrap_truncation=True, detach_ais_targets=False), tmp_path / "r")
+    frame = metrics(run)
+    numeric = frame[frame.kind == "train"].select_dtypes("number")
+    numeric = numeric[[c for c in numeric.columns if not c.startswith("eval_")]]
+    assert numeric.notna().all().all()
+    assert (frame.kind == "eval").sum() == 1 and frame["eval_return_greedy"].notna().sum() == 1
+
+
+def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
+    args = ["train", "--env", "heavenhell-3", "--agent", "asym-ac", "--steps", "6000", "--seed", "1",
+            "--set", "episodes_per_update=4", "--set", "hidden_size=16", "--set", "embed_size=8",
+            "--set", "head_sizes=[32]", "--set", "max_episode_steps=50",
+            "--set", "checkpoint_every=5"]
+    full = tmp_path / "full"
+    assert main(args + ["--out", str(full)]) == 0
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "gradvar.cli", *args, "--out", str(killed)]
+    proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    latest = killed / "checkpoints" / "latest.pt"
+    deadline = time.time() + 120
+    while time.time() < deadline and not latest.exists():
+        time.sleep(0.05)
+    assert latest.exists(), "the run never checkpointed"
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "DONE").exists(), "the run finished before it could be killed"
+    assert main(args + ["--out", str(killed), "--resume"]) == 0
+    pd.testing.assert_frame_equal(metrics(full), metrics(killed))
+    wa = agents.load(full).agent.state_dict()
+    wb = agents.load(killed).agent.state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_refuses_to_overwrite_and_names_the_choices(tmp_path, capsys):
+    run = agents.train(tiny(), tmp_path / "r")
+    with pytest.raises(agents.RunExistsError, match="finished run"):
+        agents.train(tiny(), run)
+    assert main(["train", "--env", "heaven", "--agent", "asym-ac", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown env 'heaven'" in err and "heavenhell-3" in err and "cleaner" in err
+    with pytest.raises(ConfigError, match="unknown config key"):
+        resolve("cleaner", "asym-ac", {"learning_rate": 1e-3})
+    with pytest.raises(ConfigError, match="q_estimator"):
+        resolve("cleaner", "asym-ac", {"q_estimator": "gae"})
+
+
+def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
+    run = agents.train(tiny(), tmp_path / "r")
+    path = agents.list_checkpoints(run)[-1][1]
+    data = path.read_bytes()
+    bad = tmp_path / "truncated.pt"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(agents.CheckpointError, match="not a readable checkpoint"):
+        agents.load_file(bad)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(agents.CheckpointError, match="not a gradvar checkpoint"):
+        agents.load_file(foreign)
+    with pytest.raises(agents.CheckpointError, match="no checkpoint at 123 steps"):
+        agents.load(run, 123)
