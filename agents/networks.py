@@ -16,21 +16,20 @@ from torch import nn
 
 
 class GRU(nn.Module):
-    """A one-layer GRU with ``nn.GRU``'s equations, parameter names and default init."""
+    """A one-layer GRU: ``nn.GRU``'s parameters and init, three ways to run it.
+
+    ``forward`` runs ``nn.GRU`` over packed sequences (the C++ loop skips padding: fast for
+    training); ``step`` is one cell step (sampling); ``unrolled`` is the same recurrence written
+    with ``F.linear`` in Python, which ``torch.func.vmap`` can batch (the measurement harness).
+    """
 
     def __init__(self, input_size: int, hidden_size: int):
         super().__init__()
         self.input_size, self.hidden_size = input_size, hidden_size
-        self.weight_ih = nn.Parameter(torch.empty(3 * hidden_size, input_size))
-        self.weight_hh = nn.Parameter(torch.empty(3 * hidden_size, hidden_size))
-        self.bias_ih = nn.Parameter(torch.empty(3 * hidden_size))
-        self.bias_hh = nn.Parameter(torch.empty(3 * hidden_size))
-        bound = 1.0 / math.sqrt(hidden_size)
-        for p in self.parameters():
-            nn.init.uniform_(p, -bound, bound)
+        self.rnn = nn.GRU(input_size, hidden_size, batch_first=True)
 
     def _cell(self, gi: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        gh = F.linear(h, self.weight_hh, self.bias_hh)
+        gh = F.linear(h, self.rnn.weight_hh_l0, self.rnn.bias_hh_l0)
         i_r, i_z, i_n = gi.chunk(3, dim=-1)
         h_r, h_z, h_n = gh.chunk(3, dim=-1)
         r = torch.sigmoid(i_r + h_r)
@@ -40,17 +39,26 @@ class GRU(nn.Module):
 
     def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """One step: ``x`` (..., input), ``h`` (..., hidden) -> next hidden."""
-        return self._cell(F.linear(x, self.weight_ih, self.bias_ih), h)
+        return self._cell(F.linear(x, self.rnn.weight_ih_l0, self.rnn.bias_ih_l0), h)
 
-    def forward(self, x: torch.Tensor, h0: torch.Tensor | None = None) -> torch.Tensor:
-        """A whole sequence ``x`` (B, T, input) -> hidden states (B, T, hidden)."""
-        gi = F.linear(x, self.weight_ih, self.bias_ih)  # input projections of all steps at once
-        h = x.new_zeros(*x.shape[:-2], self.hidden_size) if h0 is None else h0
+    def unrolled(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., T, input) -> (..., T, hidden) from a zero state, step by step (vmappable)."""
+        gi = F.linear(x, self.rnn.weight_ih_l0, self.rnn.bias_ih_l0)  # all steps at once
+        h = x.new_zeros(*x.shape[:-2], self.hidden_size)
         outs = []
         for t in range(x.shape[-2]):
             h = self._cell(gi[..., t, :], h)
             outs.append(h)
         return torch.stack(outs, dim=-2)
+
+    def forward(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, input) -> (B, T, hidden) from a zero state; positions >= ``lengths`` are 0."""
+        if lengths is None:
+            return self.rnn(x)[0]
+        packed = nn.utils.rnn.pack_padded_sequence(x, lengths.cpu(), batch_first=True,
+                                                   enforce_sorted=False)
+        out, _ = self.rnn(packed)
+        return nn.utils.rnn.pad_packed_sequence(out, batch_first=True, total_length=x.shape[1])[0]
 
 
 def _hidden_linear(in_size: int, out_size: int) -> nn.Linear:
@@ -149,10 +157,15 @@ class HistoryEncoder(nn.Module):
             parts.append(prev_rewards.unsqueeze(-1).float())
         return torch.cat(parts, dim=-1)
 
-    def forward(self, prev_actions: torch.Tensor, obs: torch.Tensor,
-                prev_rewards: torch.Tensor) -> torch.Tensor:
-        """Sequences (B, T[, d]) -> history features (B, T, hidden)."""
-        return self.gru(self.inputs(prev_actions, obs, prev_rewards))
+    def forward(self, prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor,
+                lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """Sequences (B, T[, d]) -> history features (B, T, hidden), 0 past ``lengths``."""
+        return self.gru(self.inputs(prev_actions, obs, prev_rewards), lengths)
+
+    def unrolled(self, prev_actions: torch.Tensor, obs: torch.Tensor,
+                 prev_rewards: torch.Tensor) -> torch.Tensor:
+        """As ``forward`` without packing, in a form ``torch.func.vmap`` can batch."""
+        return self.gru.unrolled(self.inputs(prev_actions, obs, prev_rewards))
 
     def step(self, prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor,
              h: torch.Tensor) -> torch.Tensor:

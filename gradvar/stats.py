@@ -264,16 +264,18 @@ class StreamingEstimates:
             return
         # float64 before any reduction: sums over 10^5-10^6 float32 terms lose digits.
         x = x.to(device=self._g_ref.device, dtype=torch.float64)
-        if not bool(torch.isfinite(x).all()):
+        sq = torch.linalg.vector_norm(x, dim=1).square()
+        # NaN/inf anywhere in a draw reaches its squared norm (float32 values cannot
+        # overflow it in float64), so this replaces a separate pass over the chunk.
+        if not bool(torch.isfinite(sq).all()):
             raise ValueError("draws contain non-finite entries")
         self._sum += x.sum(dim=0)
-        self._draw_sq.append(_to_numpy((x * x).sum(dim=1)))
+        self._draw_sq.append(_to_numpy(sq))
         self._draw_ref_dot.append(_to_numpy(x @ self._g_ref))
         # Computed directly, not as ||g||^2 - 2<g,g_ref> + ||g_ref||^2, which cancels
         # catastrophically when g is close to g_ref (large M).
-        err = x - self._g_ref
-        self._draw_err_sq.append(_to_numpy((err * err).sum(dim=1)))
-        del err
+        err_sq = torch.linalg.vector_norm(x - self._g_ref, dim=1).square()
+        self._draw_err_sq.append(_to_numpy(err_sq))
         self._n += x.shape[0]
 
         rest = x
@@ -288,10 +290,9 @@ class StreamingEstimates:
             self._carry = rest[-1].clone()
 
     def _add_pairs(self, a: torch.Tensor, b: torch.Tensor) -> None:
-        self._pair_dot.append(_to_numpy((a * b).sum(dim=1)))
+        self._pair_dot.append(_to_numpy(torch.einsum("kp,kp->k", a, b)))
         # Direct difference for the same cancellation reason as ||g - g_ref||^2.
-        d = a - b
-        self._pair_diff_sq.append(_to_numpy((d * d).sum(dim=1)))
+        self._pair_diff_sq.append(_to_numpy(torch.linalg.vector_norm(a - b, dim=1).square()))
 
     # --- per-draw / per-pair scalars (i.i.d. samples that the bootstrap resamples) ---
 

@@ -8,30 +8,36 @@ from torch import nn
 from agents.networks import GRU, mlp
 
 
-def test_gru_matches_torch_gru_and_steps_match_sequence():
+def test_gru_paths_agree_with_each_other():
     torch.manual_seed(0)
-    ours = GRU(7, 16)
-    ref = nn.GRU(7, 16, batch_first=True)
-    with torch.no_grad():
-        ref.weight_ih_l0.copy_(ours.weight_ih)
-        ref.weight_hh_l0.copy_(ours.weight_hh)
-        ref.bias_ih_l0.copy_(ours.bias_ih)
-        ref.bias_hh_l0.copy_(ours.bias_hh)
+    gru = GRU(7, 16)
     x = torch.randn(5, 11, 7)
-    out = ours(x)
-    expect, _ = ref(x)
-    assert torch.allclose(out, expect, atol=1e-6)
+    out = gru(x)
+    assert torch.allclose(gru.unrolled(x), out, atol=1e-6)
     h = torch.zeros(5, 16)
     for t in range(11):
-        h = ours.step(x[:, t], h)
+        h = gru.step(x[:, t], h)
         assert torch.allclose(h, out[:, t], atol=1e-6)
+    lengths = torch.tensor([11, 3, 1, 7, 11])
+    packed = gru(x, lengths)
+    for b, n in enumerate(lengths.tolist()):
+        assert torch.allclose(packed[b, :n], out[b, :n], atol=1e-6)
+        assert torch.all(packed[b, n:] == 0)
+
+
+def test_gru_has_torch_default_init():
+    torch.manual_seed(0)
+    gru = GRU(7, 64)
+    bound = 1 / math.sqrt(64)
+    for p in gru.parameters():
+        assert p.abs().max() <= bound and p.abs().max() > 0.9 * bound
 
 
 def test_gru_vmaps_over_episodes():
     torch.manual_seed(1)
     gru = GRU(3, 8)
     x = torch.randn(4, 6, 3)
-    batched = torch.func.vmap(lambda xi: gru(xi[None])[0])(x)
+    batched = torch.func.vmap(gru.unrolled)(x)
     assert torch.allclose(batched, gru(x), atol=1e-6)
 
 

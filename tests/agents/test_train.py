@@ -80,7 +80,7 @@ def test_one_step_episodes_give_no_nan(tmp_path):
 
 
 def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
-    args = ["train", "--env", "heavenhell-3", "--agent", "asym-ac", "--steps", "6000", "--seed", "1",
+    args = ["train", "--env", "heavenhell-3", "--agent", "asym-ac", "--steps", "30000", "--seed", "1",
             "--set", "episodes_per_update=4", "--set", "hidden_size=16", "--set", "embed_size=8",
             "--set", "head_sizes=[32]", "--set", "max_episode_steps=50",
             "--set", "checkpoint_every=5"]
@@ -94,7 +94,6 @@ def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
     while time.time() < deadline and not latest.exists():
         time.sleep(0.05)
     assert latest.exists(), "the run never checkpointed"
-    time.sleep(0.3)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (killed / "DONE").exists(), "the run finished before it could be killed"

@@ -86,7 +86,7 @@ def test_gaussian_draws_match_closed_forms():
 
 
 def test_trace_cov_sample_form_survives_large_mean():
-    """tr Cov stays accurate when |G|^2 is ~10^12 x the noise (cancellation guard)."""
+    """tr Cov stays accurate when |G|^2 is 5 x 10^11 x the noise (cancellation guard)."""
     rng = np.random.default_rng(2)
     p, k = 200, 64
     g = 1e7 * _unit(rng, p)
