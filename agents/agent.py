@@ -60,8 +60,7 @@ class Agent(nn.Module):
 
     def features(self, batch: EpisodeBatch) -> torch.Tensor:
         """(B, T+1, H) actor history features (shared with the critic when the encoder is)."""
-        return self.actor_encoder(batch.prev_actions, batch.obs, batch.prev_rewards,
-                                  batch.lengths + 1)
+        return self.actor_encoder(batch.prev_actions, batch.obs, batch.prev_rewards)
 
     def log_probs(self, batch: EpisodeBatch,
                   features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -38,8 +38,7 @@ class Critic(nn.Module):
         parts = []
         if "h" in self.kind:
             if self.history is not None:
-                features = self.history(batch.prev_actions, batch.obs, batch.prev_rewards,
-                                        batch.lengths + 1)
+                features = self.history(batch.prev_actions, batch.obs, batch.prev_rewards)
             if features is None:
                 raise ValueError("this critic shares its encoder: pass the history features")
             parts.append(features)

@@ -18,8 +18,7 @@ from torch import nn
 class GRU(nn.Module):
     """A one-layer GRU: ``nn.GRU``'s parameters and init, three ways to run it.
 
-    ``forward`` runs ``nn.GRU`` over packed sequences (the C++ loop skips padding: fast for
-    training); ``step`` is one cell step (sampling); ``unrolled`` is the same recurrence written
+    ``forward`` runs ``nn.GRU`` (its C++ loop: fast for training); ``step`` is one cell step (sampling); ``unrolled`` is the same recurrence written
     with ``F.linear`` in Python, which ``torch.func.vmap`` can batch (the measurement harness).
     """
 
@@ -51,14 +50,13 @@ class GRU(nn.Module):
             outs.append(h)
         return torch.stack(outs, dim=-2)
 
-    def forward(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, T, input) -> (B, T, hidden) from a zero state; positions >= ``lengths`` are 0."""
-        if lengths is None:
-            return self.rnn(x)[0]
-        packed = nn.utils.rnn.pack_padded_sequence(x, lengths.cpu(), batch_first=True,
-                                                   enforce_sorted=False)
-        out, _ = self.rnn(packed)
-        return nn.utils.rnn.pad_packed_sequence(out, batch_first=True, total_length=x.shape[1])[0]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, T, input) -> (B, T, hidden) from a zero state (nn.GRU's C++ loop).
+
+        Padded sequences run unpacked: packing skips the padding but its backward slices
+        every step into a full-size zero buffer, which measured 3x slower on CPU.
+        """
+        return self.rnn(x)[0]
 
 
 def _hidden_linear(in_size: int, out_size: int) -> nn.Linear:
@@ -157,10 +155,10 @@ class HistoryEncoder(nn.Module):
             parts.append(prev_rewards.unsqueeze(-1).float())
         return torch.cat(parts, dim=-1)
 
-    def forward(self, prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor,
-                lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """Sequences (B, T[, d]) -> history features (B, T, hidden), 0 past ``lengths``."""
-        return self.gru(self.inputs(prev_actions, obs, prev_rewards), lengths)
+    def forward(self, prev_actions: torch.Tensor, obs: torch.Tensor,
+                prev_rewards: torch.Tensor) -> torch.Tensor:
+        """Sequences (B, T[, d]) -> history features (B, T, hidden); padding is computed too."""
+        return self.gru(self.inputs(prev_actions, obs, prev_rewards))
 
     def unrolled(self, prev_actions: torch.Tensor, obs: torch.Tensor,
                  prev_rewards: torch.Tensor) -> torch.Tensor:

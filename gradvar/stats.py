@@ -85,6 +85,9 @@ def bootstrap_ci(
     the estimate lies outside every resampled value) the percentile interval of the same
     resamples is returned instead.
 
+    Cost: the BCa acceleration needs the n leave-one-out jackknife statistics, O(n^2)
+    work (about 1 s for n = 10^4 on one CPU core); memory is bounded by batching.
+
     Degenerate inputs: fewer than 2 observations give ``lo = hi = nan`` (a single value has
     no sampling spread to resample); zero spread (every sample constant) gives
     ``lo = hi = estimate``, the only value any resample can take.
@@ -240,7 +243,7 @@ class StreamingEstimates:
 
     @property
     def g_ref(self) -> torch.Tensor:
-        """The reference gradient (float64 copy)."""
+        """The reference gradient (the instance's own float64 copy; do not modify)."""
         return self._g_ref
 
     @property
@@ -304,11 +307,7 @@ class StreamingEstimates:
     @property
     def cos_ref_values(self) -> np.ndarray:
         """cos(g_k, g_ref) per draw, shape (K,); 0 for a zero draw (see :func:`cosine`)."""
-        sq = self.sq_norms
-        denom = np.sqrt(sq * self._ref_sq)
-        dots = _cat(self._draw_ref_dot)
-        safe = np.where(denom > 0.0, denom, 1.0)
-        return np.clip(np.where(denom > 0.0, dots / safe, 0.0), -1.0, 1.0)
+        return _cos_from_dots(_cat(self._draw_ref_dot), self.sq_norms, self._ref_sq)
 
     @property
     def rel_error_values(self) -> np.ndarray:
@@ -323,12 +322,10 @@ class StreamingEstimates:
     @property
     def pair_cos_values(self) -> np.ndarray:
         """cos(g_a, g_b) per pair, shape (K // 2,); 0 when either member is zero."""
-        sq = self.sq_norms
-        n_pairs = self.n_pairs
-        denom = np.sqrt(sq[0 : 2 * n_pairs : 2] * sq[1 : 2 * n_pairs : 2])
-        dots = _cat(self._pair_dot)
-        safe = np.where(denom > 0.0, denom, 1.0)
-        return np.clip(np.where(denom > 0.0, dots / safe, 0.0), -1.0, 1.0)
+        sq, n_pairs = self.sq_norms, self.n_pairs
+        return _cos_from_dots(
+            _cat(self._pair_dot), sq[0 : 2 * n_pairs : 2], sq[1 : 2 * n_pairs : 2]
+        )
 
     @property
     def mean(self) -> torch.Tensor:
@@ -368,7 +365,8 @@ class StreamingEstimates:
           ``trace_cov_pair``: the pair form mean_j ||g_a - g_b||^2 / 2, also unbiased, with
           about twice the variance; it agrees with ``trace_cov`` within sampling error.
           The CI is the bootstrap over PAIRS of the pair form: the sample form's
-          ||mean||^2 needs cross products of all draws, which are not stored.
+          ||mean||^2 needs cross products of all draws, which are not stored. (So
+          ``trace_cov`` can, rarely, sit just outside its own interval.)
         - ``per_episode_variance`` = M * trace_cov = tr Sigma (CI scaled by M); valid when
           a minibatch estimate is the mean of M i.i.d. units.
         - ``cos_ref_mean``: mean_k cos(g_k, g_ref). ``rel_error``: mean_k ||g_k - g_ref||
@@ -460,7 +458,8 @@ def paired_difference(
     """Difference a - b of ``metric`` between two estimators streamed on the SAME episodes.
 
     ``metric`` is ``"trace_cov"``, ``"pairwise_cos"`` (per-pair scalars) or ``"cos_ref"``,
-    ``"rel_error"`` (per-draw scalars). Draw k of a and of b share episodes, so their
+    ``"rel_error"`` (per-draw scalars). a and b must have been fed the draws in the same
+    order (checked only through K and M), so that draw k of a and of b share episodes; their
     scalars are resampled jointly: the statistic is a difference of means, which equals the
     mean of the per-unit differences, so the joint resample is the bootstrap of those
     differences. Shared noise cancels in them, which makes this CI far narrower than one
@@ -521,6 +520,16 @@ def _paired_values(
         # Point estimates from the lower-variance all-draws form, as in summary().
         return va, vb, a.trace_cov, b.trace_cov
     return va, vb, float(np.mean(va)), float(np.mean(vb))
+
+
+def _cos_from_dots(
+    dots: np.ndarray, sq_a: np.ndarray | float, sq_b: np.ndarray | float
+) -> np.ndarray:
+    """Elementwise cosines from dot products and squared norms, with :func:`cosine`'s
+    conventions (0 for a zero vector, clipped to [-1, 1] against rounding)."""
+    denom = np.sqrt(sq_a * sq_b)
+    nonzero = denom > 0.0
+    return np.clip(np.where(nonzero, dots / np.where(nonzero, denom, 1.0), 0.0), -1.0, 1.0)
 
 
 def _to_numpy(t: torch.Tensor) -> np.ndarray:

@@ -18,11 +18,6 @@ def test_gru_paths_agree_with_each_other():
     for t in range(11):
         h = gru.step(x[:, t], h)
         assert torch.allclose(h, out[:, t], atol=1e-6)
-    lengths = torch.tensor([11, 3, 1, 7, 11])
-    packed = gru(x, lengths)
-    for b, n in enumerate(lengths.tolist()):
-        assert torch.allclose(packed[b, :n], out[b, :n], atol=1e-6)
-        assert torch.all(packed[b, n:] == 0)
 
 
 def test_gru_has_torch_default_init():
