@@ -196,11 +196,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     milestone_steps = sorted({int(round(m * cfg.steps)) for m in cfg.milestones})
 
     def save_checkpoint() -> None:
-        payload = _payload(cfg, learner, gen, env, counters)
-        ckpt.save(latest, payload)
+        # rows first: a kill between the writes leaves extra rows, which resume drops, never a
+        # checkpoint ahead of its rows
         ckpt.atomic_write_parquet(out / "metrics.parquet", pd.DataFrame(rows))
         for hook in hooks:
             hook.write(out)
+        ckpt.save(latest, _payload(cfg, learner, gen, env, counters))
 
     def keep_milestones(final: bool) -> None:
         for m in milestone_steps:

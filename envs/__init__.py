@@ -68,15 +68,19 @@ def names() -> list[str]:
     return list(_BUILTIN)
 
 
-def family(name: str) -> str:
-    """``tabular``, ``car-flag`` or ``cleaner``: which encoders an agent uses for the env."""
+def family(name: str | os.PathLike) -> str:
+    """``tabular``, ``car-flag`` or ``cleaner``: the kind of env a name denotes."""
     if name in ("car-flag", "cleaner"):
         return name
     _builder(name)  # raises for unknown names
     return "tabular"
 
 
-def _builder(name: str) -> Callable[..., BatchedCore]:
+def _builder(name: str | os.PathLike) -> Callable[..., BatchedCore]:
+    if isinstance(name, os.PathLike):
+        name = os.fspath(name)
+    if not isinstance(name, str):
+        raise UnknownEnvError(f"env name must be a string or path, got {name!r}")
     if name in _BUILTIN:
         return _BUILTIN[name]
     if name.endswith(".pomdp"):
@@ -88,11 +92,17 @@ def _builder(name: str) -> Callable[..., BatchedCore]:
     )
 
 
+#: The options each family takes beyond ``num_envs`` and ``belief``.
+_OPTIONS = {"car-flag": (), "cleaner": ("time_in_state",), "tabular": ()}
+
+
 def _core(name: str, num_envs: int, belief: bool, options: dict[str, Any]) -> BatchedCore:
-    try:
-        return _builder(name)(num_envs, belief, **options)
-    except TypeError as err:  # an option the family does not take
-        raise ValueError(f"bad option for env {name!r}: {err}") from None
+    build = _builder(name)
+    valid = _OPTIONS[family(name)]
+    bad = sorted(set(options) - set(valid))
+    if bad:
+        raise ValueError(f"bad option(s) {bad} for env {name!r}; valid: {list(valid) or 'none'}")
+    return build(num_envs, belief, **options)
 
 
 def _limit(core: BatchedCore, max_steps: int | None | str) -> int | None:

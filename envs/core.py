@@ -8,9 +8,14 @@ still check it.
 
 Conventions (all envs):
 - ``reset -> (obs, info)``, ``step(a) -> (obs, r, terminated, truncated, info)``.
-- ``info["state"]`` holds the hidden state of the returned observation (at the terminal step: the
-  terminal state). With ``belief=True``, ``info["belief"]`` holds P(s_t | h_t) as a vector of
-  probabilities over ``belief_support(state)``, the candidate states.
+- ``info["state"]`` holds the hidden state of the returned observation. At the terminal step that
+  is the state the terminating transition produced: for Car-Flag and Cleaner the episode's last
+  state, but for tabular models a post-terminal draw s' ~ T[a][s, .] from the terminating row
+  (which for the ``.pomdp`` files and the generators is the start distribution, so s' is a start
+  state and the observation is emitted from it), not the state s in which the terminating action
+  was taken. :class:`BatchedEnv` reports this same value as ``info["final_state"]``.
+  With ``belief=True``, ``info["belief"]`` holds P(s_t | h_t) as a vector of probabilities over
+  ``belief_support(state)``, the candidate states.
 - ``max_steps`` (None = no limit) sets ``truncated`` (never ``terminated``) when reached.
 """
 

@@ -1,6 +1,6 @@
 """Env steps per second: one env in a Python loop vs make_batched at 1, 64 and 1024 copies.
 
-Run: python benchmarks/envs.py [--seconds 1.0]. Uniformly random actions; prints one table with
+Run: python benchmarks/env_speed.py [--seconds 1.0]. Uniformly random actions; prints one table with
 the batched figures as ratios to the single env, all measured in this run.
 """
 

@@ -1,0 +1,664 @@
+"""Per-episode score-function gradients for several estimators at once, and their minibatch means.
+
+Every estimator of ``measurement.md`` has the form
+
+    g^e_i = grad_theta sum_t w^e_{i,t} log pi(a_t | h_t)        (episode i, estimator e)
+
+with theta the ACTOR's parameters (``agent.actor_encoder`` and ``agent.policy``; a critic that
+shares the encoder is not differentiated: only log pi is) and weights ``w`` of shape (E, B, T)
+that already hold gamma^t and the estimator's psi_t. They share the score function, so:
+
+* :func:`per_episode_gradients` runs ONE forward pass per chunk of episodes and one VJP batched
+  over the E estimators, and yields the flattened per-episode gradients (E, b, P) chunk by chunk.
+  The default engine (``method="fused"``) writes the actor's backward out by hand (GRU BPTT and
+  the ReLU MLP) and forms each layer's per-episode weight gradient as one batched matmul of the
+  layer's output cotangents with its inputs (sum over time inside the matmul): the same FLOPs as
+  E ordinary backward passes. ``method="vmap"`` is the generic ``torch.func`` route
+  (``vmap`` over episodes of ``vjp`` of the unrolled GRU, ``vmap`` over estimators inside); it is
+  several times slower (per-sample W_hh gradients are accumulated step by step as outer
+  products) but needs nothing but ``actor_encoder.unrolled`` and ``policy``.
+* :func:`mean_gradient` is the physical limit: the bank mean per estimator with one forward and
+  one ordinary backward per estimator (plus the two half-bank means, for the split-half cosine).
+* :func:`minibatch_estimates` streams the per-episode gradients, in bank order, into disjoint
+  episode-mean minibatch draws for every M and hands them to per-(estimator, M) sinks such as
+  :class:`gradvar.stats.StreamingEstimates`, without storing the draws.
+* :func:`naive_per_episode_gradients` is the slow reference: a Python loop over episodes and
+  estimators with ``torch.autograd.grad`` through ``agent.log_probs`` (packed ``nn.GRU``).
+
+Masking: every function here ignores the weights at padded positions (t >= the episode's
+length): they are replaced by 0 with ``torch.where`` before use, so garbage (even NaN or inf)
+there cannot leak. Positions past the end only influence log pi at positions past the end
+(the GRU is causal), so with zero weights there they contribute nothing.
+
+Flat layout: a gradient vector concatenates the flattened parameters in the order of
+:func:`actor_params` (``actor_encoder.*`` then ``policy.*``, ``named_parameters`` order);
+:func:`unflatten` splits one back into named tensors.
+
+Memory: one yielded chunk is E * b * P floats; the default chunk size keeps it, together with
+the engine's activation buffers (E * b * T * O(widths) floats), under ``memory_bytes``
+(300 MB by default). Nothing of size N x P (N = bank size) is ever built.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from typing import NamedTuple, Protocol, Union
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from agents.agent import Agent
+from agents.networks import BoxEncoder, DiscreteEncoder, HistoryEncoder
+from agents.rollout import EpisodeBatch
+
+__all__ = [
+    "ACTOR_MODULES",
+    "DEFAULT_MEMORY_BYTES",
+    "MeanGradient",
+    "MinibatchDraws",
+    "StreamResult",
+    "actor_params",
+    "default_chunk",
+    "mean_gradient",
+    "minibatch_estimates",
+    "minibatch_means",
+    "naive_per_episode_gradients",
+    "num_params",
+    "per_episode_gradients",
+    "unflatten",
+]
+
+#: The agent's submodules whose parameters make theta.
+ACTOR_MODULES = ("actor_encoder", "policy")
+#: Default bound on one chunk's memory (yielded gradients plus the engine's buffers).
+DEFAULT_MEMORY_BYTES = 300 * 10**6
+
+
+# --- parameters ----------------------------------------------------------------------------
+
+
+def actor_params(agent: Agent) -> dict[str, torch.Tensor]:
+    """theta: the actor's named parameters, ``actor_encoder.*`` then ``policy.*``.
+
+    The values are ``detach()``ed references (they share storage with the agent's parameters,
+    so they follow later in-place updates of the agent; clone them to freeze a copy).
+    """
+    out: dict[str, torch.Tensor] = {}
+    for prefix in ACTOR_MODULES:
+        for name, p in getattr(agent, prefix).named_parameters():
+            out[f"{prefix}.{name}"] = p.detach()
+    return out
+
+
+def num_params(agent: Agent) -> int:
+    """P, the number of actor parameters (the length of a flat gradient)."""
+    return sum(p.numel() for p in actor_params(agent).values())
+
+
+def unflatten(flat: torch.Tensor, agent: Agent) -> dict[str, torch.Tensor]:
+    """Split flat gradients (..., P) into named views (..., *shape) in :func:`actor_params` order."""
+    params = actor_params(agent)
+    total = sum(p.numel() for p in params.values())
+    if flat.shape[-1] != total:
+        raise ValueError(f"expected a last dimension of {total} (P), got {tuple(flat.shape)}")
+    out, offset = {}, 0
+    for name, p in params.items():
+        out[name] = flat[..., offset: offset + p.numel()].unflatten(-1, p.shape)
+        offset += p.numel()
+    return out
+
+
+def _flat_offsets(params: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, int]]:
+    offsets, offset = {}, 0
+    for name, p in params.items():
+        offsets[name] = (offset, offset + p.numel())
+        offset += p.numel()
+    return offsets
+
+
+@contextmanager
+def _actor_requires_grad(agent: Agent):
+    """Temporarily make exactly the actor parameters require grad (restored on exit)."""
+    actor = {id(p) for m in ACTOR_MODULES for p in getattr(agent, m).parameters()}
+    saved = [(p, p.requires_grad) for p in agent.parameters()]
+    try:
+        for p in agent.parameters():
+            p.requires_grad_(id(p) in actor)
+        with torch.enable_grad():
+            yield [p for m in ACTOR_MODULES for p in getattr(agent, m).parameters()]
+    finally:
+        for p, flag in saved:
+            p.requires_grad_(flag)
+
+
+def _unique_actor_parameters(agent: Agent) -> list[nn.Parameter]:
+    """The parameter objects in :func:`actor_params` order (one entry per name)."""
+    return [p for m in ACTOR_MODULES for _, p in getattr(agent, m).named_parameters()]
+
+
+# --- weights and chunking --------------------------------------------------------------------
+
+
+def _masked_weights(batch: EpisodeBatch, weights: torch.Tensor,
+                    dtype: torch.dtype) -> torch.Tensor:
+    """(E, B, T) weights in ``dtype`` with every padded position set to exactly 0."""
+    w = torch.as_tensor(weights)
+    if w.dim() == 2:
+        w = w.unsqueeze(0)
+    if w.dim() != 3 or tuple(w.shape[1:]) != (batch.batch_size, batch.horizon):
+        raise ValueError(f"weights must have shape (E, {batch.batch_size}, {batch.horizon}) "
+                         f"(estimators, episodes, steps), got {tuple(w.shape)}")
+    return torch.where(batch.mask.bool().unsqueeze(0), w.to(dtype), torch.zeros((), dtype=dtype))
+
+
+def _activation_width(agent: Agent) -> int:
+    """Floats per (estimator, episode, step) the fused engine keeps alive at once (about)."""
+    hidden = agent.actor_encoder.hidden_size
+    widths = [m.out_features for m in agent.policy if isinstance(m, nn.Linear)]
+    in_size = agent.actor_encoder.gru.input_size
+    # dgi and dgh (3H each), the largest two layer cotangents, dfeat (H), dx (input)
+    return 6 * hidden + 2 * max(widths) + hidden + in_size
+
+
+def default_chunk(agent: Agent, batch: EpisodeBatch, num_estimators: int,
+                  memory_bytes: int = DEFAULT_MEMORY_BYTES) -> int:
+    """Episodes per chunk such that E * b * (P + T * activations) floats fit in ``memory_bytes``."""
+    itemsize = next(agent.policy.parameters()).element_size()
+    per_episode = num_estimators * (num_params(agent)
+                                    + batch.horizon * _activation_width(agent)) * itemsize
+    return int(max(1, min(batch.batch_size, memory_bytes // per_episode)))
+
+
+# --- the fused engine ------------------------------------------------------------------------
+
+
+class _FusedActor:
+    """The actor's forward and a hand-written backward, batched over estimators.
+
+    Supports exactly the networks of :mod:`agents.networks`: a :class:`HistoryEncoder`
+    (action and observation encoders: embedding, one-hot or Box pass-through; optional reward
+    input) feeding the F.linear GRU, and a policy ``nn.Sequential`` of ``nn.Linear`` layers with
+    ``nn.ReLU`` between them. Anything else raises ``NotImplementedError`` (use ``vmap``).
+    """
+
+    def __init__(self, agent: Agent):
+        enc = agent.actor_encoder
+        if not isinstance(enc, HistoryEncoder):
+            raise NotImplementedError(f"fused engine: unsupported encoder {type(enc).__name__}")
+        self.names = {id(p): n for n, p in zip(actor_params(agent), _unique_actor_parameters(agent))}
+        self.offsets = _flat_offsets(actor_params(agent))
+        self.num_params = sum(b - a for a, b in self.offsets.values())
+        if not isinstance(enc.phi_a, DiscreteEncoder):
+            raise NotImplementedError("fused engine: action encoder must be a DiscreteEncoder")
+        self.num_actions = enc.phi_a.num
+        emb = enc.phi_a.embedding
+        self.emb_a = None if emb is None else (emb.weight.detach(), emb.padding_idx,
+                                               self.names[id(emb.weight)])
+        self.size_a = enc.phi_a.size
+        if isinstance(enc.phi_o, nn.Embedding):
+            if enc.phi_o.padding_idx is not None or enc.phi_o.max_norm is not None:
+                raise NotImplementedError("fused engine: plain observation embeddings only")
+            self.emb_o = (enc.phi_o.weight.detach(), None, self.names[id(enc.phi_o.weight)])
+        elif isinstance(enc.phi_o, BoxEncoder):
+            self.emb_o = None
+        else:
+            raise NotImplementedError(f"fused engine: unsupported observation encoder "
+                                      f"{type(enc.phi_o).__name__}")
+        self.size_o = enc.phi_o.size
+        self.with_reward = enc.with_reward
+        rnn = enc.gru.rnn
+        self.hidden = enc.gru.hidden_size
+        self.w_ih, self.b_ih = rnn.weight_ih_l0.detach(), rnn.bias_ih_l0.detach()
+        self.w_hh, self.b_hh = rnn.weight_hh_l0.detach(), rnn.bias_hh_l0.detach()
+        self.gru_names = tuple(self.names[id(p)] for p in (rnn.weight_ih_l0, rnn.weight_hh_l0,
+                                                           rnn.bias_ih_l0, rnn.bias_hh_l0))
+        self.layers: list[tuple[torch.Tensor, torch.Tensor | None, str, str | None]] = []
+        modules = list(agent.policy)
+        for i, m in enumerate(modules):
+            if isinstance(m, nn.Linear):
+                if i > 0 and not isinstance(modules[i - 1], nn.ReLU):
+                    raise NotImplementedError("fused engine: policy layers must alternate "
+                                              "Linear and ReLU")
+                self.layers.append((m.weight.detach(),
+                                    None if m.bias is None else m.bias.detach(),
+                                    self.names[id(m.weight)],
+                                    None if m.bias is None else self.names[id(m.bias)]))
+            elif not (isinstance(m, nn.ReLU) and i + 1 < len(modules)
+                      and isinstance(modules[i + 1], nn.Linear)):
+                raise NotImplementedError(f"fused engine: unsupported policy layer {m}")
+        self.dtype = self.w_hh.dtype
+
+    def _view(self, out: torch.Tensor, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        """The (E, b, *shape) slice of the flat output that holds parameter ``name``."""
+        lo, hi = self.offsets[name]
+        return out[:, :, lo:hi].unflatten(-1, shape)
+
+    def _weight_grad(self, out: torch.Tensor, name: str, d: torch.Tensor,
+                     inp: torch.Tensor) -> None:
+        """Per-episode grad of y = x W^T: out[e, i] = d[e, i]^T @ inp[i], summed over time."""
+        view = self._view(out, name, (d.shape[-1], inp.shape[-1]))
+        for e in range(d.shape[0]):
+            torch.bmm(d[e].transpose(1, 2), inp, out=view[e])
+
+    def _bias_grad(self, out: torch.Tensor, name: str | None, d: torch.Tensor) -> None:
+        if name is not None:
+            torch.sum(d, dim=2, out=self._view(out, name, (d.shape[-1],)))
+
+    def gradients(self, chunk: EpisodeBatch, w: torch.Tensor) -> torch.Tensor:
+        """Per-episode gradients (E, b, P) of sum_t w[e, i, t] log pi(a_t | h_t)."""
+        dtype, H = self.dtype, self.hidden
+        E, b, T = w.shape
+        prev_a = chunk.prev_actions[:, :T]
+        # -- forward: inputs, GRU (keeping what the backward needs), policy --
+        parts = []
+        if self.emb_a is None:
+            parts.append(F.one_hot(prev_a, self.num_actions + 1)[..., : self.num_actions].to(dtype))
+        else:
+            parts.append(F.embedding(prev_a, self.emb_a[0], padding_idx=self.emb_a[1]))
+        obs = chunk.obs[:, :T]
+        parts.append(obs.to(dtype) if self.emb_o is None else F.embedding(obs, self.emb_o[0]))
+        if self.with_reward:
+            parts.append(chunk.prev_rewards[:, :T].unsqueeze(-1).to(dtype))
+        x = torch.cat(parts, dim=-1)  # (b, T, in)
+
+        gi = F.linear(x, self.w_ih, self.b_ih)  # input projections of all steps at once
+        hs = x.new_zeros(b, T + 1, H)  # h_{-1} = 0, h_0 .. h_{T-1}
+        rz_all = x.new_empty(b, T, 2 * H)
+        n_all = x.new_empty(b, T, H)
+        hn_all = x.new_empty(b, T, H)
+        w_hh_t = self.w_hh.t()
+        h = hs[:, 0]
+        for t in range(T):
+            gh = torch.addmm(self.b_hh, h, w_hh_t)
+            rz = torch.sigmoid(gi[:, t, : 2 * H] + gh[:, : 2 * H])
+            r, z = rz[:, :H], rz[:, H:]
+            n = torch.tanh(gi[:, t, 2 * H:] + r * gh[:, 2 * H:])
+            h = n + z * (h - n)
+            rz_all[:, t] = rz
+            n_all[:, t] = n
+            hn_all[:, t] = gh[:, 2 * H:]
+            hs[:, t + 1] = h
+        h_prev, feats = hs[:, :T], hs[:, 1:]
+        r_all, z_all = rz_all[..., :H], rz_all[..., H:]
+        # backward coefficients, shared by all estimators
+        c_n = (1 - z_all) * (1 - n_all * n_all)          # d a_n / d h_t
+        c_z = (h_prev - n_all) * z_all * (1 - z_all)     # d a_z / d h_t
+        c_r = hn_all * r_all * (1 - r_all)               # d a_r / d a_n
+        del n_all
+
+        acts = [feats]
+        a = feats
+        for i, (W, bias, _, _) in enumerate(self.layers):
+            a = F.linear(a, W, bias)
+            if i + 1 < len(self.layers):
+                a = torch.relu(a)
+                acts.append(a)
+        probs = torch.softmax(a, dim=-1)  # (b, T, A)
+
+        # -- backward, batched over estimators --
+        out = x.new_empty(E, b, self.num_params)
+        onehot = F.one_hot(chunk.actions[:, :T], probs.shape[-1]).to(dtype)
+        d = w.unsqueeze(-1) * (onehot - probs)  # d/d logits of sum_t w log pi, (E, b, T, A)
+        del onehot, probs
+        for i in range(len(self.layers) - 1, -1, -1):
+            W, _, w_name, b_name = self.layers[i]
+            self._weight_grad(out, w_name, d, acts[i])
+            self._bias_grad(out, b_name, d)
+            d = torch.matmul(d, W)
+            if i > 0:
+                d.mul_(acts[i] > 0)
+        dfeat = d  # (E, b, T, H)
+        del acts, d
+
+        dgi = x.new_empty(E, b, T, 3 * H)
+        dgh = x.new_empty(E, b, T, 3 * H)
+        carry = x.new_zeros(E, b, H)
+        w_hh = self.w_hh
+        for t in range(T - 1, -1, -1):
+            dh = dfeat[:, :, t] + carry
+            dan = dh * c_n[:, t]
+            dar = dan * c_r[:, t]
+            daz = dh * c_z[:, t]
+            dgi[:, :, t, :H] = dar
+            dgi[:, :, t, H: 2 * H] = daz
+            dgi[:, :, t, 2 * H:] = dan
+            g = dgh[:, :, t]
+            g[..., : 2 * H] = dgi[:, :, t, : 2 * H]
+            torch.mul(dan, r_all[:, t], out=g[..., 2 * H:])
+            carry = torch.matmul(g, w_hh).addcmul_(dh, z_all[:, t])
+        del dfeat, carry
+        name_ih, name_hh, name_bih, name_bhh = self.gru_names
+        self._weight_grad(out, name_ih, dgi, x)
+        self._bias_grad(out, name_bih, dgi)
+        self._weight_grad(out, name_hh, dgh, h_prev)
+        self._bias_grad(out, name_bhh, dgh)
+        del dgh
+        if self.emb_a is not None or self.emb_o is not None:
+            dx = torch.matmul(dgi, self.w_ih)  # (E, b, T, in)
+            if self.emb_a is not None:
+                self._embedding_grad(out, self.emb_a, prev_a, dx[..., : self.size_a])
+            if self.emb_o is not None:
+                lo = self.size_a
+                self._embedding_grad(out, self.emb_o, obs, dx[..., lo: lo + self.size_o])
+        return out
+
+    def _embedding_grad(self, out: torch.Tensor, emb: tuple, idx: torch.Tensor,
+                        d: torch.Tensor) -> None:
+        weight, padding_idx, name = emb
+        E, b, T, size = d.shape
+        view = self._view(out, name, tuple(weight.shape))
+        view.zero_()
+        index = idx.reshape(1, b, T, 1).expand(E, b, T, size)
+        view.scatter_add_(2, index, d)
+        if padding_idx is not None:  # nn.Embedding never updates its padding row
+            view[:, :, padding_idx] = 0
+
+
+# --- the vmap engine ---------------------------------------------------------------------
+
+
+class _UnrolledActor(nn.Module):
+    """log pi(a_t | h_t) of one episode through the vmappable unrolled GRU.
+
+    Mirrors ``HistoryEncoder.inputs``, except that a parameter-free one-hot action encoding
+    arrives precomputed (``F.one_hot`` checks its input's values, which ``vmap`` cannot do).
+    """
+
+    def __init__(self, agent: Agent):
+        super().__init__()
+        self.actor_encoder = agent.actor_encoder
+        self.policy = agent.policy
+
+    def forward(self, prev_actions, onehot_actions, obs, prev_rewards, actions):
+        enc = self.actor_encoder
+        parts = [onehot_actions if enc.phi_a.embedding is None else enc.phi_a(prev_actions),
+                 enc.phi_o(obs)]
+        if enc.with_reward:
+            parts.append(prev_rewards.unsqueeze(-1).float())
+        feats = enc.gru.unrolled(torch.cat(parts, dim=-1))
+        logp_all = torch.log_softmax(self.policy(feats), dim=-1)
+        return logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+
+
+def _vmap_gradients(agent: Agent, chunk: EpisodeBatch, w: torch.Tensor) -> torch.Tensor:
+    module = _UnrolledActor(agent)
+    params = actor_params(agent)
+    T = w.shape[-1]
+    prev_a = chunk.prev_actions[:, :T]
+    num = agent.actor_encoder.phi_a.num
+    onehot = F.one_hot(prev_a, num + 1)[..., :num].to(w.dtype)
+
+    def one_episode(prev_a, onehot, obs, prev_r, actions, w_ep):  # w_ep (E, T)
+        def logp(p):
+            return torch.func.functional_call(module, p, (prev_a, onehot, obs, prev_r, actions))
+
+        _, vjp_fn = torch.func.vjp(logp, params)
+        return torch.func.vmap(vjp_fn)(w_ep)[0]
+
+    grads = torch.func.vmap(one_episode, in_dims=(0, 0, 0, 0, 0, 1))(
+        prev_a, onehot, chunk.obs[:, :T], chunk.prev_rewards[:, :T], chunk.actions[:, :T], w)
+    E, b = w.shape[:2]
+    return torch.cat([grads[n].transpose(0, 1).reshape(E, b, -1) for n in params], dim=-1)
+
+
+# --- public engines ----------------------------------------------------------------------------
+
+
+def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor,
+                          chunk: int | None = None, method: str = "fused",
+                          memory_bytes: int = DEFAULT_MEMORY_BYTES) -> Iterator[torch.Tensor]:
+    """Yield per-episode gradients (E, b, P), b episodes at a time, in bank order.
+
+    Row [e, i] of the k-th chunk is grad_theta sum_t w[e, k*chunk + i, t] log pi(a_t | h_t),
+    flattened in :func:`actor_params` order; weights at padded positions are ignored (see the
+    module docstring). ``weights`` is (E, B, T) with T = ``batch.horizon`` ((B, T): E = 1).
+
+    Args:
+        chunk: episodes per chunk (the last one may be shorter); None: :func:`default_chunk`,
+            the largest that keeps a chunk under ``memory_bytes``.
+        method: ``"fused"`` (hand-written batched backward, fast; the agents' own networks
+            only) or ``"vmap"`` (``torch.func.vmap`` over episodes of ``torch.func.vjp``
+            through the unrolled GRU; generic and slower).
+
+    Each chunk runs one forward pass and one VJP batched over the E estimators, on the chunk
+    trimmed to its own longest episode; no parameter's ``.grad`` is touched. Every yielded
+    tensor is freshly allocated (the caller may keep it).
+    """
+    dtype = next(agent.policy.parameters()).dtype
+    w_all = _masked_weights(batch, weights, dtype)
+    E, B, _ = w_all.shape
+    if chunk is None:
+        chunk = default_chunk(agent, batch, E, memory_bytes)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if method == "fused":
+        engine = _FusedActor(agent)
+        compute = engine.gradients
+    elif method == "vmap":
+        def compute(sub: EpisodeBatch, w: torch.Tensor) -> torch.Tensor:
+            return _vmap_gradients(agent, sub, w)
+    else:
+        raise ValueError(f"unknown method {method!r}; valid: fused, vmap")
+    for start in range(0, B, chunk):
+        stop = min(B, start + chunk)
+        sub = batch.select(slice(start, stop))
+        with torch.no_grad():
+            yield compute(sub, w_all[:, start:stop, : sub.horizon])
+
+
+def _summed_objective_grads(agent: Agent, batch: EpisodeBatch, w: torch.Tensor,
+                            params: list[nn.Parameter]) -> torch.Tensor:
+    """(E, P) sum over episodes of the gradients: one forward, one backward per estimator."""
+    logp, _ = agent.log_probs(batch)
+    rows = []
+    for e in range(w.shape[0]):
+        grads = torch.autograd.grad((w[e] * logp).sum(), params,
+                                    retain_graph=e + 1 < w.shape[0], allow_unused=True)
+        rows.append(torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
+                               for g, p in zip(grads, params)]))
+    return torch.stack(rows)
+
+
+class MeanGradient(NamedTuple):
+    """Bank means per estimator, each (E, P): all episodes, first half, second half."""
+
+    mean: torch.Tensor
+    half1: torch.Tensor
+    half2: torch.Tensor
+
+    def split_half_cosines(self) -> list[float]:
+        """cos(half1[e], half2[e]) per estimator (``measurement.md`` flags < 0.99)."""
+        from gradvar.stats import split_half_cosine
+
+        return [split_half_cosine(a, b) for a, b in zip(self.half1, self.half2)]
+
+
+def mean_gradient(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor) -> MeanGradient:
+    """The physical limit: mean over the bank of the gradients, with per-half means.
+
+    The halves are episodes [0, B // 2) and [B // 2, B) (B >= 2). Each half gets one forward
+    pass through ``agent.log_probs`` (packed ``nn.GRU``) and one ordinary backward per
+    estimator, so the whole costs one forward over the bank plus one backward per estimator;
+    ``mean`` is the episode-weighted combination of the two half sums. Padded weights are
+    ignored as everywhere here.
+    """
+    dtype = next(agent.policy.parameters()).dtype
+    w = _masked_weights(batch, weights, dtype)
+    B = batch.batch_size
+    if B < 2:
+        raise ValueError(f"mean_gradient needs at least 2 episodes (two halves), got {B}")
+    half = B // 2
+    sums = []
+    with _actor_requires_grad(agent):
+        params = _unique_actor_parameters(agent)
+        for sl in (slice(0, half), slice(half, B)):
+            sub = batch.select(sl)
+            sums.append(_summed_objective_grads(agent, sub, w[:, sl, : sub.horizon], params))
+    return MeanGradient((sums[0] + sums[1]) / B, sums[0] / half, sums[1] / (B - half))
+
+
+def naive_per_episode_gradients(agent: Agent, batch: EpisodeBatch,
+                                weights: torch.Tensor) -> torch.Tensor:
+    """Reference (slow): (E, B, P) by a Python loop over episodes and estimators.
+
+    Each episode alone goes through ``agent.log_probs`` (packed ``nn.GRU``) and each estimator
+    gets its own ``torch.autograd.grad``. Builds the full (E, B, P) tensor: small banks only.
+    """
+    dtype = next(agent.policy.parameters()).dtype
+    w = _masked_weights(batch, weights, dtype)
+    E, B, _ = w.shape
+    out = torch.empty(E, B, num_params(agent), dtype=dtype)
+    with _actor_requires_grad(agent):
+        params = _unique_actor_parameters(agent)
+        for i in range(B):
+            sub = batch.select(slice(i, i + 1))
+            logp, _ = agent.log_probs(sub)
+            for e in range(E):
+                grads = torch.autograd.grad((w[e, i: i + 1, : sub.horizon] * logp).sum(), params,
+                                            retain_graph=e + 1 < E, allow_unused=True)
+                out[e, i] = torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
+                                       for g, p in zip(grads, params)])
+    return out
+
+
+# --- minibatch draws ---------------------------------------------------------------------------
+
+
+class MinibatchDraws(NamedTuple):
+    """Draws ``start`` .. ``start + k - 1`` of minibatch size M, all estimators.
+
+    ``draws[e, j]`` is the mean of estimator e's gradients over episodes
+    [(start + j) M, (start + j + 1) M) of the bank (disjoint blocks: independent draws, and
+    paired across estimators since every estimator uses the same episodes).
+    """
+
+    batch_size: int
+    start: int
+    draws: torch.Tensor  # (E, k, P)
+
+
+def minibatch_means(grad_chunks: Iterable[torch.Tensor],
+                    batch_sizes: Sequence[int]) -> Iterator[MinibatchDraws]:
+    """Stream per-episode gradient chunks (E, b, P), in bank order, into minibatch draws.
+
+    For each M in ``batch_sizes`` draw k is the mean of episodes [k M, (k + 1) M); chunk
+    boundaries do not matter (a block split across chunks is accumulated in float64 and
+    emitted by the chunk that completes it). Draws are in the gradients' dtype; for M = 1
+    they are the gradients themselves (views, no copy). Episodes of a last incomplete block
+    are dropped. Only one chunk and E x P floats of carry per M are held at any time.
+    """
+    sizes = [int(m) for m in batch_sizes]
+    if any(m < 1 for m in sizes) or len(set(sizes)) != len(sizes):
+        raise ValueError(f"batch sizes must be distinct integers >= 1, got {list(batch_sizes)}")
+    carry: dict[int, torch.Tensor | None] = {m: None for m in sizes}
+    filled = {m: 0 for m in sizes}
+    next_draw = {m: 0 for m in sizes}
+    for g in grad_chunks:
+        if g.dim() != 3:
+            raise ValueError(f"gradient chunks must be (E, b, P), got {tuple(g.shape)}")
+        E, b, P = g.shape
+        for m in sizes:
+            pos = 0
+            if filled[m]:
+                take = min(m - filled[m], b)
+                carry[m] += g[:, :take].sum(dim=1, dtype=torch.float64)
+                filled[m] += take
+                pos = take
+                if filled[m] == m:
+                    yield MinibatchDraws(m, next_draw[m], (carry[m] / m).to(g.dtype).unsqueeze(1))
+                    next_draw[m] += 1
+                    filled[m], carry[m] = 0, None
+            full = (b - pos) // m
+            if full:
+                block = g[:, pos: pos + full * m]
+                draws = block if m == 1 else block.reshape(E, full, m, P).mean(dim=2)
+                yield MinibatchDraws(m, next_draw[m], draws)
+                next_draw[m] += full
+                pos += full * m
+            if pos < b:
+                carry[m] = g[:, pos:].sum(dim=1, dtype=torch.float64)
+                filled[m] = b - pos
+
+
+class Sink(Protocol):
+    """Anything that takes a chunk of draws (k, P), e.g. :class:`gradvar.stats.StreamingEstimates`."""
+
+    def add(self, draws: torch.Tensor) -> None: ...
+
+
+SinkLike = Union[Sink, Callable[[torch.Tensor], None]]
+
+
+class StreamResult(NamedTuple):
+    """What :func:`minibatch_estimates` consumed: episodes seen, draws and dropped episodes per M."""
+
+    num_episodes: int
+    num_draws: dict[int, int]
+    dropped: dict[int, int]
+
+
+def minibatch_estimates(grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequence[int],
+                        sinks: Mapping[tuple[Hashable, int], SinkLike],
+                        estimators: Sequence[Hashable] | None = None) -> StreamResult:
+    """Feed the minibatch draws of every (estimator, M) to its sink, chunk by chunk.
+
+    Args:
+        grad_chunks: per-episode gradients (E, b, P) in bank order, e.g.
+            ``per_episode_gradients(agent, bank, weights)``.
+        batch_sizes: the minibatch sizes M (episodes per draw).
+        sinks: ``{(estimator, M): sink}``; a sink has ``add(draws (k, P))`` (like
+            :class:`gradvar.stats.StreamingEstimates`) or is a callable taking the draws. Keys
+            may cover any subset of estimators x ``batch_sizes``; draws without a sink are
+            not computed at all (an M with no sink costs nothing).
+        estimators: names of the E rows (``estimators[e]`` is row e); default: 0 .. E - 1.
+
+    Draw k of size M is the mean of episodes [k M, (k + 1) M) (see :func:`minibatch_means`),
+    so draws are independent and, across estimators, paired draw by draw. The draws are
+    never stored here; a sink gets them in chunks (chunk boundaries are arbitrary).
+    """
+    sizes = [int(m) for m in batch_sizes]
+    names = None if estimators is None else list(estimators)
+    if names is not None and len(set(names)) != len(names):
+        raise ValueError(f"estimator names must be distinct, got {names}")
+    for key in sinks:
+        if not (isinstance(key, tuple) and len(key) == 2):
+            raise ValueError(f"sink keys must be (estimator, M) pairs, got {key!r}")
+        if key[1] not in sizes:
+            raise ValueError(f"sink {key!r}: M = {key[1]} is not in batch_sizes {sizes}")
+        if names is not None and key[0] not in names:
+            raise ValueError(f"sink {key!r}: unknown estimator {key[0]!r}; known: {names}")
+    used = [m for m in sizes if any(key[1] == m for key in sinks)]
+    counts = {"episodes": 0}
+
+    def checked(chunks: Iterable[torch.Tensor]) -> Iterator[torch.Tensor]:
+        nonlocal names
+        for g in chunks:
+            if names is None:
+                names = list(range(g.shape[0]))
+                for key in sinks:
+                    if key[0] not in names:
+                        raise ValueError(f"sink {key!r}: unknown estimator {key[0]!r}; "
+                                         f"rows are 0 .. {g.shape[0] - 1}")
+            if g.shape[0] != len(names):
+                raise ValueError(f"gradient chunk has {g.shape[0]} estimators, "
+                                 f"expected {len(names)} ({names})")
+            counts["episodes"] += g.shape[1]
+            yield g
+
+    draws_per_m = {m: 0 for m in sizes}
+    for item in minibatch_means(checked(grad_chunks), used):
+        for e, name in enumerate(names):
+            sink = sinks.get((name, item.batch_size))
+            if sink is None:
+                continue
+            add = getattr(sink, "add", None)
+            (add if add is not None else sink)(item.draws[e])
+        draws_per_m[item.batch_size] += item.draws.shape[1]
+    n = counts["episodes"]
+    num_draws = {m: n // m for m in sizes}
+    for m in used:
+        assert draws_per_m[m] == num_draws[m]
+    return StreamResult(n, num_draws, {m: n - m * (n // m) for m in sizes})

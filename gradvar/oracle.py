@@ -1,0 +1,330 @@
+"""Oracle critics: Monte-Carlo values of a frozen policy by restarting the simulator.
+
+For a rollout bank sampled with exact beliefs, :func:`oracle_values` estimates, at every real step
+t of every episode i and for every candidate state s of the belief b_t = P(. | h_t),
+
+- Qtilde(s, h_t, a_t): put a fresh copy of the env into s (elapsed steps t), take the action a_t
+  the bank actually took, then follow the policy, whose GRU memory starts at the bank's
+  ``features[i, t]`` (the memory after reading o_t) and from then on reads (a, o', r) exactly as
+  during sampling (``policy_step(prev_action, obs, prev_reward, h)``);
+- Vtilde(s, h_t): the same, with the first action drawn from pi(. | h_t);
+
+each the mean discounted return of ``num_rollouts`` independent rollouts. The history values are
+the belief averages Q(h_t, a_t) = sum_s b_t(s) Qtilde(s, h_t, a_t) and V(h_t) likewise
+(measurement.md, "hopg-oracle / shpg-oracle"), computed from the SAME Qtilde samples as the
+state values, so a point-mass belief gives Q(h, a) == Qtilde(s, h, a) bit for bit.
+
+Conventions and choices:
+
+- The episode cap is part of the measured problem. A restarted copy starts with ``elapsed = t``
+  and is cut by the run's ``max_episode_steps`` exactly where the sampled episode would have been:
+  a cut simply ends the return (no bootstrap). So Qtilde and Vtilde are values of the
+  time-limited problem, and they depend on t through the cap (the GRU memory carries no clock).
+- Only the first episode after ``set_state`` counts: a copy's return stops at its first end
+  (terminated or truncated) and whatever the same-step autoreset started is ignored.
+- Every starting point of the whole bank, times 2 (Q, V) times ``num_rollouts``, is one job. The
+  jobs run on one batched env of ``chunk`` copies (the run's env: same cap and options) as a pool:
+  a copy whose rollout ends is refilled with the next job before the next step, so no copy idles
+  while jobs remain (with fixed chunks every chunk would last as long as its longest rollout).
+  Jobs go in order of increasing t (the longest remaining horizons first, which keeps the
+  tail short for capped envs). The Python loop runs over env steps only; starting points,
+  episodes and copies are handled as arrays, the policy batched over all running copies.
+- Candidate states are the rows of ``belief_support(s_t)`` with b_t(s) > 0, plus the true state
+  s_t always (found by matching its row against the support rows; it carries its own belief
+  weight, which is > 0 for an exact filter). Weights are the bank's beliefs renormalised over
+  the support in float64.
+- Car-Flag keeps x, v in float64 internally but the bank stores float32 states: a restart is
+  from the float32 rounding (a ~1e-8 relative perturbation of the dynamics).
+- Standard errors are sample std (ddof=1) / sqrt(num_rollouts) per starting point (NaN when
+  num_rollouts == 1), combined over the support as independent errors. ``q_var_state`` from MC
+  values is biased upward by the MC noise; ``q_var_state_noise`` = sum_s b(1 - b) se_s^2 is an
+  unbiased estimate of that bias (subtract it for an unbiased state-sampling variance).
+- Seeded: the env stream and the torch generator come from ``seed``; the same seed, bank, agent
+  and ``chunk`` give identical values (``chunk`` changes the order of random draws).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from agents import LoadedAgent
+from agents.rollout import EpisodeBatch
+from agents.train import make_env
+
+__all__ = ["OracleValues", "OraclePoints", "oracle_values", "rollout_returns"]
+
+
+@dataclass
+class OraclePoints:
+    """The starting points (episode, step, candidate state) with their MC values, all (P,).
+
+    ``support_index`` is the candidate's row in ``belief_support(s_t)``, ``weight`` its belief
+    b_t(s) (float64), ``is_true`` whether it is the bank's true state s_t.
+    """
+
+    episode: torch.Tensor
+    step: torch.Tensor
+    support_index: torch.Tensor
+    weight: torch.Tensor
+    is_true: torch.Tensor
+    q: torch.Tensor
+    q_se: torch.Tensor
+    v: torch.Tensor
+    v_se: torch.Tensor
+
+    @property
+    def num_points(self) -> int:
+        return int(self.episode.shape[0])
+
+
+@dataclass
+class OracleValues:
+    """Oracle values of a frozen policy on a bank: (B, T) float64, zero at padded steps.
+
+    - ``q_state``  Qtilde(s_t, h_t, a_t) at the bank's true state;
+    - ``q_hist``   Q(h_t, a_t) = sum_s b_t(s) Qtilde(s, h_t, a_t);
+    - ``v_state``  Vtilde(s_t, h_t);  ``v_hist`` = sum_s b_t(s) Vtilde(s, h_t);
+    - ``q_var_state`` = sum_s b_t(s) (Qtilde(s, h_t, a_t) - Q(h_t, a_t))^2, the state-sampling
+      variance SHPG adds over HOPG per sample (with MC values; see ``q_var_state_noise``);
+    - ``*_se``: Monte-Carlo standard errors; ``q_var_state_noise``: the expected upward bias of
+      ``q_var_state`` from MC noise, sum_s b(1 - b) se_s^2.
+    """
+
+    q_state: torch.Tensor
+    q_hist: torch.Tensor
+    v_state: torch.Tensor
+    v_hist: torch.Tensor
+    q_var_state: torch.Tensor
+    q_state_se: torch.Tensor
+    q_hist_se: torch.Tensor
+    v_state_se: torch.Tensor
+    v_hist_se: torch.Tensor
+    q_var_state_noise: torch.Tensor
+    mask: torch.Tensor
+    num_rollouts: int
+    gamma: float
+    points: OraclePoints
+
+    @property
+    def adv_state(self) -> torch.Tensor:
+        """Qtilde(s_t, h_t, a_t) - Vtilde(s_t, h_t)."""
+        return self.q_state - self.v_state
+
+    @property
+    def adv_hist(self) -> torch.Tensor:
+        """Q(h_t, a_t) - V(h_t)."""
+        return self.q_hist - self.v_hist
+
+
+def _as_tensor(x: np.ndarray) -> torch.Tensor:
+    """Observations as the sampler feeds them to the policy (ints int64, floats float32)."""
+    if x.dtype.kind in "iu":
+        return torch.from_numpy(x.astype(np.int64))
+    return torch.from_numpy(x.astype(np.float32))
+
+
+#: js (job indices, int64 array) -> (start states, elapsed steps, GRU memories (n, H),
+#: first actions (int64, -1 = sample from the policy))
+JobInfo = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, torch.Tensor, np.ndarray]]
+
+
+@torch.no_grad()
+def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma: float,
+                    seed: int, chunk: int = 4096) -> np.ndarray:
+    """Discounted return of the first episode of every job, (num_jobs,) float64.
+
+    Each job restarts an env copy in its state after its elapsed steps, takes its first action
+    (or samples it from the policy head on its memory), then follows the policy. Copies run as
+    a refilled pool of ``min(chunk, num_jobs)``; jobs are started in index order.
+    """
+    if num_jobs == 0:
+        return np.zeros(0)
+    agent = loaded.agent
+    n = int(min(chunk, num_jobs))
+    env = make_env(loaded.config, n, seed=seed, belief=False)
+    obs_np, _ = env.reset(seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    out = np.full(num_jobs, np.nan)
+    slot_job = np.full(n, -1, dtype=np.int64)
+    first = np.zeros(n, dtype=bool)
+    forced = np.full(n, -1, dtype=np.int64)
+    ret = np.zeros(n)
+    disc = np.ones(n)
+    h = agent.initial_hidden(n)
+    prev_a = torch.zeros(n, dtype=torch.long)
+    prev_r = torch.zeros(n)
+    obs = _as_tensor(obs_np)
+    next_job = 0
+    actions = np.zeros(n, dtype=np.int64)
+
+    def sample(logits: torch.Tensor) -> np.ndarray:
+        return torch.multinomial(torch.softmax(logits, -1), 1, generator=gen)[:, 0].numpy()
+
+    while True:
+        free = np.flatnonzero(slot_job < 0)
+        if free.size and next_job < num_jobs:
+            take = free[: num_jobs - next_job]
+            jobs = np.arange(next_job, next_job + take.size)
+            next_job += take.size
+            states, elapsed, memories, first_actions = job_info(jobs)
+            env.set_state(states, elapsed, idx=take)
+            slot_job[take] = jobs
+            first[take] = True
+            forced[take] = first_actions
+            ret[take] = 0.0
+            disc[take] = 1.0
+            h[torch.from_numpy(take)] = memories.to(h.dtype)
+        active = slot_job >= 0
+        if not active.any():
+            break
+        actions[:] = 0
+        # First step of a job: its memory already holds o_t, so no GRU step; pi(. | h_t) directly.
+        starting = np.flatnonzero(first)
+        chosen = forced[starting]
+        actions[starting] = chosen
+        to_sample = starting[chosen < 0]
+        if to_sample.size:
+            actions[to_sample] = sample(agent.policy(h[torch.from_numpy(to_sample)]))
+        running = np.flatnonzero(active & ~first)
+        if running.size:
+            idx = torch.from_numpy(running)
+            logits, h_next = agent.policy_step(prev_a[idx], obs[idx], prev_r[idx], h[idx])
+            h[idx] = h_next
+            actions[running] = sample(logits)
+        obs_np, rewards, terminated, truncated, _ = env.step(actions)
+        ret[active] += disc[active] * rewards[active]
+        disc[active] *= gamma
+        ended = active & (terminated | truncated)
+        out[slot_job[ended]] = ret[ended]
+        slot_job[ended] = -1
+        first[:] = False
+        prev_a = torch.from_numpy((actions + 1) % 3)
+        prev_r = torch.from_numpy(rewards.astype(np.float32))
+        obs = _as_tensor(obs_np)
+    return out
+
+
+def _starting_points(env, batch: EpisodeBatch) -> dict[str, np.ndarray]:
+    """Every (episode, step < T_i, candidate state) of the bank, ordered by step, then episode."""
+    if batch.beliefs is None:
+        raise ValueError("oracle_values needs a bank sampled with belief=True")
+    states = batch.states.numpy()
+    beliefs = batch.beliefs.double().numpy()
+    steps = np.arange(batch.horizon)
+    valid = steps[None, :] < batch.lengths.numpy()[:, None]
+    ep, st = np.nonzero(valid)
+    order = np.lexsort((ep, st))
+    ep, st = ep[order], st[order]
+    cols: dict[str, list] = {k: [] for k in ("episode", "step", "support_index", "weight",
+                                              "is_true", "state")}
+    # Preprocessing only: one belief_support call per (episode, step); the rollouts are batched.
+    for i, t in zip(ep.tolist(), st.tolist()):
+        state = states[i, t]
+        support = np.asarray(env.belief_support(state))
+        b = beliefs[i, t]
+        if support.shape[0] != b.shape[0]:
+            raise ValueError(f"belief has {b.shape[0]} entries but belief_support gives "
+                             f"{support.shape[0]} states (episode {i}, step {t})")
+        match = (support.reshape(len(support), -1) == state.reshape(1, -1)).all(axis=1)
+        if match.sum() != 1:
+            raise ValueError(f"the true state matches {int(match.sum())} rows of its belief "
+                             f"support (episode {i}, step {t})")
+        keep = np.flatnonzero((b > 0) | match)
+        total = b.sum()
+        cols["episode"].append(np.full(keep.size, i))
+        cols["step"].append(np.full(keep.size, t))
+        cols["support_index"].append(keep)
+        cols["weight"].append(b[keep] / total)
+        cols["is_true"].append(match[keep])
+        cols["state"].append(support[keep])
+    if not cols["episode"]:
+        shape = (0,) + tuple(env.single_state_space.shape)
+        return {"episode": np.zeros(0, np.int64), "step": np.zeros(0, np.int64),
+                "support_index": np.zeros(0, np.int64), "weight": np.zeros(0),
+                "is_true": np.zeros(0, bool), "state": np.zeros(shape, states.dtype)}
+    return {k: np.concatenate(v) for k, v in cols.items()}
+
+
+def _mean_se(returns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row means and standard errors of (P, R) returns."""
+    R = returns.shape[1]
+    mean = returns.mean(axis=1)
+    if R < 2:
+        return mean, np.full(mean.shape, np.nan)
+    return mean, returns.std(axis=1, ddof=1) / math.sqrt(R)
+
+
+@torch.no_grad()
+def oracle_values(loaded: LoadedAgent, batch: EpisodeBatch, num_rollouts: int, seed: int,
+                  gamma: float | None = None, chunk: int = 4096) -> OracleValues:
+    """Monte-Carlo oracle values Qtilde, Vtilde, Q, V of the frozen policy on ``batch``.
+
+    ``batch`` must come from ``loaded``'s policy, sampled with ``belief=True`` (see the module
+    docstring for the conventions). ``gamma`` defaults to the run's training discount.
+    """
+    if num_rollouts < 1:
+        raise ValueError(f"num_rollouts must be >= 1, got {num_rollouts}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    gamma = float(loaded.config.gamma if gamma is None else gamma)
+    R = int(num_rollouts)
+    probe = make_env(loaded.config, 1, seed=0, belief=False)
+    pts = _starting_points(probe, batch)
+    P = pts["episode"].shape[0]
+    features = loaded.agent.features(batch)  # (B, T+1, H): memory of h_t after reading o_t
+    memories = features[torch.from_numpy(pts["episode"]), torch.from_numpy(pts["step"])]
+    taken = batch.actions.numpy()[pts["episode"], pts["step"]].astype(np.int64)
+
+    # Job j: point j // (2R), kind (j // R) % 2 (0 = Q: forced a_t, 1 = V: sampled), copy j % R.
+    def job_info(jobs: np.ndarray):
+        p = jobs // (2 * R)
+        is_v = (jobs // R) % 2 == 1
+        first_actions = np.where(is_v, -1, taken[p])
+        return pts["state"][p], pts["step"][p], memories[torch.from_numpy(p)], first_actions
+
+    returns = rollout_returns(loaded, P * 2 * R, job_info, gamma, seed, chunk)
+    returns = returns.reshape(P, 2, R)
+    q, q_se = _mean_se(returns[:, 0])
+    v, v_se = _mean_se(returns[:, 1])
+
+    B, T = batch.batch_size, batch.horizon
+    ep, st, w = pts["episode"], pts["step"], pts["weight"]
+    flat = ep * T + st
+
+    def scatter(values: np.ndarray) -> np.ndarray:
+        out = np.zeros(B * T)
+        np.add.at(out, flat, values)
+        return out
+
+    def at_true(values: np.ndarray) -> np.ndarray:
+        out = np.zeros(B * T)
+        out[flat[pts["is_true"]]] = values[pts["is_true"]]
+        return out
+
+    q_hist = scatter(w * q)
+    v_hist = scatter(w * v)
+    q_var = scatter(w * (q - q_hist[flat]) ** 2)
+    q_hist_se = np.sqrt(scatter(w**2 * q_se**2))
+    v_hist_se = np.sqrt(scatter(w**2 * v_se**2))
+    noise = scatter(w * (1.0 - w) * q_se**2)
+
+    def table(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(x.reshape(B, T))
+
+    points = OraclePoints(
+        episode=torch.from_numpy(ep.astype(np.int64)), step=torch.from_numpy(st.astype(np.int64)),
+        support_index=torch.from_numpy(pts["support_index"].astype(np.int64)),
+        weight=torch.from_numpy(w), is_true=torch.from_numpy(pts["is_true"]),
+        q=torch.from_numpy(q), q_se=torch.from_numpy(q_se),
+        v=torch.from_numpy(v), v_se=torch.from_numpy(v_se))
+    return OracleValues(
+        q_state=table(at_true(q)), q_hist=table(q_hist), v_state=table(at_true(v)),
+        v_hist=table(v_hist), q_var_state=table(q_var), q_state_se=table(at_true(q_se)),
+        q_hist_se=table(q_hist_se), v_state_se=table(at_true(v_se)), v_hist_se=table(v_hist_se),
+        q_var_state_noise=table(noise), mask=batch.mask.double(), num_rollouts=R, gamma=gamma,
+        points=points)
