@@ -8,8 +8,8 @@ from torch import nn
 
 from agents.ais import AISPredictor
 from agents.config import TrainConfig
-from agents.critics import CRITIC_OF_AGENT, SHADOW_OF, Critic
-from agents.networks import HistoryEncoder, mlp, space_encoder
+from agents.critics import CRITIC_OF_AGENT, SHADOW_OF, Critic, build_critic, history_encoder
+from agents.networks import mlp
 from agents.rollout import EpisodeBatch
 
 
@@ -30,19 +30,13 @@ class Agent(nn.Module):
         self.hidden_size = cfg.hidden_size
         self.shared = cfg.encoder_shared
 
-        def history() -> HistoryEncoder:
-            return HistoryEncoder(obs_space, self.num_actions, cfg.embed_size, cfg.hidden_size,
-                                  with_reward=cfg.uses_ais)
-
-        def critic(kind: str, shared: bool) -> Critic:
-            return Critic(kind, history() if "h" in kind and not shared else None,
-                          space_encoder(state_space, cfg.embed_size) if "s" in kind else None,
-                          cfg.hidden_size, cfg.head_sizes)
-
-        self.actor_encoder = history()
+        self.actor_encoder = history_encoder(cfg, obs_space, self.num_actions)
+        kind = CRITIC_OF_AGENT[cfg.agent]
+        self.critic = build_critic(kind, cfg, obs_space, self.num_actions, state_space,
+                                   own_encoder=not self.shared)
+        self.shadow = build_critic(SHADOW_OF[kind], cfg, obs_space, self.num_actions,
+                                   state_space) if cfg.shadow_critic else None
         self.policy = mlp(cfg.hidden_size, cfg.head_sizes, self.num_actions)
-        self.critic = critic(CRITIC_OF_AGENT[cfg.agent], self.shared)
-        self.shadow = critic(SHADOW_OF[self.critic.kind], False) if cfg.shadow_critic else None
         self.ais: AISPredictor | None = None
         if cfg.uses_ais:
             state_size = self.critic.state_encoder.size if self.critic.state_encoder else None

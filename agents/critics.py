@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import torch
 from torch import nn
 
-from agents.networks import HistoryEncoder, mlp
+from agents.networks import HistoryEncoder, mlp, space_encoder
 from agents.rollout import EpisodeBatch
 
 #: The critic each agent trains and uses for its actor: h = history, hs = history and state,
@@ -45,3 +46,18 @@ class Critic(nn.Module):
         if "s" in self.kind:
             parts.append(self.state_encoder(batch.states))
         return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
+
+
+def history_encoder(cfg, obs_space: gym.Space, num_actions: int) -> HistoryEncoder:
+    """The GRU history encoder a config asks for (with r_{t-1} in the input under AIS)."""
+    return HistoryEncoder(obs_space, num_actions, cfg.embed_size, cfg.hidden_size,
+                          with_reward=cfg.uses_ais)
+
+
+def build_critic(kind: str, cfg, obs_space: gym.Space, num_actions: int,
+                 state_space: gym.Space, own_encoder: bool = True) -> Critic:
+    """A fresh critic of ``kind`` sized by ``cfg`` (a TrainConfig); ``own_encoder=False`` makes
+    it read shared history features."""
+    history = history_encoder(cfg, obs_space, num_actions) if "h" in kind and own_encoder else None
+    state = space_encoder(state_space, cfg.embed_size) if "s" in kind else None
+    return Critic(kind, history, state, cfg.hidden_size, cfg.head_sizes)

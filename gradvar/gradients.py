@@ -175,6 +175,23 @@ def default_chunk(agent: Agent, batch: EpisodeBatch, num_estimators: int,
 # --- the fused engine ------------------------------------------------------------------------
 
 
+class _Workspace:
+    """Named scratch buffers kept across chunks (fresh memory costs page faults every chunk)."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: torch.dtype,
+            zero: bool = False) -> torch.Tensor:
+        size = math.prod(shape)
+        buf = self._buffers.get(name)
+        if buf is None or buf.numel() < size or buf.dtype != dtype:
+            buf = torch.empty(size, dtype=dtype)
+            self._buffers[name] = buf
+        view = buf[:size].view(shape)
+        return view.zero_() if zero else view
+
+
 class _FusedActor:
     """The actor's forward and a hand-written backward, batched over estimators.
 
@@ -184,7 +201,7 @@ class _FusedActor:
     ``nn.ReLU`` between them. Anything else raises ``NotImplementedError`` (use ``vmap``).
     """
 
-    def __init__(self, agent: Agent):
+    def __init__(self, agent: Agent, reuse_output: bool = False):
         enc = agent.actor_encoder
         if not isinstance(enc, HistoryEncoder):
             raise NotImplementedError(f"fused engine: unsupported encoder {type(enc).__name__}")
@@ -230,129 +247,172 @@ class _FusedActor:
                       and isinstance(modules[i + 1], nn.Linear)):
                 raise NotImplementedError(f"fused engine: unsupported policy layer {m}")
         self.dtype = self.w_hh.dtype
+        self.workspace = _Workspace()
+        self.reuse_output = reuse_output
 
     def _view(self, out: torch.Tensor, name: str, shape: tuple[int, ...]) -> torch.Tensor:
         """The (E, b, *shape) slice of the flat output that holds parameter ``name``."""
         lo, hi = self.offsets[name]
         return out[:, :, lo:hi].unflatten(-1, shape)
 
-    def _weight_grad(self, out: torch.Tensor, name: str, d: torch.Tensor,
-                     inp: torch.Tensor) -> None:
-        """Per-episode grad of y = x W^T: out[e, i] = d[e, i]^T @ inp[i], summed over time."""
-        view = self._view(out, name, (d.shape[-1], inp.shape[-1]))
-        for e in range(d.shape[0]):
-            torch.bmm(d[e].transpose(1, 2), inp, out=view[e])
+    def _linear_grads(self, out: torch.Tensor, w_name: str, b_name: str | None,
+                      d: torch.Tensor, inp: torch.Tensor, episodes: list[tuple[int, int, int]],
+                      time_major: bool) -> None:
+        """Per-episode grads of y = x W^T + b from output cotangents ``d`` and inputs ``inp``.
 
-    def _bias_grad(self, out: torch.Tensor, name: str | None, d: torch.Tensor) -> None:
-        if name is not None:
-            torch.sum(d, dim=2, out=self._view(out, name, (d.shape[-1],)))
+        ``episodes`` lists (output row, start, length). Packed rows (``time_major=False``): d is
+        (E, n, out), inp (n, in), episode rows start .. start + length. Padded
+        (``time_major=True``): d is (E, b, T, out), inp (b, T, in), ``start`` is the row in b.
+        The sum over the episode's steps happens inside one matmul per episode.
+        """
+        E, o, i = d.shape[0], d.shape[-1], inp.shape[-1]
+        w_view = self._view(out, w_name, (o, i))
+        b_view = None if b_name is None else self._view(out, b_name, (o,))
+        for row, start, length in episodes:
+            if time_major:
+                d_ep, x_ep = d[:, start, :length], inp[start, :length]
+            else:
+                d_ep, x_ep = d[:, start: start + length], inp[start: start + length]
+            torch.bmm(d_ep.transpose(1, 2), x_ep.expand(E, length, i), out=w_view[:, row])
+            if b_view is not None:
+                torch.sum(d_ep, dim=1, out=b_view[:, row])
 
     def gradients(self, chunk: EpisodeBatch, w: torch.Tensor) -> torch.Tensor:
-        """Per-episode gradients (E, b, P) of sum_t w[e, i, t] log pi(a_t | h_t)."""
+        """Per-episode gradients (E, b, P) of sum_t w[e, i, t] log pi(a_t | h_t).
+
+        The chunk's episodes are processed sorted by length (longest first), so that at step t
+        the recurrence only runs the episodes still going (like packed sequences); the MLP
+        head runs on the packed real steps only. Results are written back in chunk order.
+        """
         dtype, H = self.dtype, self.hidden
         E, b, T = w.shape
-        prev_a = chunk.prev_actions[:, :T]
-        # -- forward: inputs, GRU (keeping what the backward needs), policy --
+        lengths = chunk.lengths
+        order = torch.argsort(lengths, descending=True, stable=True)
+        sorted_len = lengths[order]
+        Ls = sorted_len.tolist()
+        rows = order.tolist()
+        steps = torch.arange(T)
+        active = (sorted_len[:, None] > steps[None, :]).sum(0).tolist()  # episodes alive at t
+        valid = steps[None, :] < sorted_len[:, None]  # (b, T), sorted order
+        starts = [0] * b
+        for k in range(1, b):
+            starts[k] = starts[k - 1] + Ls[k - 1]
+
+        # -- forward: inputs, GRU (keeping what the backward needs), policy on real steps --
+        prev_a = chunk.prev_actions[order, :T]
+        obs = chunk.obs[order, :T]
         parts = []
         if self.emb_a is None:
             parts.append(F.one_hot(prev_a, self.num_actions + 1)[..., : self.num_actions].to(dtype))
         else:
             parts.append(F.embedding(prev_a, self.emb_a[0], padding_idx=self.emb_a[1]))
-        obs = chunk.obs[:, :T]
         parts.append(obs.to(dtype) if self.emb_o is None else F.embedding(obs, self.emb_o[0]))
         if self.with_reward:
-            parts.append(chunk.prev_rewards[:, :T].unsqueeze(-1).to(dtype))
+            parts.append(chunk.prev_rewards[order, :T].unsqueeze(-1).to(dtype))
         x = torch.cat(parts, dim=-1)  # (b, T, in)
 
-        gi = F.linear(x, self.w_ih, self.b_ih)  # input projections of all steps at once
-        hs = x.new_zeros(b, T + 1, H)  # h_{-1} = 0, h_0 .. h_{T-1}
-        rz_all = x.new_empty(b, T, 2 * H)
-        n_all = x.new_empty(b, T, H)
-        hn_all = x.new_empty(b, T, H)
+        ws = self.workspace
+        gi = ws.get("gi", (b, T, 3 * H), dtype)  # input projections of all steps at once
+        torch.addmm(self.b_ih, x.view(b * T, -1), self.w_ih.t(), out=gi.view(b * T, 3 * H))
+        hs = ws.get("hs", (b, T + 1, H), dtype, zero=True)  # h_{-1} = 0, ..., 0 past the end
+        rz_all = ws.get("rz", (b, T, 2 * H), dtype, zero=True)
+        n_all = ws.get("n", (b, T, H), dtype, zero=True)
+        hn_all = ws.get("hn", (b, T, H), dtype, zero=True)
         w_hh_t = self.w_hh.t()
         h = hs[:, 0]
         for t in range(T):
+            m = active[t]
+            h = h[:m]
             gh = torch.addmm(self.b_hh, h, w_hh_t)
-            rz = torch.sigmoid(gi[:, t, : 2 * H] + gh[:, : 2 * H])
-            r, z = rz[:, :H], rz[:, H:]
-            n = torch.tanh(gi[:, t, 2 * H:] + r * gh[:, 2 * H:])
-            h = n + z * (h - n)
-            rz_all[:, t] = rz
-            n_all[:, t] = n
-            hn_all[:, t] = gh[:, 2 * H:]
-            hs[:, t + 1] = h
-        h_prev, feats = hs[:, :T], hs[:, 1:]
+            rz = torch.sigmoid(gi[:m, t, : 2 * H] + gh[:, : 2 * H])
+            n = torch.tanh(gi[:m, t, 2 * H:] + rz[:, :H] * gh[:, 2 * H:])
+            h = n + rz[:, H:] * (h - n)
+            rz_all[:m, t] = rz
+            n_all[:m, t] = n
+            hn_all[:m, t] = gh[:, 2 * H:]
+            hs[:m, t + 1] = h
+        h_prev = hs[:, :T]
         r_all, z_all = rz_all[..., :H], rz_all[..., H:]
         # backward coefficients, shared by all estimators
-        c_n = (1 - z_all) * (1 - n_all * n_all)          # d a_n / d h_t
-        c_z = (h_prev - n_all) * z_all * (1 - z_all)     # d a_z / d h_t
-        c_r = hn_all * r_all * (1 - r_all)               # d a_r / d a_n
-        del n_all
+        c_n = ws.get("c_n", (b, T, H), dtype)  # d a_n / d h_t = (1 - z)(1 - n^2)
+        torch.mul(n_all, n_all, out=c_n).neg_().add_(1).mul_(1 - z_all)
+        c_z = ws.get("c_z", (b, T, H), dtype)  # d a_z / d h_t = (h_prev - n) z (1 - z)
+        torch.sub(h_prev, n_all, out=c_z).mul_(z_all).mul_(1 - z_all)
+        c_r = ws.get("c_r", (b, T, H), dtype)  # d a_r / d a_n = h_n r (1 - r)
+        torch.mul(hn_all, r_all, out=c_r).mul_(1 - r_all)
+        del n_all, hn_all
 
-        acts = [feats]
-        a = feats
+        acts = [hs[:, 1:][valid]]  # (n, H): the real steps, episode after episode
+        a = acts[0]
         for i, (W, bias, _, _) in enumerate(self.layers):
             a = F.linear(a, W, bias)
             if i + 1 < len(self.layers):
                 a = torch.relu(a)
                 acts.append(a)
-        probs = torch.softmax(a, dim=-1)  # (b, T, A)
+        probs = torch.softmax(a, dim=-1)  # (n, A)
 
         # -- backward, batched over estimators --
-        out = x.new_empty(E, b, self.num_params)
-        onehot = F.one_hot(chunk.actions[:, :T], probs.shape[-1]).to(dtype)
-        d = w.unsqueeze(-1) * (onehot - probs)  # d/d logits of sum_t w log pi, (E, b, T, A)
+        out = (ws.get("out", (E, b, self.num_params), dtype) if self.reuse_output
+               else x.new_empty(E, b, self.num_params))
+        packed = list(zip(rows, starts, Ls))
+        onehot = F.one_hot(chunk.actions[order, :T][valid], probs.shape[-1]).to(dtype)
+        w_sorted = w[:, order]
+        d = w_sorted[:, valid].unsqueeze(-1) * (onehot - probs)  # d/d logits, (E, n, A)
         del onehot, probs
         for i in range(len(self.layers) - 1, -1, -1):
             W, _, w_name, b_name = self.layers[i]
-            self._weight_grad(out, w_name, d, acts[i])
-            self._bias_grad(out, b_name, d)
-            d = torch.matmul(d, W)
+            self._linear_grads(out, w_name, b_name, d, acts[i], packed, time_major=False)
+            d = torch.matmul(d, W, out=ws.get(f"d{i}", (E, d.shape[1], W.shape[1]), dtype))
             if i > 0:
                 d.mul_(acts[i] > 0)
-        dfeat = d  # (E, b, T, H)
-        del acts, d
+        del acts
+        dfeat = ws.get("dfeat", (E, b, T, H), dtype, zero=True)
+        dfeat[:, valid] = d
+        del d
 
-        dgi = x.new_empty(E, b, T, 3 * H)
-        dgh = x.new_empty(E, b, T, 3 * H)
-        carry = x.new_zeros(E, b, H)
+        dgi = ws.get("dgi", (E, b, T, 3 * H), dtype)  # written (and read) on real steps only
+        dgh = ws.get("dgh", (E, b, T, 3 * H), dtype)
+        carry = ws.get("carry", (E, b, H), dtype, zero=True)
         w_hh = self.w_hh
         for t in range(T - 1, -1, -1):
-            dh = dfeat[:, :, t] + carry
-            dan = dh * c_n[:, t]
-            dar = dan * c_r[:, t]
-            daz = dh * c_z[:, t]
-            dgi[:, :, t, :H] = dar
-            dgi[:, :, t, H: 2 * H] = daz
-            dgi[:, :, t, 2 * H:] = dan
-            g = dgh[:, :, t]
-            g[..., : 2 * H] = dgi[:, :, t, : 2 * H]
-            torch.mul(dan, r_all[:, t], out=g[..., 2 * H:])
-            carry = torch.matmul(g, w_hh).addcmul_(dh, z_all[:, t])
+            m = active[t]
+            dh = dfeat[:, :m, t] + carry[:, :m]
+            gi_t, gh_t = dgi[:, :m, t], dgh[:, :m, t]
+            dan = torch.mul(dh, c_n[:m, t], out=gi_t[..., 2 * H:])
+            torch.mul(dan, c_r[:m, t], out=gi_t[..., :H])
+            torch.mul(dh, c_z[:m, t], out=gi_t[..., H: 2 * H])
+            gh_t[..., : 2 * H] = gi_t[..., : 2 * H]
+            torch.mul(dan, r_all[:m, t], out=gh_t[..., 2 * H:])
+            carry[:, :m] = torch.matmul(gh_t, w_hh).addcmul_(dh, z_all[:m, t])
         del dfeat, carry
         name_ih, name_hh, name_bih, name_bhh = self.gru_names
-        self._weight_grad(out, name_ih, dgi, x)
-        self._bias_grad(out, name_bih, dgi)
-        self._weight_grad(out, name_hh, dgh, h_prev)
-        self._bias_grad(out, name_bhh, dgh)
+        padded = [(row, k, L) for k, (row, L) in enumerate(zip(rows, Ls))]
+        self._linear_grads(out, name_ih, name_bih, dgi, x, padded, time_major=True)
+        self._linear_grads(out, name_hh, name_bhh, dgh, h_prev, padded, time_major=True)
         del dgh
         if self.emb_a is not None or self.emb_o is not None:
-            dx = torch.matmul(dgi, self.w_ih)  # (E, b, T, in)
+            dgi_real = dgi[:, valid]  # (E, n, 3H)
+            episode = torch.repeat_interleave(order, sorted_len)  # chunk row of each real step
             if self.emb_a is not None:
-                self._embedding_grad(out, self.emb_a, prev_a, dx[..., : self.size_a])
+                self._embedding_grad(out, self.emb_a, 0, prev_a[valid], episode, dgi_real)
             if self.emb_o is not None:
-                lo = self.size_a
-                self._embedding_grad(out, self.emb_o, obs, dx[..., lo: lo + self.size_o])
+                self._embedding_grad(out, self.emb_o, self.size_a, obs[valid], episode, dgi_real)
         return out
 
-    def _embedding_grad(self, out: torch.Tensor, emb: tuple, idx: torch.Tensor,
-                        d: torch.Tensor) -> None:
+    def _embedding_grad(self, out: torch.Tensor, emb: tuple, offset: int, idx: torch.Tensor,
+                        episode: torch.Tensor, dgi: torch.Tensor) -> None:
+        """Per-episode grad of an embedding feeding the GRU input at columns ``offset``...
+
+        Sums dgi over the steps that looked up each row first (E, b, K, 3H), then maps it
+        through the matching columns of W_ih: K x 3H x size per episode instead of T x 3H x size.
+        """
         weight, padding_idx, name = emb
-        E, b, T, size = d.shape
-        view = self._view(out, name, tuple(weight.shape))
-        view.zero_()
-        index = idx.reshape(1, b, T, 1).expand(E, b, T, size)
-        view.scatter_add_(2, index, d)
+        K, size = weight.shape
+        E, b = out.shape[:2]
+        summed = dgi.new_zeros(E, b * K, dgi.shape[-1])
+        summed.index_add_(1, episode * K + idx, dgi)
+        view = self._view(out, name, (K, size))
+        view.copy_(torch.matmul(summed.view(E, b, K, -1), self.w_ih[:, offset: offset + size]))
         if padding_idx is not None:  # nn.Embedding never updates its padding row
             view[:, :, padding_idx] = 0
 
@@ -409,7 +469,8 @@ def _vmap_gradients(agent: Agent, chunk: EpisodeBatch, w: torch.Tensor) -> torch
 
 def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor,
                           chunk: int | None = None, method: str = "fused",
-                          memory_bytes: int = DEFAULT_MEMORY_BYTES) -> Iterator[torch.Tensor]:
+                          memory_bytes: int = DEFAULT_MEMORY_BYTES,
+                          reuse_buffer: bool = False) -> Iterator[torch.Tensor]:
     """Yield per-episode gradients (E, b, P), b episodes at a time, in bank order.
 
     Row [e, i] of the k-th chunk is grad_theta sum_t w[e, k*chunk + i, t] log pi(a_t | h_t),
@@ -422,10 +483,15 @@ def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tens
         method: ``"fused"`` (hand-written batched backward, fast; the agents' own networks
             only) or ``"vmap"`` (``torch.func.vmap`` over episodes of ``torch.func.vjp``
             through the unrolled GRU; generic and slower).
+        reuse_buffer: fused engine only: yield the same buffer every chunk, overwritten when the
+            next chunk is computed, so the caller must be done with a chunk (or copy it) before
+            asking for the next. Saves the page faults of fresh memory (~20% of the engine's
+            time at the spec's sizes); :func:`minibatch_estimates` is such a consumer as long
+            as its sinks keep no references to the draws (``StreamingEstimates`` keeps none).
+            Default False: every chunk is a fresh tensor the caller may keep.
 
     Each chunk runs one forward pass and one VJP batched over the E estimators, on the chunk
-    trimmed to its own longest episode; no parameter's ``.grad`` is touched. Every yielded
-    tensor is freshly allocated (the caller may keep it).
+    trimmed to its own longest episode; no parameter's ``.grad`` is touched.
     """
     dtype = next(agent.policy.parameters()).dtype
     w_all = _masked_weights(batch, weights, dtype)
@@ -435,7 +501,7 @@ def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tens
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     if method == "fused":
-        engine = _FusedActor(agent)
+        engine = _FusedActor(agent, reuse_output=reuse_buffer)
         compute = engine.gradients
     elif method == "vmap":
         def compute(sub: EpisodeBatch, w: torch.Tensor) -> torch.Tensor:

@@ -109,6 +109,8 @@ class OracleValues:
     num_rollouts: int
     gamma: float
     points: OraclePoints
+    #: Env steps simulated by all rollouts together (the work done; for throughput figures).
+    rollout_steps: int
 
     @property
     def adv_state(self) -> torch.Tensor:
@@ -135,21 +137,23 @@ JobInfo = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, torch.Tensor, np.
 
 @torch.no_grad()
 def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma: float,
-                    seed: int, chunk: int = 4096) -> np.ndarray:
-    """Discounted return of the first episode of every job, (num_jobs,) float64.
+                    seed: int, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Discounted return and length of the first episode of every job, both (num_jobs,).
 
     Each job restarts an env copy in its state after its elapsed steps, takes its first action
     (or samples it from the policy head on its memory), then follows the policy. Copies run as
     a refilled pool of ``min(chunk, num_jobs)``; jobs are started in index order.
     """
     if num_jobs == 0:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros(0, dtype=np.int64)
     agent = loaded.agent
     n = int(min(chunk, num_jobs))
     env = make_env(loaded.config, n, seed=seed, belief=False)
     obs_np, _ = env.reset(seed=seed)
     gen = torch.Generator().manual_seed(seed)
     out = np.full(num_jobs, np.nan)
+    lengths = np.zeros(num_jobs, dtype=np.int64)
+    steps = np.zeros(n, dtype=np.int64)
     slot_job = np.full(n, -1, dtype=np.int64)
     first = np.zeros(n, dtype=bool)
     forced = np.full(n, -1, dtype=np.int64)
@@ -178,6 +182,7 @@ def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma
             forced[take] = first_actions
             ret[take] = 0.0
             disc[take] = 1.0
+            steps[take] = 0
             h[torch.from_numpy(take)] = memories.to(h.dtype)
         active = slot_job >= 0
         if not active.any():
@@ -199,14 +204,16 @@ def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma
         obs_np, rewards, terminated, truncated, _ = env.step(actions)
         ret[active] += disc[active] * rewards[active]
         disc[active] *= gamma
+        steps[active] += 1
         ended = active & (terminated | truncated)
         out[slot_job[ended]] = ret[ended]
+        lengths[slot_job[ended]] = steps[ended]
         slot_job[ended] = -1
         first[:] = False
-        prev_a = torch.from_numpy((actions + 1) % 3)
+        prev_a = torch.from_numpy(actions.copy())
         prev_r = torch.from_numpy(rewards.astype(np.float32))
         obs = _as_tensor(obs_np)
-    return out
+    return out, lengths
 
 
 def _starting_points(env, batch: EpisodeBatch) -> dict[str, np.ndarray]:
@@ -287,7 +294,7 @@ def oracle_values(loaded: LoadedAgent, batch: EpisodeBatch, num_rollouts: int, s
         first_actions = np.where(is_v, -1, taken[p])
         return pts["state"][p], pts["step"][p], memories[torch.from_numpy(p)], first_actions
 
-    returns = rollout_returns(loaded, P * 2 * R, job_info, gamma, seed, chunk)
+    returns, lengths = rollout_returns(loaded, P * 2 * R, job_info, gamma, seed, chunk)
     returns = returns.reshape(P, 2, R)
     q, q_se = _mean_se(returns[:, 0])
     v, v_se = _mean_se(returns[:, 1])
@@ -327,4 +334,4 @@ def oracle_values(loaded: LoadedAgent, batch: EpisodeBatch, num_rollouts: int, s
         v_hist=table(v_hist), q_var_state=table(q_var), q_state_se=table(at_true(q_se)),
         q_hist_se=table(q_hist_se), v_state_se=table(at_true(v_se)), v_hist_se=table(v_hist_se),
         q_var_state_noise=table(noise), mask=batch.mask.double(), num_rollouts=R, gamma=gamma,
-        points=points)
+        points=points, rollout_steps=int(lengths.sum()))

@@ -1,0 +1,86 @@
+"""Env steps per second of `gradvar train` against the reference and the arithmetic limit.
+
+Run: python benchmarks/train_speed.py [--steps 40000]. For asym-ac and asym-ac-ais on
+heavenhell-3 and cleaner at the spec's network sizes, with 1 and 2 torch threads, prints:
+- steps/s of the real training loop (`agents.train`, fresh run, no evaluation during training);
+- the ratio to the reference implementation's 1,100-1,400 steps/s (its midpoint, 1,250);
+- FLOPs per env step (torch's FlopCounterMode over one sampling + update, matmuls only);
+- the machine's measured fp32 matmul throughput and the resulting arithmetic limit in steps/s,
+  and how close training gets to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import pandas as pd
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+import agents
+from agents.a2c import Learner, update
+from agents.config import resolve
+from agents.rollout import sample_episodes
+
+REFERENCE_STEPS_PER_SECOND = 1250.0
+
+
+def matmul_gflops(threads: int) -> float:
+    torch.set_num_threads(threads)
+    a, b = torch.randn(1024, 512), torch.randn(512, 512)
+    for _ in range(5):
+        a @ b
+    n, start = 40, time.perf_counter()
+    for _ in range(n):
+        a @ b
+    return 2 * 1024 * 512 * 512 * n / (time.perf_counter() - start) / 1e9
+
+
+def flops_per_step(cfg) -> float:
+    torch.manual_seed(0)
+    agent = agents.build_agent(cfg)
+    learner = Learner.build(agent, cfg)
+    env = agents.make_env(cfg, cfg.episodes_per_update, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    with FlopCounterMode(display=False) as counter:
+        batch = sample_episodes(env, agent.policy_step, agent.initial_hidden(env.num_envs), gen)
+        update(learner, batch, cfg, 0.1)
+    return counter.get_total_flops() / batch.num_steps
+
+
+def train_rate(cfg) -> float:
+    with tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        run = agents.train(cfg, out, progress=False)
+        elapsed = time.perf_counter() - start
+        steps = pd.read_parquet(run / "metrics.parquet")["env_steps"].max()
+    return steps / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=40_000, help="env steps per measurement")
+    parser.add_argument("--episodes-per-update", type=int, default=16)
+    args = parser.parse_args()
+    print(f"{'env':13s} {'agent':12s} {'thr':>3s} {'steps/s':>8s} {'x ref':>6s} "
+          f"{'MFLOP/step':>10s} {'GFLOP/s mm':>10s} {'limit st/s':>10s} {'% limit':>7s}")
+    for threads in (1, 2):
+        peak = matmul_gflops(threads)
+        for env in ("heavenhell-3", "cleaner"):
+            for agent in ("asym-ac", "asym-ac-ais"):
+                cfg = resolve(env, agent, dict(steps=args.steps, threads=threads,
+                                               episodes_per_update=args.episodes_per_update,
+                                               checkpoint_every=10**6, eval_episodes=4))
+                torch.set_num_threads(threads)
+                flops = flops_per_step(cfg)
+                rate = train_rate(cfg)
+                limit = peak * 1e9 / flops
+                print(f"{env:13s} {agent:12s} {threads:3d} {rate:8.0f} "
+                      f"{rate / REFERENCE_STEPS_PER_SECOND:5.1f}x {flops / 1e6:10.2f} "
+                      f"{peak:10.0f} {limit:10.0f} {100 * rate / limit:6.0f}%")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,107 @@
+"""The weights psi_t of every gradient estimator (they all share the score function).
+
+Each estimator is g = grad sum_t gamma^t psi_t log pi(a_t | h_t); this module computes
+w_t = gamma^t psi_t (masked) for all of them at once. The measured objective is the return of the
+episode as the env ends it (a step cap included), so no value follows an episode's last step.
+
+Besides the estimators, three auxiliary weightings give the decomposition terms as squared norms
+of their per-unit gradients:
+- ``diff-oracle``: psi = psi_shpg-oracle - psi_hopg-oracle, so ||g||^2 = ||g_S - g_H||^2;
+- ``state-sampling``: psi = sqrt(Var_{s ~ P(.|h)} Qtilde(s, h, a)), so per transition
+  ||g||^2 = ||gamma^t grad log pi||^2 Var_{s|h} Qtilde (the term SHPG adds, measurement.md);
+- ``hopg-critic-error`` / ``shpg-critic-error``: psi_learned - psi_oracle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from agents.returns import next_values, q_estimates
+from agents.rollout import EpisodeBatch
+
+ESTIMATORS = ("mc", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state")
+AUXILIARY = ("diff-oracle", "state-sampling", "hopg-critic-error", "shpg-critic-error")
+#: Estimators whose mean is the true policy gradient (the oracle ones up to Monte-Carlo noise
+#: in Qtilde, which is independent of the score and so leaves them unbiased).
+UNBIASED = ("mc", "hopg-oracle", "shpg-oracle")
+#: The critic kind each learned estimator reads.
+CRITIC_KIND = {"hopg": "h", "shpg": "hs", "state": "s"}
+FORMS = ("q", "advantage")
+
+
+@dataclass
+class WeightInputs:
+    """What the weights are computed from, for one bank."""
+
+    batch: EpisodeBatch
+    gamma: float
+    values: dict[str, torch.Tensor]
+    """Learned critic values (B, T+1) by kind: h, hs, s."""
+    oracle: object | None = None
+    """``gradvar.oracle.OracleValues`` of the bank, for the oracle estimators."""
+    q_estimator: str = "td0"
+    td_n: int = 5
+    td_lambda: float = 0.7
+
+
+def needs_oracle(names: tuple[str, ...]) -> bool:
+    return any("oracle" in n or n in ("state-sampling",) or n.endswith("critic-error")
+               for n in names)
+
+
+def needed_critics(names: tuple[str, ...]) -> tuple[str, ...]:
+    kinds = {CRITIC_KIND[n] for n in names if n in CRITIC_KIND}
+    kinds |= {CRITIC_KIND[n.split("-")[0]] for n in names if n.endswith("critic-error")}
+    return tuple(sorted(kinds))
+
+
+def _learned(inputs: WeightInputs, kind: str, form: str) -> torch.Tensor:
+    b = inputs.batch
+    values = inputs.values[kind].double()
+    nxt = next_values(values, b.lengths, b.terminated, bootstrap_truncation=False)
+    q = q_estimates(b.rewards.double(), nxt, b.lengths, inputs.gamma, inputs.q_estimator,
+                    n=inputs.td_n, lam=inputs.td_lambda)
+    return q - values[:, : b.horizon] if form == "advantage" else q
+
+
+def _oracle(inputs: WeightInputs, which: str, form: str) -> torch.Tensor:
+    o = inputs.oracle
+    if o is None:
+        raise ValueError("oracle estimators need oracle values (gradvar.oracle.oracle_values)")
+    if which == "state":
+        return o.q_state - o.v_state if form == "advantage" else o.q_state
+    return o.q_hist - o.v_hist if form == "advantage" else o.q_hist
+
+
+def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
+    """psi_t (B, T) of one estimator or auxiliary weighting, float64, unmasked."""
+    if form not in FORMS:
+        raise ValueError(f"unknown weight form {form!r}; valid: {', '.join(FORMS)}")
+    b = inputs.batch
+    if name == "mc":
+        zeros = torch.zeros(b.batch_size, b.horizon, dtype=torch.float64)
+        return q_estimates(b.rewards.double(), zeros, b.lengths, inputs.gamma, "mc")
+    if name in CRITIC_KIND:
+        return _learned(inputs, CRITIC_KIND[name], form)
+    if name == "hopg-oracle":
+        return _oracle(inputs, "hist", form)
+    if name == "shpg-oracle":
+        return _oracle(inputs, "state", form)
+    if name == "diff-oracle":
+        return _oracle(inputs, "state", form) - _oracle(inputs, "hist", form)
+    if name == "state-sampling":
+        return inputs.oracle.q_var_state.clamp(min=0).sqrt()
+    if name in ("hopg-critic-error", "shpg-critic-error"):
+        base = name.split("-")[0]
+        return psi(base, inputs, form) - psi(f"{base}-oracle", inputs, form)
+    raise ValueError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS + AUXILIARY)}")
+
+
+def weights(names: tuple[str, ...], inputs: WeightInputs, form: str = "q") -> torch.Tensor:
+    """(E, B, T) float32 weights gamma^t psi_t, zero past each episode's end."""
+    b = inputs.batch
+    disc = inputs.gamma ** torch.arange(b.horizon, dtype=torch.float64)
+    mask = b.mask.double()
+    return torch.stack([psi(n, inputs, form) * disc * mask for n in names]).float()
