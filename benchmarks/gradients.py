@@ -9,7 +9,8 @@ and E estimators (random weights), times
   (a) the physical limit: ``mean_gradient`` = one forward over the bank + one ordinary backward
       per estimator of the summed objective (packed nn.GRU, autograd);
   (b) the batched per-episode engine ``per_episode_gradients`` (fused, default chunk), its
-      chunks consumed and dropped;
+      chunks consumed and dropped; (b') the same with ``reuse_buffer=True`` (one output buffer
+      for all chunks, as a streaming consumer like ``minibatch_estimates`` can use it);
   (v) the torch.func route ``per_episode_gradients(method="vmap")`` on a subset, extrapolated;
   (c) the naive loop ``naive_per_episode_gradients`` on a subset, extrapolated;
 
@@ -111,30 +112,34 @@ def main() -> None:
             a = timed(lambda: mean_gradient(agent, bank, weights), args.repeats)
             b = timed(lambda: consume(per_episode_gradients(agent, bank, weights, chunk=chunk)),
                       args.repeats)
+            br = timed(lambda: consume(per_episode_gradients(agent, bank, weights, chunk=chunk,
+                                                             reuse_buffer=True)), args.repeats)
             v = timed(lambda: consume(per_episode_gradients(agent, vmap_bank, vmap_w,
                                                             chunk=min(chunk, 8), method="vmap")),
                       1)
             c = timed(lambda: naive_per_episode_gradients(agent, naive_bank, naive_w), 1)
             v = tuple(x * N / n_vmap for x in v)
             c = tuple(x * N / n_naive for x in c)
-            rows.append((env, threads, a, b, v, c))
+            rows.append((env, threads, a, b, br, v, c))
 
     print()
     print(f"N = {N} episodes, E = {E}; seconds as wall / CPU; ~ = extrapolated from a subset "
           f"({args.vmap_episodes} episodes for vmap, {args.naive_episodes} for naive)")
     head = (f"{'env':13s} {'thr':>3s} {'(a) limit':>13s} {'(b) engine':>13s} "
-            f"{'(v) vmap ~':>13s} {'(c) naive ~':>13s} {'b/a':>11s} {'c/b':>11s} {'v/b':>11s}")
+            f"{'(b_) reuse':>13s} {'(v) vmap ~':>13s} {'(c) naive ~':>13s} {'b/a':>11s} "
+            f"{'b_/a':>11s} {'c/b':>11s} {'v/b':>11s}")
     print(head)
     print("-" * len(head))
-    for env, threads, a, b, v, c in rows:
+    for env, threads, a, b, br, v, c in rows:
         def pair(x):
             return f"{x[0]:6.2f}/{x[1]:6.2f}"
 
         def ratio(x, y):
             return f"{x[0] / y[0]:5.2f}/{x[1] / y[1]:5.2f}"
 
-        print(f"{env:13s} {threads:3d} {pair(a):>13s} {pair(b):>13s} {pair(v):>13s} "
-              f"{pair(c):>13s} {ratio(b, a):>11s} {ratio(c, b):>11s} {ratio(v, b):>11s}")
+        print(f"{env:13s} {threads:3d} {pair(a):>13s} {pair(b):>13s} {pair(br):>13s} "
+              f"{pair(v):>13s} {pair(c):>13s} {ratio(b, a):>11s} {ratio(br, a):>11s} "
+              f"{ratio(c, b):>11s} {ratio(v, b):>11s}")
 
 
 if __name__ == "__main__":

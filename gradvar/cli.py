@@ -13,6 +13,7 @@ from pathlib import Path
 import agents
 import envs
 from agents.config import AGENTS, ConfigError, parse_override, resolve
+from gradvar.measure import MeasureError
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -53,15 +54,109 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def _add_measure(sub: argparse._SubParsersAction) -> None:
+    from gradvar.estimators import ESTIMATORS
+
+    p = sub.add_parser("measure", help="measure HOPG vs SHPG gradient estimates",
+                       description="Measure every estimator's minibatch gradients on frozen "
+                                   "checkpoints; without --run/--checkpoint, first train a "
+                                   "short asym-ac policy on --env with the shipped config.")
+    p.add_argument("--env", help=f"one of {', '.join(envs.names())}, or a .pomdp path "
+                                 "(needed without --run/--checkpoint)")
+    p.add_argument("--run", type=Path, help="a run directory of `gradvar train`")
+    p.add_argument("--checkpoint", type=Path, help="one checkpoint file")
+    p.add_argument("--checkpoints", default="final",
+                   help="with --run: start, early, mid, final or env steps, comma-separated")
+    p.add_argument("--out", type=Path, help="results directory (default results/measure-<env>)")
+    p.add_argument("--batch-sizes", type=_ints, help="minibatch sizes, e.g. 1,2,4,8,16")
+    p.add_argument("--draws", type=int, help="minibatch draws at the largest size")
+    p.add_argument("--ref-episodes", type=int, help="episodes of the reference bank")
+    p.add_argument("--ref-estimator", help="unbiased estimator for g_ref (mc, hopg-oracle, ...)")
+    p.add_argument("--unit", choices=("episodes", "transitions"), help="minibatch unit")
+    p.add_argument("--estimators", type=_names, help=f"subset of {', '.join(ESTIMATORS)}")
+    p.add_argument("--form", choices=("q", "advantage"), help="psi: Q (paper) or advantage (A2C)")
+    p.add_argument("--q-estimator", choices=("td0", "mc", "td-n", "td-lambda"),
+                   help="Q estimator of the learned critics' weights (default: the run's)")
+    p.add_argument("--critics", choices=("fitted", "run"),
+                   help="fresh critics with equal budgets (default) or the run's own")
+    p.add_argument("--fit-updates", type=int, help="gradient steps of each fitted critic")
+    p.add_argument("--oracle-rollouts", type=int, help="MC rollouts per oracle value")
+    p.add_argument("--train-steps", type=int, help="budget of the default training run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--force", action="store_true", help="overwrite finished results in --out")
+
+
+def _measure(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from gradvar.measure import check_out, checkpoint_paths, defaults_for, measure
+    from gradvar.table import print_table
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    if args.checkpoint is not None:
+        paths = [args.checkpoint]
+        env = agents.load_file(args.checkpoint).config.env
+    elif args.run is not None:
+        paths = checkpoint_paths(args.run, args.checkpoints)
+        env = agents.load_file(paths[0]).config.env
+    else:
+        if args.env is None:
+            raise ConfigError("give --env (to train a short asym-ac policy first), --run or "
+                              "--checkpoint")
+        env = args.env
+    out = args.out or Path("results") / f"measure-{Path(env).stem}"
+    check_out(out, args.force)
+    mc, train_steps = defaults_for(env)
+    changes = {k: v for k, v in (
+        ("batch_sizes", args.batch_sizes), ("draws", args.draws),
+        ("ref_episodes", args.ref_episodes), ("ref_estimator", args.ref_estimator),
+        ("unit", args.unit), ("estimators", args.estimators), ("form", args.form),
+        ("q_estimator", args.q_estimator), ("critics", args.critics),
+        ("oracle_rollouts", args.oracle_rollouts), ("seed", args.seed)) if v is not None}
+    mc = replace(mc, **changes)
+    if args.fit_updates is not None:
+        mc = replace(mc, fit=replace(mc.fit, updates=args.fit_updates))
+    mc.validate()
+    extra = {}
+    if args.checkpoint is None and args.run is None:
+        cfg = resolve(env, "asym-ac", {"steps": args.train_steps or train_steps,
+                                       "seed": args.seed, "shadow_critic": True})
+        run_dir = out / "train"
+        print(f"training asym-ac on {env} for {cfg.steps} env steps into {run_dir} ...")
+        agents.train(cfg, run_dir, resume=True)
+        paths = checkpoint_paths(run_dir, args.checkpoints)
+        extra["trained_here"] = str(run_dir)
+    print(f"measuring {len(paths)} checkpoint(s) of {env} ...")
+    results = measure(paths, mc, out, force=args.force, extra_config=extra)
+    print_table(results)
+    print(f"results written to {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gradvar", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_train(sub)
+    _add_measure(sub)
     return parser
 
 
-_COMMANDS = {"train": _train}
-_USER_ERRORS = (ConfigError, envs.UnknownEnvError, envs.PomdpFormatError, agents.CheckpointError,
+_COMMANDS = {"train": _train, "measure": _measure}
+_USER_ERRORS = (MeasureError, ConfigError, envs.UnknownEnvError, envs.PomdpFormatError, agents.CheckpointError,
                 agents.RunExistsError, FileNotFoundError)
 
 

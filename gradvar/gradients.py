@@ -13,10 +13,13 @@ that already hold gamma^t and the estimator's psi_t. They share the score functi
   The default engine (``method="fused"``) writes the actor's backward out by hand (GRU BPTT and
   the ReLU MLP) and forms each layer's per-episode weight gradient as one batched matmul of the
   layer's output cotangents with its inputs (sum over time inside the matmul): the same FLOPs as
-  E ordinary backward passes. ``method="vmap"`` is the generic ``torch.func`` route
-  (``vmap`` over episodes of ``vjp`` of the unrolled GRU, ``vmap`` over estimators inside); it is
-  several times slower (per-sample W_hh gradients are accumulated step by step as outer
-  products) but needs nothing but ``actor_encoder.unrolled`` and ``policy``.
+  E ordinary backward passes. Within a chunk, episodes run sorted by length so finished ones drop
+  out of the recurrence, and the MLP head runs on the real (unpadded) steps only. At the spec's
+  sizes it takes 0.9-1.3x the time of :func:`mean_gradient` (``benchmarks/gradients.py``).
+  ``method="vmap"`` is the generic ``torch.func`` route (``vmap`` over episodes of ``vjp`` of
+  the unrolled GRU, ``vmap`` over estimators inside): about 10x slower than ``fused`` (the
+  per-episode W_hh gradient is accumulated step by step as outer products), but it only needs
+  ``actor_encoder.unrolled`` and ``policy``.
 * :func:`mean_gradient` is the physical limit: the bank mean per estimator with one forward and
   one ordinary backward per estimator (plus the two half-bank means, for the split-half cosine).
 * :func:`minibatch_estimates` streams the per-episode gradients, in bank order, into disjoint
@@ -25,18 +28,19 @@ that already hold gamma^t and the estimator's psi_t. They share the score functi
 * :func:`naive_per_episode_gradients` is the slow reference: a Python loop over episodes and
   estimators with ``torch.autograd.grad`` through ``agent.log_probs`` (packed ``nn.GRU``).
 
-Masking: every function here ignores the weights at padded positions (t >= the episode's
-length): they are replaced by 0 with ``torch.where`` before use, so garbage (even NaN or inf)
-there cannot leak. Positions past the end only influence log pi at positions past the end
-(the GRU is causal), so with zero weights there they contribute nothing.
+Masking happens HERE, not in the caller: every function ignores the weights at padded positions
+(t >= the episode's length) by replacing them with 0 using ``torch.where`` before anything else,
+so garbage there (even NaN or inf) cannot leak. Padded actions and observations affect log pi only
+at padded positions (the GRU is causal), and those get weight 0; the fused engine does not even
+evaluate the policy head there.
 
 Flat layout: a gradient vector concatenates the flattened parameters in the order of
 :func:`actor_params` (``actor_encoder.*`` then ``policy.*``, ``named_parameters`` order);
 :func:`unflatten` splits one back into named tensors.
 
 Memory: one yielded chunk is E * b * P floats; the default chunk size keeps it, together with
-the engine's activation buffers (E * b * T * O(widths) floats), under ``memory_bytes``
-(300 MB by default). Nothing of size N x P (N = bank size) is ever built.
+the engine's buffers (E * b * T * O(widths) floats), under ``memory_bytes`` (300 MB by
+default). Nothing of size N x P (N = bank size) is ever built, except by the naive reference.
 """
 
 from __future__ import annotations
@@ -99,7 +103,7 @@ def num_params(agent: Agent) -> int:
 
 
 def unflatten(flat: torch.Tensor, agent: Agent) -> dict[str, torch.Tensor]:
-    """Split flat gradients (..., P) into named views (..., *shape) in :func:`actor_params` order."""
+    """Split flat gradients (..., P) into named views (..., *shape), :func:`actor_params` order."""
     params = actor_params(agent)
     total = sum(p.numel() for p in params.values())
     if flat.shape[-1] != total:
@@ -154,21 +158,27 @@ def _masked_weights(batch: EpisodeBatch, weights: torch.Tensor,
     return torch.where(batch.mask.bool().unsqueeze(0), w.to(dtype), torch.zeros((), dtype=dtype))
 
 
-def _activation_width(agent: Agent) -> int:
-    """Floats per (estimator, episode, step) the fused engine keeps alive at once (about)."""
+def _buffer_widths(agent: Agent) -> tuple[int, int]:
+    """Floats per (episode, step) of the fused engine's buffers: (per estimator, shared)."""
     hidden = agent.actor_encoder.hidden_size
     widths = [m.out_features for m in agent.policy if isinstance(m, nn.Linear)]
-    in_size = agent.actor_encoder.gru.input_size
-    # dgi and dgh (3H each), the largest two layer cotangents, dfeat (H), dx (input)
-    return 6 * hidden + 2 * max(widths) + hidden + in_size
+    # per estimator: dgi, dgh, real-step dgi (3H each), dfeat (H), the layer cotangents
+    # (H + hidden widths, and the logits'); shared: gi (3H), h, r, z, n, h_n and three
+    # coefficients (8H), the hidden activations
+    return 10 * hidden + hidden + sum(widths), 11 * hidden + sum(widths[:-1])
 
 
 def default_chunk(agent: Agent, batch: EpisodeBatch, num_estimators: int,
                   memory_bytes: int = DEFAULT_MEMORY_BYTES) -> int:
-    """Episodes per chunk such that E * b * (P + T * activations) floats fit in ``memory_bytes``."""
+    """Episodes per chunk that keep one chunk's memory under ``memory_bytes``.
+
+    Per episode: E * (P + T * per-estimator buffers) + T * shared buffers floats (T the bank's
+    horizon, an upper bound for every chunk); the E * P yielded gradients dominate.
+    """
     itemsize = next(agent.policy.parameters()).element_size()
-    per_episode = num_estimators * (num_params(agent)
-                                    + batch.horizon * _activation_width(agent)) * itemsize
+    per_estimator, shared = _buffer_widths(agent)
+    per_episode = (num_estimators * (num_params(agent) + batch.horizon * per_estimator)
+                   + batch.horizon * shared) * itemsize
     return int(max(1, min(batch.batch_size, memory_bytes // per_episode)))
 
 
@@ -205,7 +215,8 @@ class _FusedActor:
         enc = agent.actor_encoder
         if not isinstance(enc, HistoryEncoder):
             raise NotImplementedError(f"fused engine: unsupported encoder {type(enc).__name__}")
-        self.names = {id(p): n for n, p in zip(actor_params(agent), _unique_actor_parameters(agent))}
+        self.names = {id(p): n for n, p in zip(actor_params(agent),
+                                                _unique_actor_parameters(agent))}
         self.offsets = _flat_offsets(actor_params(agent))
         self.num_params = sum(b - a for a, b in self.offsets.values())
         if not isinstance(enc.phi_a, DiscreteEncoder):
@@ -257,19 +268,20 @@ class _FusedActor:
 
     def _linear_grads(self, out: torch.Tensor, w_name: str, b_name: str | None,
                       d: torch.Tensor, inp: torch.Tensor, episodes: list[tuple[int, int, int]],
-                      time_major: bool) -> None:
+                      padded: bool) -> None:
         """Per-episode grads of y = x W^T + b from output cotangents ``d`` and inputs ``inp``.
 
-        ``episodes`` lists (output row, start, length). Packed rows (``time_major=False``): d is
-        (E, n, out), inp (n, in), episode rows start .. start + length. Padded
-        (``time_major=True``): d is (E, b, T, out), inp (b, T, in), ``start`` is the row in b.
+        ``episodes`` lists (output row, start, length). Packed rows (``padded=False``): d is
+        (E, n, out), inp (n, in), the episode's steps are rows start .. start + length - 1.
+        Padded (``padded=True``): d is (E, b, T, out), inp (b, T, in), ``start`` is the
+        episode's index in b and its steps are 0 .. length - 1.
         The sum over the episode's steps happens inside one matmul per episode.
         """
         E, o, i = d.shape[0], d.shape[-1], inp.shape[-1]
         w_view = self._view(out, w_name, (o, i))
         b_view = None if b_name is None else self._view(out, b_name, (o,))
         for row, start, length in episodes:
-            if time_major:
+            if padded:
                 d_ep, x_ep = d[:, start, :length], inp[start, :length]
             else:
                 d_ep, x_ep = d[:, start: start + length], inp[start: start + length]
@@ -361,7 +373,7 @@ class _FusedActor:
         del onehot, probs
         for i in range(len(self.layers) - 1, -1, -1):
             W, _, w_name, b_name = self.layers[i]
-            self._linear_grads(out, w_name, b_name, d, acts[i], packed, time_major=False)
+            self._linear_grads(out, w_name, b_name, d, acts[i], packed, padded=False)
             d = torch.matmul(d, W, out=ws.get(f"d{i}", (E, d.shape[1], W.shape[1]), dtype))
             if i > 0:
                 d.mul_(acts[i] > 0)
@@ -386,9 +398,9 @@ class _FusedActor:
             carry[:, :m] = torch.matmul(gh_t, w_hh).addcmul_(dh, z_all[:m, t])
         del dfeat, carry
         name_ih, name_hh, name_bih, name_bhh = self.gru_names
-        padded = [(row, k, L) for k, (row, L) in enumerate(zip(rows, Ls))]
-        self._linear_grads(out, name_ih, name_bih, dgi, x, padded, time_major=True)
-        self._linear_grads(out, name_hh, name_bhh, dgh, h_prev, padded, time_major=True)
+        by_row = [(row, k, L) for k, (row, L) in enumerate(zip(rows, Ls))]
+        self._linear_grads(out, name_ih, name_bih, dgi, x, by_row, padded=True)
+        self._linear_grads(out, name_hh, name_bhh, dgh, h_prev, by_row, padded=True)
         del dgh
         if self.emb_a is not None or self.emb_o is not None:
             dgi_real = dgi[:, valid]  # (E, n, 3H)
@@ -494,22 +506,27 @@ def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tens
     trimmed to its own longest episode; no parameter's ``.grad`` is touched.
     """
     dtype = next(agent.policy.parameters()).dtype
-    w_all = _masked_weights(batch, weights, dtype)
+    w_all = _masked_weights(batch, weights, dtype)  # arguments are checked here, not lazily
     E, B, _ = w_all.shape
     if chunk is None:
         chunk = default_chunk(agent, batch, E, memory_bytes)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     if method == "fused":
-        engine = _FusedActor(agent, reuse_output=reuse_buffer)
-        compute = engine.gradients
+        compute = _FusedActor(agent, reuse_output=reuse_buffer).gradients
     elif method == "vmap":
         def compute(sub: EpisodeBatch, w: torch.Tensor) -> torch.Tensor:
             return _vmap_gradients(agent, sub, w)
     else:
         raise ValueError(f"unknown method {method!r}; valid: fused, vmap")
-    for start in range(0, B, chunk):
-        stop = min(B, start + chunk)
+    return _chunks(batch, w_all, chunk, compute)
+
+
+def _chunks(batch: EpisodeBatch, w_all: torch.Tensor, chunk: int,
+            compute: Callable[[EpisodeBatch, torch.Tensor], torch.Tensor]
+            ) -> Iterator[torch.Tensor]:
+    for start in range(0, batch.batch_size, chunk):
+        stop = min(batch.batch_size, start + chunk)
         sub = batch.select(slice(start, stop))
         with torch.no_grad():
             yield compute(sub, w_all[:, start:stop, : sub.horizon])
@@ -650,7 +667,7 @@ def minibatch_means(grad_chunks: Iterable[torch.Tensor],
 
 
 class Sink(Protocol):
-    """Anything that takes a chunk of draws (k, P), e.g. :class:`gradvar.stats.StreamingEstimates`."""
+    """Takes a chunk of draws (k, P), like :class:`gradvar.stats.StreamingEstimates`."""
 
     def add(self, draws: torch.Tensor) -> None: ...
 
@@ -659,7 +676,7 @@ SinkLike = Union[Sink, Callable[[torch.Tensor], None]]
 
 
 class StreamResult(NamedTuple):
-    """What :func:`minibatch_estimates` consumed: episodes seen, draws and dropped episodes per M."""
+    """What :func:`minibatch_estimates` consumed: episodes, and draws and dropped episodes per M."""
 
     num_episodes: int
     num_draws: dict[int, int]

@@ -211,10 +211,11 @@ def test_chunk_size_does_not_change_results(tabular, tabular_naive):
     w, _ = tabular_naive
     base = _engine(agent, batch, w, chunk=batch.batch_size)
     for chunk in (1, 4, 11, None):
-        assert torch.allclose(_engine(agent, batch, w, chunk=chunk), base, rtol=1e-5, atol=1e-7)
+        # the same up to float32 rounding (a chunk's horizon and order change the summation)
+        assert _rel_err(_engine(agent, batch, w, chunk=chunk), base) < 1e-6
     reused = torch.cat([g.clone() for g in per_episode_gradients(agent, batch, w, chunk=4,
                                                                  reuse_buffer=True)], dim=1)
-    assert torch.allclose(reused, base, rtol=1e-5, atol=1e-7)
+    assert _rel_err(reused, base) < 1e-6
     shapes = [tuple(g.shape) for g in per_episode_gradients(agent, batch, w, chunk=7)]
     P = num_params(agent)
     assert shapes == [(3, 7, P), (3, 7, P), (3, 4, P)]
@@ -223,7 +224,10 @@ def test_chunk_size_does_not_change_results(tabular, tabular_naive):
 def test_default_chunk_respects_memory():
     agent, batch = _bank("heavenhell-3", caps=(6,), n=4)
     P = num_params(agent)
-    assert default_chunk(agent, batch, 6, memory_bytes=6 * 3 * P * 4 * 2) in (1, 2, 3)
+    budget = 6 * 3 * P * 4  # the yielded gradients of 3 episodes, E = 6, float32
+    chunk = default_chunk(agent, batch, 6, memory_bytes=budget)
+    assert 1 <= chunk < 3  # the activation buffers need room too
+    assert 6 * chunk * P * 4 <= budget
     assert default_chunk(agent, batch, 6, memory_bytes=1) == 1
     assert default_chunk(agent, batch, 6, memory_bytes=10**12) == batch.batch_size
 
@@ -231,9 +235,9 @@ def test_default_chunk_respects_memory():
 def test_weight_shape_is_checked(tabular):
     agent, batch = tabular
     with pytest.raises(ValueError, match="weights must have shape"):
-        next(per_episode_gradients(agent, batch, torch.zeros(2, batch.batch_size, 3)))
+        per_episode_gradients(agent, batch, torch.zeros(2, batch.batch_size, 3))
     with pytest.raises(ValueError, match="unknown method"):
-        next(per_episode_gradients(agent, batch, _weights(batch), method="magic"))
+        per_episode_gradients(agent, batch, _weights(batch), method="magic")
 
 
 # --- minibatch draws ----------------------------------------------------------------------

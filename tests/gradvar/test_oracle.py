@@ -114,8 +114,17 @@ def check_masked(values: OracleValues, batch) -> None:
 # --- (a) exactness by enumeration ----------------------------------------------------------------
 
 
+#: About 100 estimates per check, from a few hundred rollouts of skewed discrete returns: 4.5 SE
+#: keeps chance failures rare (any seed, any network init) while every bug tried fails by far.
+Z_MAX = 4.5
+
+
 class Enumerator:
-    """Exact Qtilde / Vtilde of the frozen GRU policy by enumerating all futures up to the cap."""
+    """Exact Qtilde / Vtilde of the frozen GRU policy by enumerating all futures up to the cap.
+
+    Each value comes with the second moment of the return, so the test knows the exact standard
+    error of an n-rollout mean (sample SEs are 0 when a rare outcome never shows up).
+    """
 
     def __init__(self, model: envs.TabularModel, agent, gamma: float, cap: int):
         self.T = model.dense_transitions()  # (A, S, S)
@@ -124,27 +133,48 @@ class Enumerator:
         self.reset = model.reset  # (A, S)
         self.agent, self.gamma, self.cap = agent, gamma, cap
 
-    def q(self, s: int, t: int, h: torch.Tensor, a: int) -> float:
-        """Take ``a`` in ``s`` after ``t`` steps with memory ``h`` (holding o_t), then follow pi."""
-        total = 0.0
+    def q(self, s: int, t: int, h: torch.Tensor, a: int) -> tuple[float, float]:
+        """E[G], E[G^2]: take ``a`` in ``s`` after ``t`` steps with memory ``h``, then follow pi."""
+        m1 = m2 = 0.0
         ends = bool(self.reset[a, s]) or t + 1 >= self.cap
+        g = self.gamma
         for s2 in np.flatnonzero(self.T[a, s]):
             for o in np.flatnonzero(self.O[a, s2]):
                 p = self.T[a, s, s2] * self.O[a, s2, o]
                 r = float(self.R[a, s, s2, o])
-                future = 0.0
+                f1 = f2 = 0.0
                 if not ends:
                     logits, h2 = self.agent.policy_step(
                         torch.tensor([a]), torch.tensor([int(o)]),
                         torch.tensor([r], dtype=torch.float32), h)
                     pi = torch.softmax(logits, -1)[0].double().numpy()
-                    future = sum(pi[a2] * self.q(int(s2), t + 1, h2, a2) for a2 in range(len(pi)))
-                total += p * (r + self.gamma * future)
-        return total
+                    for a2 in range(len(pi)):
+                        n1, n2 = self.q(int(s2), t + 1, h2, a2)
+                        f1, f2 = f1 + pi[a2] * n1, f2 + pi[a2] * n2
+                m1 += p * (r + g * f1)
+                m2 += p * (r * r + 2 * g * r * f1 + g * g * f2)
+        return m1, m2
 
-    def v(self, s: int, t: int, h: torch.Tensor) -> float:
+    def v(self, s: int, t: int, h: torch.Tensor) -> tuple[float, float]:
         pi = torch.softmax(self.agent.policy(h), -1)[0].double().numpy()
-        return sum(pi[a] * self.q(s, t, h, a) for a in range(len(pi)))
+        moments = np.array([self.q(s, t, h, a) for a in range(len(pi))])
+        return tuple(pi @ moments)
+
+
+def exact_values(enum: Enumerator, values: OracleValues, features: torch.Tensor, batch):
+    """Exact (Qtilde, Var) and (Vtilde, Var) of a single return at every point of ``values``."""
+    out = {"q": [], "v": []}
+    with torch.no_grad():
+        for i, t, s in zip(values.points.episode.tolist(), values.points.step.tolist(),
+                           values.points.support_index.tolist()):
+            h = features[i, t][None]
+            out["q"].append(enum.q(s, t, h, int(batch.actions[i, t])))
+            out["v"].append(enum.v(s, t, h))
+    result = []
+    for key in ("q", "v"):
+        m = np.array(out[key])
+        result.append((m[:, 0], np.maximum(m[:, 1] - m[:, 0] ** 2, 0.0)))
+    return result
 
 
 @pytest.fixture(scope="module")
@@ -164,35 +194,32 @@ def tiger(tmp_path_factory):
     gamma = 0.9
     enum = Enumerator(envs.load_pomdp(path), loaded.agent, gamma, cap)
     features = loaded.agent.features(batch)
-    with torch.no_grad():
-        def exact(values: OracleValues) -> tuple[np.ndarray, np.ndarray]:
-            pts = values.points
-            q, v = [], []
-            for i, t, s in zip(pts.episode.tolist(), pts.step.tolist(),
-                               pts.support_index.tolist()):
-                h = features[i, t][None]
-                q.append(enum.q(s, t, h, int(batch.actions[i, t])))
-                v.append(enum.v(s, t, h))
-            return np.array(q), np.array(v)
-
-        yield loaded, batch, gamma, exact
+    return loaded, batch, gamma, lambda values: exact_values(enum, values, features, batch)
 
 
 def test_mc_values_match_exact_enumeration(tiger):
     loaded, batch, gamma, exact = tiger
-    values = oracle_values(loaded, batch, num_rollouts=400, seed=11, gamma=gamma, chunk=1000)
-    assert values.gamma == gamma and values.num_rollouts == 400
+    R = 400
+    values = oracle_values(loaded, batch, num_rollouts=R, seed=11, gamma=gamma, chunk=1000)
+    assert values.gamma == gamma and values.num_rollouts == R
     pts = values.points
     # Both tiger states are possible at every step (noisy observations): 2 points per step.
     assert pts.num_points == 2 * batch.num_steps
-    q_exact, v_exact = exact(values)
-    for mc, se, ex in ((pts.q, pts.q_se, q_exact), (pts.v, pts.v_se, v_exact)):
+    (q_exact, q_var), (v_exact, v_var) = exact(values)
+    for mc, se, ex, var in ((pts.q, pts.q_se, q_exact, q_var), (pts.v, pts.v_se, v_exact, v_var)):
         mc, se = mc.numpy(), se.numpy()
+        exact_se = np.sqrt(var / R)
         err = np.abs(mc - ex)
-        assert (err <= 4 * se + 1e-6).all(), np.c_[mc, ex, se][err > 4 * se + 1e-6]
-        random = se > 0
-        z2 = ((mc - ex)[random] / se[random]) ** 2
-        assert random.sum() > 20 and 0.4 < z2.mean() < 2.0  # the SEs are the right size
+        # Every estimate within Z_MAX exact standard errors (1e-9: float noise of deterministic
+        # returns) ...
+        bad = err > Z_MAX * exact_se + 1e-9
+        assert not bad.any(), np.c_[mc, ex, exact_se][bad]
+        # ... and the reported standard errors are the right size.
+        random = exact_se > 1e-3
+        assert random.sum() > 20
+        assert 0.5 < np.mean(((mc - ex)[random] / exact_se[random]) ** 2) < 1.6
+        # (On average: a single sample SE is poor when a rare outcome never shows up.)
+        assert 0.8 < np.mean(se[random] ** 2) / np.mean(exact_se[random] ** 2) < 1.25
     # The weights are the exact beliefs (our own Bayes filter along each episode) ...
     model = envs.load_pomdp(loaded.config.env)
     exact_belief = np.zeros((batch.batch_size, batch.horizon, model.num_states))
@@ -202,15 +229,15 @@ def test_mc_values_match_exact_enumeration(tiger):
             if t > 0:
                 b = model.belief_update(b, int(batch.actions[i, t - 1]), int(batch.obs[i, t]))
             exact_belief[i, t] = b
-    w = pts.weight.numpy()
-    np.testing.assert_allclose(w, exact_belief[pts.episode, pts.step, pts.support_index],
-                               rtol=1e-6)
-    # ... and the history values the belief averages of the exact state values.
     w = exact_belief[pts.episode, pts.step, pts.support_index]
-    q_hist = np.zeros(batch.batch_size * batch.horizon)
-    np.add.at(q_hist, (pts.episode * batch.horizon + pts.step).numpy(), w * q_exact)
-    q_hist = q_hist.reshape(batch.batch_size, batch.horizon)
-    assert (np.abs(values.q_hist.numpy() - q_hist) <= 4 * values.q_hist_se.numpy() + 1e-6).all()
+    np.testing.assert_allclose(pts.weight.numpy(), w, rtol=1e-6)
+    # ... and the history values are the belief averages of the exact state values.
+    flat = (pts.episode * batch.horizon + pts.step).numpy()
+    q_hist, q_hist_var = np.zeros(batch.batch_size * batch.horizon), np.zeros(flat.max() + 1)
+    np.add.at(q_hist, flat, w * q_exact)
+    np.add.at(q_hist_var, flat, w**2 * q_var / R)
+    err = np.abs(values.q_hist.numpy().reshape(-1) - q_hist)[: flat.max() + 1]
+    assert (err <= Z_MAX * np.sqrt(q_hist_var) + 1e-6).all()  # 1e-6: float32 beliefs
     # The state values are those at the bank's true state.
     true = pts.is_true.numpy()
     assert true.sum() == batch.num_steps
@@ -227,10 +254,12 @@ def test_mc_error_shrinks_with_rollouts(tiger):
     errors, ses = [], []
     for rollouts in (16, 256):
         values = oracle_values(loaded, batch, num_rollouts=rollouts, seed=2, gamma=gamma)
-        q_exact, v_exact = exact(values)
+        (q_exact, q_var), (v_exact, v_var) = exact(values)
         pts = values.points
         err = np.r_[pts.q.numpy() - q_exact, pts.v.numpy() - v_exact]
         errors.append(np.sqrt(np.mean(err**2)))
+        expected = np.sqrt(np.mean(np.r_[q_var, v_var]) / rollouts)
+        assert 0.6 < errors[-1] / expected < 1.5  # the RMS error is the MC error, nothing else
         ses.append(np.sqrt(np.mean(np.r_[pts.q_se.numpy(), pts.v_se.numpy()] ** 2)))
     # 16x the rollouts: the error and the standard errors shrink about 4x.
     assert errors[1] < 0.5 * errors[0]

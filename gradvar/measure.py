@@ -1,0 +1,372 @@
+"""The measurement: for frozen checkpoints, every estimator's minibatch gradients against a
+reference, the variance decomposition and the verdict.
+
+Per checkpoint:
+1. critics: V(h), V(h, s), V(s) fitted afresh on the same on-policy data with the same budget
+   (default), or the run's own critic and shadow critic;
+2. a reference bank (``ref_episodes``, disjoint from everything else) gives g_ref, the mean of an
+   unbiased estimator (``ref_estimator``), and its split-half cosine;
+3. a measurement bank (``draws`` x the largest minibatch), sampled with exact beliefs, gets
+   oracle values (Monte-Carlo continuations from set states) and critic values;
+4. one pass of the batched gradient engine streams per-unit gradients of every estimator into
+   minibatch draws for every M and into streaming statistics (no N x P matrix is stored).
+The unit is the episode (the i.i.d. unit) or, with ``unit="transitions"``, single transitions
+drawn uniformly from the bank (the paper's formula; g_ref is then the per-transition mean).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pandas as pd
+import torch
+
+import agents
+from agents import LoadedAgent
+from agents.checkpoint import atomic_write_parquet, atomic_write_text
+from agents.critics import Critic
+from agents.rollout import EpisodeBatch
+from agents.train import package_version
+from gradvar.critic_fit import CriticFit, fit_critics
+from gradvar.estimators import (AUXILIARY, ESTIMATORS, UNBIASED, WeightInputs, needed_critics,
+                                needs_oracle, weights)
+from gradvar.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
+from gradvar.oracle import oracle_values
+from gradvar.stats import StreamingEstimates, bootstrap_ci, paired_difference, paired_ratio
+from gradvar.verdict import verdict
+
+UNITS = ("episodes", "transitions")
+
+
+class MeasureError(ValueError):
+    """A measurement request that cannot be carried out as asked."""
+
+
+@dataclass
+class MeasureConfig:
+    """Everything that defines a measurement (written to ``config.json`` beside the results)."""
+
+    batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16)
+    """Minibatch sizes M (units per estimate), a log grid."""
+    draws: int = 64
+    """Minibatch draws at the largest M (the bank holds draws x max M units)."""
+    ref_episodes: int | None = None
+    """Episodes of the reference bank; default 100 x the largest minibatch (in episodes)."""
+    ref_estimator: str = "mc"
+    """The unbiased estimator whose bank mean is g_ref."""
+    unit: str = "episodes"
+    """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula)."""
+    estimators: tuple[str, ...] = ESTIMATORS
+    """Estimators to measure (see gradvar.estimators)."""
+    form: str = "q"
+    """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
+    q_estimator: str | None = None
+    """Q estimator of the learned critics' weights; None: the run's."""
+    critics: str = "fitted"
+    """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
+    fit: CriticFit = field(default_factory=CriticFit)
+    """Budget of the fitted critics."""
+    oracle_rollouts: int = 8
+    """Monte-Carlo rollouts per (step, candidate state) for the oracle values."""
+    n_boot: int = 1000
+    """Bootstrap resamples per confidence interval."""
+    confidence: float = 0.95
+    """Level of every confidence interval."""
+    seed: int = 0
+    """Seeds every bank, rollout, fit and bootstrap."""
+
+    def validate(self) -> "MeasureConfig":
+        known = ESTIMATORS
+        bad = [e for e in self.estimators if e not in known]
+        if bad:
+            raise MeasureError(f"unknown estimator(s) {bad}; valid: {', '.join(known)}")
+        if self.ref_estimator not in UNBIASED:
+            raise MeasureError(f"ref_estimator must be unbiased: one of {', '.join(UNBIASED)}")
+        if self.unit not in UNITS:
+            raise MeasureError(f"unknown unit {self.unit!r}; valid: {', '.join(UNITS)}")
+        if self.form not in ("q", "advantage"):
+            raise MeasureError(f"unknown form {self.form!r}; valid: q, advantage")
+        if self.critics not in ("fitted", "run"):
+            raise MeasureError(f"unknown critics {self.critics!r}; valid: fitted, run")
+        sizes = list(self.batch_sizes)
+        if not sizes or any(int(m) < 1 for m in sizes) or len(set(sizes)) != len(sizes):
+            raise MeasureError(f"batch sizes must be distinct integers >= 1, got {sizes}")
+        if self.draws < 4:
+            raise MeasureError(f"draws must be >= 4 (pairs for the CIs), got {self.draws}")
+        if self.oracle_rollouts < 1:
+            raise MeasureError("oracle_rollouts must be >= 1")
+        return self
+
+    @property
+    def max_batch(self) -> int:
+        return max(self.batch_sizes)
+
+
+def _critic_values(critics: dict[str, Critic], batch: EpisodeBatch) -> dict[str, torch.Tensor]:
+    with torch.no_grad():
+        return {k: c(batch).double() for k, c in critics.items()}
+
+
+def _run_critics(loaded: LoadedAgent, kinds: tuple[str, ...]) -> dict[str, Critic]:
+    found = {}
+    for kind in kinds:
+        hit = loaded.agent.critic_of_kind(kind)
+        if hit is None:
+            raise MeasureError(
+                f"the run ({loaded.config.agent}) has no critic of kind {kind!r}; train with "
+                "--shadow-critic, drop the estimators that need it, or use critics=fitted")
+        which, crit = hit
+        shared = crit.history is None and "h" in kind
+        found[kind] = _SharedFeatures(loaded.agent, which) if shared else crit
+    return found
+
+
+class _SharedFeatures(torch.nn.Module):
+    """A run critic that reads the actor's shared encoder, callable on a batch alone."""
+
+    def __init__(self, agent, which: str):
+        super().__init__()
+        self.agent, self.which = agent, which
+
+    def forward(self, batch: EpisodeBatch) -> torch.Tensor:
+        return self.agent.values(batch, self.which)
+
+
+def _transition_stream(agent, bank: EpisodeBatch, w: torch.Tensor, order: np.ndarray,
+                       block: int = 256) -> Iterator[torch.Tensor]:
+    """Per-transition gradients (E, b, P) in the shuffled transition ``order``."""
+    episode = np.repeat(np.arange(bank.batch_size), bank.lengths.numpy())
+    step = np.concatenate([np.arange(n) for n in bank.lengths.numpy()])
+    for start in range(0, len(order), block):
+        idx = order[start: start + block]
+        ep, t = torch.from_numpy(episode[idx]), torch.from_numpy(step[idx])
+        sub = bank.select(ep)
+        one_hot = torch.zeros(w.shape[0], len(idx), sub.horizon)
+        one_hot[:, torch.arange(len(idx)), t] = w[:, ep, t]
+        yield from per_episode_gradients(agent, sub, one_hot)
+
+
+def _strip_states(batch: EpisodeBatch) -> EpisodeBatch:
+    """The bank without states and beliefs (the score function needs neither)."""
+    return replace(batch, states=torch.zeros(batch.states.shape[:2]), beliefs=None)
+
+
+def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
+    """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict."""
+    mc.validate()
+    cfg = loaded.config
+    agent = loaded.agent
+    names = tuple(mc.estimators)
+    if needs_oracle(names):
+        names += tuple(a for a in AUXILIARY if a in ("diff-oracle", "state-sampling"))
+    kinds = needed_critics(names)
+    for est, kind in (("hopg", "h"), ("shpg", "hs")):
+        if est in mc.estimators and "hopg-oracle" in mc.estimators:
+            names += (f"{est}-critic-error",)
+    seeds = np.random.SeedSequence([mc.seed, loaded.env_steps]).generate_state(4)
+    fit_seed, ref_seed, bank_seed, roll_seed = (int(s) for s in seeds)
+
+    critics = (fit_critics(loaded, kinds, mc.fit, fit_seed) if mc.critics == "fitted"
+               else _run_critics(loaded, kinds))
+    q_est = mc.q_estimator or cfg.q_estimator
+
+    def inputs(bank: EpisodeBatch, oracle=None) -> WeightInputs:
+        return WeightInputs(bank, cfg.gamma, _critic_values(critics, bank), oracle, q_est,
+                            cfg.td_n, cfg.td_lambda)
+
+    # reference gradient on its own bank
+    ref_n = mc.ref_episodes or 100 * mc.max_batch
+    ref_bank = loaded.sample(ref_n, seed=ref_seed, belief=needs_oracle((mc.ref_estimator,)))
+    ref_oracle = (oracle_values(loaded, ref_bank, mc.oracle_rollouts, roll_seed + 1)
+                  if needs_oracle((mc.ref_estimator,)) else None)
+    ref_w = weights((mc.ref_estimator,), inputs(ref_bank, ref_oracle), mc.form)
+    ref = mean_gradient(agent, _strip_states(ref_bank), ref_w)
+    g_ref = ref.mean[0].double()
+    split_half = ref.split_half_cosines()[0]
+    if mc.unit == "transitions":
+        g_ref = g_ref * ref_n / ref_bank.num_steps  # the per-transition mean
+
+    # measurement bank
+    if mc.unit == "episodes":
+        bank_n = mc.draws * mc.max_batch
+    else:  # enough episodes for draws x max M transitions
+        mean_len = max(ref_bank.num_steps / ref_n, 1.0)
+        bank_n = int(math.ceil(mc.draws * mc.max_batch / mean_len * 1.1)) + 2
+    bank = loaded.sample(bank_n, seed=bank_seed, belief=needs_oracle(names))
+    oracle = (oracle_values(loaded, bank, mc.oracle_rollouts, roll_seed)
+              if needs_oracle(names) else None)
+    w = weights(names, inputs(bank, oracle), mc.form)
+    bare = _strip_states(bank)
+    if mc.unit == "episodes":
+        stream = per_episode_gradients(agent, bare, w)
+        units = bank_n
+    else:
+        order = np.random.default_rng(bank_seed).permutation(bank.num_steps)
+        units = (bank.num_steps // mc.max_batch) * mc.max_batch
+        stream = _transition_stream(agent, bare, w, order[:units])
+    sinks = {}
+    for e in names:
+        for m in mc.batch_sizes:
+            if e in AUXILIARY and m != 1:
+                continue
+            sinks[(e, m)] = StreamingEstimates(g_ref, m)
+    minibatch_estimates(stream, list(mc.batch_sizes), sinks, estimators=names)
+
+    # the reference's own noise, from its estimator's per-unit variance on the measurement bank
+    if (mc.ref_estimator, 1) in sinks:
+        ref_units = ref_n if mc.unit == "episodes" else ref_bank.num_steps
+        ref_noise = sinks[(mc.ref_estimator, 1)].trace_cov / ref_units
+        for s in sinks.values():
+            s.ref_trace_cov = ref_noise
+
+    steps = loaded.env_steps
+    rows, draw_rows = [], []
+    for (e, m), s in sinks.items():
+        if e in AUXILIARY:
+            continue
+        summ = s.summary(confidence=mc.confidence, n_boot=mc.n_boot, seed=mc.seed)
+        rows.append({"checkpoint_steps": steps, "estimator": e, "batch_size": m,
+                     "unit": mc.unit, "form": mc.form, **summ,
+                     "ref_split_half_cos": split_half})
+        draw_rows.append(pd.DataFrame({
+            "checkpoint_steps": steps, "estimator": e, "batch_size": m,
+            "draw": np.arange(s.n_draws), "sq_norm": s.sq_norms,
+            "cos_ref": s.cos_ref_values, "rel_error": s.rel_error_values}))
+    summary = pd.DataFrame(rows)
+    decomposition = _decomposition(sinks, oracle, critics, bank, inputs(bank, oracle), mc, steps)
+    result = {
+        "summary": summary,
+        "estimates": pd.concat(draw_rows, ignore_index=True),
+        "decomposition": decomposition,
+        "meta": {"checkpoint_steps": steps, "checkpoint": str(loaded.path),
+                 "bank_episodes": bank_n, "bank_units": units, "ref_episodes": ref_n,
+                 "ref_split_half_cos": split_half, "ref_bank_too_small": split_half < 0.99,
+                 "mean_episode_length": bank.num_steps / bank_n,
+                 "bank_return_mean": float(bank.returns().mean()),
+                 "oracle_rollout_steps": oracle.rollout_steps if oracle is not None else 0},
+    }
+    result["verdict"] = verdict(sinks, result["meta"], decomposition, mc)
+    return result
+
+
+def _sq_mean_ci(sink: StreamingEstimates, mc: MeasureConfig) -> tuple[float, float, float]:
+    ci = bootstrap_ci(sink.sq_norms, confidence=mc.confidence, seed=mc.seed,
+                      n_resamples=mc.n_boot)
+    return ci.estimate, ci.lo, ci.hi
+
+
+def _decomposition(sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInputs,
+                   mc: MeasureConfig, steps: int) -> pd.DataFrame:
+    """Var[shpg-oracle] - Var[hopg-oracle] against its terms; critic errors."""
+    rows = []
+
+    def row(term: str, est: float, lo: float, hi: float, note: str) -> None:
+        rows.append({"checkpoint_steps": steps, "unit": mc.unit, "term": term,
+                     "value": est, "lo": lo, "hi": hi, "note": note})
+
+    if ("shpg-oracle", 1) in sinks and ("hopg-oracle", 1) in sinks:
+        gap = paired_difference(sinks[("shpg-oracle", 1)], sinks[("hopg-oracle", 1)],
+                                "trace_cov", confidence=mc.confidence, seed=mc.seed,
+                                n_boot=mc.n_boot)
+        row("oracle_variance_gap", gap["mean"], gap["lo"], gap["hi"],
+            "Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1)")
+        row("shpg_minus_hopg_sq", *_sq_mean_ci(sinks[("diff-oracle", 1)], mc),
+            "E||g_S - g_H||^2: the gap when the cross term vanishes (transitions)")
+        row("state_sampling_term", *_sq_mean_ci(sinks[("state-sampling", 1)], mc),
+            "E[||gamma^t grad log pi||^2 Var_{s|h} Qtilde] (exact per transition)"
+            if mc.unit == "transitions" else
+            "E||sum_t gamma^t grad log pi sqrt(Var_{s|h} Qtilde)||^2 (episode units: "
+            "not the gap; see shpg_minus_hopg_sq and the cross term)")
+        if mc.unit == "episodes":
+            d = rows[1]["value"]
+            row("cross_term", gap["mean"] - d, math.nan, math.nan,
+                "gap - E||g_S - g_H||^2 = 2 Cov(g_H, g_S - g_H): nonzero per episode because "
+                "later histories depend on s_t")
+    for est in ("hopg", "shpg"):
+        key = (f"{est}-critic-error", 1)
+        if key in sinks:
+            row(f"{est}_critic_error", *_sq_mean_ci(sinks[key], mc),
+                f"E||g_{est} - g_{est}-oracle||^2 per unit (learned critic vs oracle)")
+    if oracle is not None:
+        mask = bank.mask.bool()
+        targets = {"h": oracle.v_hist, "hs": oracle.v_state}
+        for kind, target in targets.items():
+            if kind in inputs.values:
+                err = (inputs.values[kind][:, : bank.horizon] - target)[mask].numpy()
+                ci = bootstrap_ci(err ** 2, confidence=mc.confidence, seed=mc.seed,
+                                  n_resamples=mc.n_boot)
+                row(f"critic_value_mse_{kind}", ci.estimate, ci.lo, ci.hi,
+                    f"mean (V_{kind} - oracle V)^2 over the bank's steps")
+    return pd.DataFrame(rows)
+
+
+def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
+    """Resolve ``final``, ``early,mid,final``, ``start`` or explicit env steps to files."""
+    kept = agents.list_checkpoints(run_dir)
+    if not kept:
+        raise MeasureError(f"{run_dir} has no kept checkpoints (checkpoints/step_*.pt)")
+    named = {"start": kept[0], "early": kept[min(1, len(kept) - 1)],
+             "mid": kept[len(kept) // 2], "final": kept[-1]}
+    out = []
+    for token in [t.strip() for t in which.split(",") if t.strip()]:
+        if token in named:
+            out.append(named[token][1])
+        elif token.isdigit():
+            match = [p for s, p in kept if s == int(token)]
+            if not match:
+                raise MeasureError(f"no checkpoint at {token} steps; kept: "
+                                   f"{', '.join(str(s) for s, _ in kept)}")
+            out.append(match[0])
+        else:
+            raise MeasureError(f"unknown checkpoint {token!r}; use start, early, mid, final "
+                               "or env steps")
+    return list(dict.fromkeys(out))
+
+
+#: Per-env defaults of `gradvar measure` (MeasureConfig changes, and the env steps of the
+#: short default training run), sized so the default command finishes in minutes on 2 cores.
+_ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
+    "cleaner": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 1,
+                 "fit": CriticFit(updates=40)}, 20_000),
+    "car-flag": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 2}, 50_000),
+    "shopping-6": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 4}, 50_000),
+}
+
+
+def defaults_for(env: str) -> tuple[MeasureConfig, int]:
+    """The default measurement config of an env, and its default training budget."""
+    changes, steps = _ENV_DEFAULTS.get(env, ({}, 50_000))
+    return MeasureConfig(**changes), steps
+
+
+def check_out(out: Path, force: bool) -> None:
+    """Refuse to overwrite finished results silently."""
+    if (Path(out) / "verdict.json").exists() and not force:
+        raise MeasureError(f"{out} already holds finished measurement results; choose another "
+                           "--out or pass --force")
+
+
+def measure(paths: list[Path], mc: MeasureConfig, out: Path, force: bool = False,
+            extra_config: dict | None = None) -> dict[str, Any]:
+    """Measure every checkpoint in ``paths`` and write the results into ``out``."""
+    mc.validate()
+    out = Path(out)
+    check_out(out, force)
+    loaded = [agents.load_file(p) for p in paths]
+    results = [measure_checkpoint(run, mc) for run in loaded]
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.json", json.dumps(
+        {"measure": asdict(mc), "checkpoints": [str(p) for p in paths],
+         "runs": [run.config.to_dict() for run in loaded],
+         "package_version": package_version(), **(extra_config or {})}, indent=2, default=str))
+    for name in ("summary", "estimates", "decomposition"):
+        atomic_write_parquet(out / f"{name}.parquet",
+                             pd.concat([r[name] for r in results], ignore_index=True))
+    verdicts = {"checkpoints": [{**r["meta"], **r["verdict"]} for r in results]}
+    atomic_write_text(out / "verdict.json", json.dumps(verdicts, indent=2, default=float))
+    return {"results": results, "verdict": verdicts}

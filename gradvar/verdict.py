@@ -1,0 +1,93 @@
+"""The decision rules and the plain-language statement, per checkpoint.
+
+Variance is compared by the paired ratio tr Cov[SHPG] / tr Cov[HOPG] at M = 1 (the per-unit
+variance: the ratio does not depend on M, and M = 1 has the most draws); alignment by the paired
+difference of the mean cosine to g_ref at the largest M. A comparison is decided only when its
+confidence interval excludes 1 (ratio) or 0 (difference).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pandas as pd
+
+from gradvar.stats import paired_difference, paired_ratio
+
+
+def _side(lo: float, hi: float, null: float) -> str:
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "undetermined"
+    if hi < null:
+        return "shpg"
+    if lo > null:
+        return "hopg"
+    return "tie"
+
+
+def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
+    m_max = max(mc.batch_sizes)
+    if (hopg, 1) not in sinks or (shpg, 1) not in sinks:
+        return None
+    ratio = paired_ratio(sinks[(shpg, 1)], sinks[(hopg, 1)], "trace_cov",
+                         confidence=mc.confidence, seed=mc.seed, n_boot=mc.n_boot)
+    cos = paired_difference(sinks[(shpg, m_max)], sinks[(hopg, m_max)], "cos_ref",
+                            confidence=mc.confidence, seed=mc.seed, n_boot=mc.n_boot)
+    lower_var = _side(ratio["lo"], ratio["hi"], 1.0)
+    # a difference SHPG - HOPG below 0 means HOPG has the higher cosine
+    swap = {"shpg": "hopg", "hopg": "shpg"}
+    side = _side(cos["lo"], cos["hi"], 0.0)
+    better_cos = swap.get(side, side)
+    return {"variance_ratio_shpg_over_hopg": ratio["mean"], "variance_ratio_lo": ratio["lo"],
+            "variance_ratio_hi": ratio["hi"], "lower_variance": lower_var,
+            "cos_ref_diff_shpg_minus_hopg": cos["mean"], "cos_ref_diff_lo": cos["lo"],
+            "cos_ref_diff_hi": cos["hi"], "cos_batch_size": m_max, "higher_cosine": better_cos}
+
+
+def _fmt(c: dict[str, Any]) -> str:
+    return (f"Var[SHPG]/Var[HOPG] = {c['variance_ratio_shpg_over_hopg']:.3g} "
+            f"(95% CI {c['variance_ratio_lo']:.3g}-{c['variance_ratio_hi']:.3g})")
+
+
+def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dict[str, Any]:
+    """Which estimator wins with learned and with oracle critics, and what that says of Sec. 3.3."""
+    learned = _compare(sinks, "hopg", "shpg", mc)
+    oracle = _compare(sinks, "hopg-oracle", "shpg-oracle", mc)
+    lines = []
+    if meta["ref_bank_too_small"]:
+        lines.append(f"WARNING: the reference bank is too small (split-half cosine "
+                     f"{meta['ref_split_half_cos']:.3f} < 0.99); cosines to g_ref are "
+                     "unreliable: raise --ref-episodes.")
+    if learned:
+        word = {"shpg": "SHPG has lower variance than HOPG",
+                "hopg": "HOPG has lower variance than SHPG",
+                "tie": "SHPG and HOPG variances do not differ significantly",
+                "undetermined": "the variance comparison is undetermined"}[learned["lower_variance"]]
+        lines.append(f"With learned critics, {word}: {_fmt(learned)}.")
+    if oracle:
+        word = {"shpg": "SHPG has LOWER variance than HOPG, which exact critics forbid: suspect "
+                        "Monte-Carlo noise in the oracle values or too few draws",
+                "hopg": "HOPG has lower variance than SHPG, as Rao-Blackwellisation requires",
+                "tie": "the two do not differ significantly (as when P(s|h) is nearly a point "
+                       "mass: the state-sampling term is small)",
+                "undetermined": "the comparison is undetermined"}[oracle["lower_variance"]]
+        lines.append(f"With oracle critics, {word}: {_fmt(oracle)}.")
+    holds = None
+    if learned and oracle:
+        if learned["lower_variance"] == "shpg" and oracle["lower_variance"] != "shpg":
+            holds = False
+            lines.append("Sec. 3.3's claim (SHPG has lower variance) holds here for learned "
+                         "critics, but its explanation does not: with exact critics SHPG is not "
+                         "lower, so the gain comes from how the critics learn (compare the "
+                         "critic-error terms), not from sampling (s, h) jointly.")
+        elif learned["lower_variance"] == "shpg":
+            holds = True
+            lines.append("SHPG is lower with learned and with oracle critics; the oracle result "
+                         "contradicts theory, so check the oracle's Monte-Carlo noise first.")
+        else:
+            holds = False
+            lines.append("Sec. 3.3's claim does not hold here: SHPG does not have lower variance "
+                         "than HOPG with learned critics.")
+    return {"learned": learned, "oracle": oracle, "sec33_explanation_holds": holds,
+            "statement": " ".join(lines)}
