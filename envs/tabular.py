@@ -318,10 +318,16 @@ class TabularModel:
         """Whether taking ``a`` in ``s`` ends the episode."""
         return bool(self.reset[a, s])
 
-    def belief_update(self, belief: np.ndarray, a: int, o: int) -> np.ndarray:
-        """Bayes filter: b'(s') proportional to O[a, s', o] * sum_s b(s) T[a][s, s']."""
+    def belief_update(self, belief: np.ndarray, a: int, o: int,
+                      continued: bool = True) -> np.ndarray:
+        """Bayes filter: b'(s') proportional to O[a, s', o] * sum_s b(s) c(s) T[a][s, s'].
+
+        ``continued=True`` (the episode goes on after ``a``) conditions on that: c(s) = 0 where
+        (s, a) ends the episode, 1 elsewhere; ``continued=False`` gives c = 1 (the plain filter).
+        """
         return self.belief_update_batch(np.asarray(belief, dtype=np.float64)[None],
-                                        np.array([a]), np.array([o]))[0]
+                                        np.array([a]), np.array([o]),
+                                        np.array([continued]))[0]
 
     # --- vectorised batch methods (arrays over copies) ----------------------------------------
 
@@ -353,12 +359,27 @@ class TabularModel:
         return self.reset[np.asarray(actions, dtype=np.int64), np.asarray(states, dtype=np.int64)]
 
     def belief_update_batch(self, beliefs: np.ndarray, actions: np.ndarray,
-                            observations: np.ndarray) -> np.ndarray:
+                            observations: np.ndarray,
+                            continued: np.ndarray | None = None) -> np.ndarray:
         """The Bayes filter applied to every row of ``beliefs`` (N, S); returns a new (N, S) array.
 
+        ``continued`` (bool (N,), default all True) marks the copies whose episode went on after
+        the action: their prior mass on states where the action ends the episode is dropped
+        (that the episode continued is evidence too, e.g. a failed buy in Shopping).
         Raises ValueError naming the copies whose observation has zero probability.
         """
         beliefs = np.asarray(beliefs, dtype=np.float64)
+        actions_ = np.asarray(actions, dtype=np.int64)
+        keep = np.ones(len(beliefs), dtype=bool) if continued is None else np.asarray(continued)
+        if keep.any():
+            beliefs = beliefs.copy()
+            beliefs[keep] *= ~self.reset[actions_[keep]]
+            dead = np.flatnonzero(keep & (beliefs.sum(axis=1) <= 0.0))
+            if dead.size:
+                raise ValueError(
+                    f"action {self._a(actions_[dead[0]])} ends the episode in every state the "
+                    f"belief allows, so the episode cannot have continued ({dead.size} copies, "
+                    f"first {dead[:5].tolist()}); pass continued=False for a terminal step")
         actions = np.asarray(actions, dtype=np.int64)
         observations = np.asarray(observations, dtype=np.int64)
         posterior = np.empty_like(beliefs)
@@ -466,7 +487,8 @@ class TabularCore(BatchedCore):
         rewards = self.model.rewards(states, actions, next_states, obs)
         terminated = self.model.terminals(states, actions)
         if self._beliefs is not None:
-            self._beliefs = self.model.belief_update_batch(self._beliefs, actions, obs)
+            self._beliefs = self.model.belief_update_batch(self._beliefs, actions, obs,
+                                                           continued=~terminated)
         self._states = next_states
         self.obs = obs
         return rewards.astype(np.float64), terminated.astype(bool)

@@ -196,7 +196,10 @@ def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma
         if to_sample.size:
             actions[to_sample] = sample(agent.policy(h[torch.from_numpy(to_sample)]))
         running = np.flatnonzero(active & ~first)
-        if running.size:
+        if running.size == n:  # the common case: every copy mid-rollout, no gathers needed
+            logits, h = agent.policy_step(prev_a, obs, prev_r, h)
+            actions[:] = sample(logits)
+        elif running.size:
             idx = torch.from_numpy(running)
             logits, h_next = agent.policy_step(prev_a[idx], obs[idx], prev_r[idx], h[idx])
             h[idx] = h_next

@@ -154,15 +154,18 @@ def test_samplers_follow_the_probabilities():
 
 # --- the Bayes filter ---------------------------------------------------------------------
 
-def brute_force_belief(model: TabularModel, actions: list[int],
-                       observations: list[int]) -> np.ndarray:
-    """P(s_t | a_0, o_1, ..., a_{t-1}, o_t) by summing over every state sequence."""
+def brute_force_belief(model: TabularModel, actions: list[int], observations: list[int],
+                       continued: list[bool] | None = None) -> np.ndarray:
+    """P(s_t | a_0, o_1, ..., a_{t-1}, o_t, and which steps did not end the episode)
+    by summing over every state sequence."""
     T, O = model.dense_transitions(), model.O
+    continued = [True] * len(actions) if continued is None else continued
     weight = np.zeros(model.num_states)
     for path in itertools.product(range(model.num_states), repeat=len(actions) + 1):
         p = model.start[path[0]]
         for k, (a, o) in enumerate(zip(actions, observations)):
-            p *= T[a, path[k], path[k + 1]] * O[a, path[k + 1], o]
+            alive = 0.0 if continued[k] and model.terminal(path[k], a) else 1.0
+            p *= alive * T[a, path[k], path[k + 1]] * O[a, path[k + 1], o]
         weight[path[-1]] += p
     return weight / weight.sum()
 
@@ -175,20 +178,22 @@ def test_belief_filter_matches_enumeration(seed):
     rng = np.random.default_rng(seed)
     core.reset(np.ones(copies, dtype=bool), rng)
     np.testing.assert_array_equal(core.beliefs(), np.tile(model.start, (copies, 1)))
-    actions, observations = [], []
+    actions, observations, continued = [], [], []
     for _ in range(steps):
         a = rng.integers(0, 2, copies)
-        core.step(a, rng)
+        _, terminated = core.step(a, rng)
         actions.append(a)
         observations.append(core.obs.copy())
+        continued.append(~terminated)
         for n in range(copies):
             expected = brute_force_belief(model, [x[n] for x in actions],
-                                          [x[n] for x in observations])
+                                          [x[n] for x in observations],
+                                          [bool(x[n]) for x in continued])
             np.testing.assert_allclose(core.beliefs()[n], expected, rtol=1e-10, atol=1e-14)
-    last = [x[0] for x in actions], [x[0] for x in observations]
+    last = [x[0] for x in actions], [x[0] for x in observations], [bool(x[0]) for x in continued]
     b = model.start
-    for a, o in zip(*last):
-        b = model.belief_update(b, a, o)
+    for a, o, c in zip(*last):
+        b = model.belief_update(b, a, o, continued=c)
     np.testing.assert_allclose(b, brute_force_belief(model, *last), rtol=1e-10)
 
 
@@ -198,7 +203,10 @@ def test_belief_update_on_tiger_and_impossible_observations():
     np.testing.assert_allclose(b, [0.85, 0.15])
     b = tiger.belief_update(b, 0, 0)
     np.testing.assert_allclose(b, [0.85 ** 2, 0.15 ** 2] / np.sum([0.85 ** 2, 0.15 ** 2]))
-    np.testing.assert_allclose(tiger.belief_update(b, 1, 1), [0.5, 0.5])  # open: reset row
+    # open ends the episode: its reset row is the start distribution
+    np.testing.assert_allclose(tiger.belief_update(b, 1, 1, continued=False), [0.5, 0.5])
+    with pytest.raises(ValueError, match="ends the episode in every state"):
+        tiger.belief_update(b, 1, 1)
     hh = reference("heavenhell_3")
     with pytest.raises(ValueError,
                        match=r"observation 'left' has zero probability after action 'N'"):
@@ -328,3 +336,17 @@ def test_shopping_query_first_policy(source, n, mean, discounted):
     assert np.mean(lengths) == pytest.approx(n + 1)
     if discounted is not None:
         assert np.mean(discounted_returns) == pytest.approx(discounted, abs=5e-5)
+
+
+def test_belief_conditions_on_the_episode_continuing():
+    """A buy that does not end Shopping proves the item is elsewhere (the filter must use it)."""
+    from envs.generators import shopping
+
+    model = shopping(3)
+    buy = 5
+    b = model.belief_update(model.start, buy, 0)  # agent at (0, 0) observes its own cell
+    item_here = [s for s in range(model.num_states) if model.terminal(s, buy)]
+    assert b[item_here].sum() == 0.0
+    assert np.isclose(b.sum(), 1.0) and np.isclose(b.max(), 1 / 8)
+    plain = model.belief_update(model.start, buy, 0, continued=False)
+    assert plain[item_here].sum() > 0

@@ -1,0 +1,224 @@
+"""The science pinned against exact answers on small problems (measurement.md, last section)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+from agents import LoadedAgent, build_agent
+from agents.config import resolve
+from gradvar.estimators import WeightInputs, weights
+from gradvar.gradients import actor_params, per_episode_gradients, minibatch_estimates
+from gradvar.oracle import oracle_values
+from gradvar.stats import StreamingEstimates
+
+H = 3  # episode cap of the enumerated problems
+GAMMA = 0.9
+
+NOISY = """
+# a two-cell chain seen through a noisy sensor: moving costs now and pays later
+discount: 0.9
+values: reward
+states: ca cb
+actions: stay move
+observations: oa ob
+start: uniform
+T: stay identity
+T: move : ca : cb 1.0
+T: move : cb reset
+O: * : ca : oa 0.8
+O: * : ca : ob 0.2
+O: * : cb : oa 0.3
+O: * : cb : ob 0.7
+R: stay : ca : * : * 0.1
+R: move : ca : * : * -0.5
+R: move : cb : * : * 2
+"""
+
+REVEALING = """
+# an MDP written as a POMDP: every observation names the state
+discount: 0.9
+values: reward
+states: a b
+actions: stay move
+observations: oa ob
+start: a
+T: stay identity
+T: move : a : b 1.0
+T: move : b reset
+O: * : a : oa 1.0
+O: * : b : ob 1.0
+R: stay : a : * : * 0.5
+R: move : b : * : * 2
+R: move : a : * : * -0.2
+"""
+
+
+def frozen(tmp_path: Path, text: str, name: str, seed: int = 0) -> LoadedAgent:
+    path = tmp_path / f"{name}.pomdp"
+    path.write_text(text)
+    cfg = resolve(str(path), "asym-ac", dict(hidden_size=8, embed_size=4, head_sizes=(16,),
+                                             max_episode_steps=H, gamma=GAMMA, seed=seed))
+    torch.manual_seed(seed)
+    agent = build_agent(cfg)
+    agent.eval()
+    for p in agent.parameters():
+        p.requires_grad_(False)
+    return LoadedAgent(agent, cfg, 0, path)
+
+
+def exact_gradient(loaded: LoadedAgent) -> torch.Tensor:
+    """grad J by enumerating every history up to the cap with the Bayes-filter joint."""
+    model = envs.load_pomdp(loaded.config.env)
+    agent = loaded.agent
+    names = list(actor_params(agent))  # the engine's flat layout
+    params = dict(agent.named_parameters())
+    params = {n: params[n] for n in names}
+    S, A, O = model.num_states, model.num_actions, model.num_observations
+    for p in params.values():
+        p.requires_grad_(True)
+    r_bar = np.zeros((S, A))  # E[r | s, a]
+    for s in range(S):
+        for a in range(A):
+            for s2, pt in enumerate(model.transition(s, a)):
+                for o, po in enumerate(model.observation(a, s2)):
+                    r_bar[s, a] += pt * po * model.reward(s, a, s2, o)
+    J = torch.zeros(())
+    # a node: (previous actions, observations so far, alpha_t(s) = P(s_t, o_1..t | a), pi product)
+    nodes = [([A], [O], model.start.copy(), torch.ones(()))]
+    for t in range(H):
+        children = []
+        for prev_a, obs, alpha, pi_prod in nodes:
+            x = agent.actor_encoder(torch.tensor([prev_a]), torch.tensor([obs]),
+                                    torch.zeros(1, len(obs)))
+            pi = torch.softmax(agent.policy(x[0, -1]), -1)
+            for a in range(A):
+                J = J + GAMMA ** t * pi_prod * pi[a] * float(alpha @ r_bar[:, a])
+                alive = alpha * np.array([0.0 if model.terminal(s, a) else 1.0 for s in range(S)])
+                pred = np.array([sum(alive[s] * model.transition(s, a)[s2] for s in range(S))
+                                 for s2 in range(S)])
+                for o in range(O):
+                    nxt = pred * np.array([model.observation(a, s2)[o] for s2 in range(S)])
+                    if nxt.sum() > 0:
+                        children.append((prev_a + [a], obs + [o], nxt, pi_prod * pi[a]))
+        nodes = children
+    grads = torch.autograd.grad(J, list(params.values()))
+    for p in params.values():
+        p.requires_grad_(False)
+    return torch.cat([g.reshape(-1) for g in grads]).double()
+
+
+def stream(loaded, bank, names, inputs, sizes=(1,), g_ref=None, form="q"):
+    w = weights(names, inputs, form)
+    g_ref = torch.ones(sum(p.numel() for p in actor_params(loaded.agent).values())) \
+        if g_ref is None else g_ref
+    sinks = {(e, m): StreamingEstimates(g_ref, m) for e in names for m in sizes}
+    minibatch_estimates(per_episode_gradients(loaded.agent, bank, w), list(sizes), sinks,
+                        estimators=names)
+    return sinks
+
+
+@pytest.fixture(scope="module")
+def noisy(tmp_path_factory):
+    loaded = frozen(tmp_path_factory.mktemp("noisy"), NOISY, "noisy")
+    bank = loaded.sample(6000, seed=1, belief=True)
+    oracle = oracle_values(loaded, bank, num_rollouts=8, seed=2)
+    return loaded, bank, oracle
+
+
+def projections(loaded, bank, names, w, direction):
+    """Per-episode <g_i, d> for a unit direction d, for each weighting."""
+    sinks = {(e, 1): StreamingEstimates(direction, 1) for e in names}
+    minibatch_estimates(per_episode_gradients(loaded.agent, bank, w), [1], sinks,
+                        estimators=names)
+    return {e: s.cos_ref_values * np.sqrt(s.sq_norms) for (e, _), s in sinks.items()}
+
+
+def z_scores(loaded, bank, names, w, g, seed=0):
+    """z of the bank mean against the exact gradient, along g and two random directions."""
+    gen = torch.Generator().manual_seed(seed)
+    dirs = [g / g.norm()] + [torch.randn(g.shape, generator=gen, dtype=g.dtype)
+                             for _ in range(2)]
+    out = {e: [] for e in names}
+    for d in dirs:
+        d = d / d.norm()
+        proj = projections(loaded, bank, names, w, d)
+        for e in names:
+            p = proj[e]
+            out[e].append((p.mean() - float(g @ d)) / (p.std(ddof=1) / np.sqrt(len(p))))
+    return out
+
+
+def test_unbiased_estimators_match_the_enumerated_gradient(noisy):
+    loaded, bank, oracle = noisy
+    g = exact_gradient(loaded)
+    assert g.norm() > 0
+    inputs = WeightInputs(bank, GAMMA, {}, oracle)
+    names = ("mc", "hopg-oracle", "shpg-oracle")
+    for e, z in z_scores(loaded, bank, names, weights(names, inputs), g).items():
+        assert max(abs(v) for v in z) < 4, (e, z)
+    # the reference gradient (the bank mean) points along the exact one
+    sinks = stream(loaded, bank, ("hopg-oracle",), inputs, g_ref=g)
+    cos = float(sinks[("hopg-oracle", 1)].mean @ g) / (
+        float(sinks[("hopg-oracle", 1)].mean.norm()) * float(g.norm()))
+    assert cos > 0.5
+    # and the test can fail: the myopic weight psi_t = r_t (no future rewards) is biased
+    w_bad = (GAMMA ** torch.arange(bank.horizon) * bank.rewards * bank.mask)[None]
+    z_bad = z_scores(loaded, bank, ("mc",), w_bad, g)["mc"]
+    assert max(abs(v) for v in z_bad) > 4, z_bad
+
+
+def test_revealing_observations_make_oracle_hopg_equal_shpg(tmp_path):
+    loaded = frozen(tmp_path, REVEALING, "mdp")
+    bank = loaded.sample(200, seed=3, belief=True)
+    real = bank.mask.bool()
+    assert torch.all(bank.beliefs[:, :-1].max(-1).values[real] == 1.0)  # point masses
+    oracle = oracle_values(loaded, bank, num_rollouts=4, seed=4)
+    inputs = WeightInputs(bank, GAMMA, {}, oracle)
+    for form in ("q", "advantage"):
+        w = weights(("hopg-oracle", "shpg-oracle"), inputs, form)
+        grads = torch.cat(list(per_episode_gradients(loaded.agent, bank, w)), dim=1)
+        assert torch.equal(grads[0], grads[1])
+        assert grads[0].abs().sum() > 0
+
+
+def test_oracle_variance_gap_equals_the_state_sampling_term(noisy):
+    """Per transition, Var[shpg-oracle] - Var[hopg-oracle] = E[|score|^2 Var_{s|h} Qtilde]."""
+    loaded, bank, oracle = noisy
+    inputs = WeightInputs(bank, GAMMA, {}, oracle)
+    names = ("hopg-oracle", "shpg-oracle", "state-sampling")
+    w = weights(names, inputs)
+    # transitions as units: one transition's weight per pseudo-episode
+    ep = np.repeat(np.arange(bank.batch_size), bank.lengths.numpy())
+    t = np.concatenate([np.arange(n) for n in bank.lengths.numpy()])
+    sub = bank.select(torch.from_numpy(ep))
+    one = torch.zeros(len(names), len(ep), sub.horizon)
+    one[:, torch.arange(len(ep)), torch.from_numpy(t)] = w[:, torch.from_numpy(ep),
+                                                           torch.from_numpy(t)]
+    g_ref = torch.ones(sum(p.numel() for p in actor_params(loaded.agent).values()))
+    sinks = {(e, 1): StreamingEstimates(g_ref, 1) for e in names}
+    minibatch_estimates(per_episode_gradients(loaded.agent, sub, one), [1], sinks,
+                        estimators=names)
+    var_h, var_s = sinks[("hopg-oracle", 1)].trace_cov, sinks[("shpg-oracle", 1)].trace_cov
+    term = sinks[("state-sampling", 1)].sq_norms
+    gap = var_s - var_h
+    assert var_s > var_h > 0
+    se = term.std(ddof=1) / np.sqrt(len(term))
+    # the gap's own sampling error dominates; allow both
+    n = len(term)
+    diff_sq = sinks[("shpg-oracle", 1)].sq_norms - sinks[("hopg-oracle", 1)].sq_norms
+    se_gap = diff_sq.std(ddof=1) / np.sqrt(n)
+    assert abs(gap - term.mean()) < 4 * np.hypot(se, se_gap), (gap, term.mean(), se, se_gap)
+    assert term.mean() > 4 * se  # the term is really there
+
+
+def test_minibatch_variance_scales_as_one_over_m(noisy):
+    loaded, bank, oracle = noisy
+    inputs = WeightInputs(bank, GAMMA, {}, oracle)
+    sizes = (1, 2, 4, 8)
+    sinks = stream(loaded, bank, ("mc",), inputs, sizes=sizes)
+    per_unit = [sinks[("mc", m)].trace_cov * m for m in sizes]
+    assert max(per_unit) / min(per_unit) < 1.25, per_unit
+    assert sinks[("mc", 8)].trace_cov < 0.2 * sinks[("mc", 1)].trace_cov
