@@ -44,8 +44,9 @@ def package_version() -> str:
 class TrainHook(Protocol):
     """Something that observes every update (e.g. gradvar's gradient logger)."""
 
-    def after_update(self, learner: Learner, batch: EpisodeBatch, update: int,
-                     env_steps: int) -> None: ...
+    def before_update(self, learner: Learner, batch: EpisodeBatch, update: int,
+                      env_steps: int) -> None:
+        """See the batch and the agent just before the update that uses them."""
 
     def write(self, run_dir: Path) -> None:
         """Flush what was collected, atomically (called with every checkpoint)."""
@@ -231,9 +232,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
             counters.last_target_sync = counters.env_steps
         batch = sample_episodes(env, agent.policy_step, agent.initial_hidden(env.num_envs), gen)
         weight = entropy_weight(cfg, counters.env_steps)
-        metrics = update(learner, batch, cfg, weight)
         for hook in hooks:
-            hook.after_update(learner, batch, counters.update, counters.env_steps)
+            hook.before_update(learner, batch, counters.update, counters.env_steps)
+        metrics = update(learner, batch, cfg, weight)
         counters.env_steps += batch.num_steps
         counters.update += 1
         counters.episodes += batch.batch_size

@@ -24,20 +24,14 @@ the bank and are extrapolated by N / n (marked with ~). The engine's bank sum is
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-# Running this file puts benchmarks/ first on sys.path, where benchmarks/envs.py would shadow the
-# envs package.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+import torch
 
-import torch  # noqa: E402
-
-from agents.config import resolve  # noqa: E402
-from agents.rollout import sample_episodes  # noqa: E402
-from agents.train import build_agent, make_env  # noqa: E402
-from gradvar.gradients import (  # noqa: E402
+from agents.config import resolve
+from agents.rollout import sample_episodes
+from agents.train import build_agent, make_env
+from gradvar.gradients import (
     default_chunk,
     mean_gradient,
     naive_per_episode_gradients,

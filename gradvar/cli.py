@@ -35,6 +35,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tb")
+    p.add_argument("--log-gradients", action="store_true",
+                   help="log the HOPG and SHPG estimates of every update into "
+                        "<out>/gradients.parquet (implies --shadow-critic)")
+    p.add_argument("--log-gradients-every", type=int, metavar="K",
+                   help="with --log-gradients: every K updates also the cosines to a "
+                        "Monte-Carlo reference gradient (log_gradients_ref_every)")
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -46,10 +52,22 @@ def _train(args: argparse.Namespace) -> int:
         overrides["shadow_critic"] = True
     if args.tensorboard:
         overrides["tensorboard"] = True
+    if args.log_gradients:
+        overrides["log_gradients"] = True
+        overrides["shadow_critic"] = True
+    if args.log_gradients_every is not None:
+        overrides["log_gradients_ref_every"] = args.log_gradients_every
     cfg = resolve(args.env, args.agent, overrides, args.config)
     if args.reference:
         cfg = cfg.reference_quirks()
-    out = agents.train(cfg, args.out, resume=args.resume, force=args.force)
+    if args.log_gradients_every is not None and not cfg.log_gradients:
+        raise ConfigError("--log-gradients-every needs --log-gradients")
+    hooks = ()
+    if cfg.log_gradients:  # the flag, or log_gradients=true from --set / --config
+        from gradvar.training_log import GradientLogger
+
+        hooks = (GradientLogger(cfg),)
+    out = agents.train(cfg, args.out, resume=args.resume, force=args.force, hooks=hooks)
     print(f"run written to {out}")
     return 0
 

@@ -216,6 +216,7 @@ class StreamingEstimates:
             raise ValueError("give ref_trace_sigma and ref_num_episodes together, or neither")
         # Own float64 copy: the caller may reuse or mutate its buffer.
         self._g_ref = g_ref.detach().to(torch.float64).clone()
+        self._g_ref32 = self._g_ref.float()
         self._ref_sq = float(self._g_ref @ self._g_ref)
         if not (math.isfinite(self._ref_sq) and self._ref_sq > 0.0):
             raise ValueError("g_ref must be finite and nonzero (relative metrics divide by it)")
@@ -265,25 +266,29 @@ class StreamingEstimates:
             raise ValueError(f"draws must have shape (k, {self.dim}), got {tuple(draws.shape)}")
         if x.shape[0] == 0:
             return
-        # float64 before any reduction: sums over 10^5-10^6 float32 terms lose digits.
-        x = x.to(device=self._g_ref.device, dtype=torch.float64)
-        sq = torch.linalg.vector_norm(x, dim=1).square()
-        # NaN/inf anywhere in a draw reaches its squared norm (float32 values cannot
-        # overflow it in float64), so this replaces a separate pass over the chunk.
+        # Reductions run in the draws' own precision (float32 reductions over P are blocked, so
+        # accurate to ~1e-6 relative, far below sampling error, and a float64 copy of every
+        # draw cost 20x more); the running sum is accumulated in float64 chunk by chunk.
+        if x.dtype not in (torch.float32, torch.float64):
+            x = x.float()
+        x = x.to(device=self._g_ref.device)
+        g_ref = self._g_ref if x.dtype == torch.float64 else self._g_ref32
+        sq = torch.linalg.vector_norm(x, dim=1).square().double()
+        # NaN/inf anywhere in a draw reaches its squared norm, so this replaces a separate pass
         if not bool(torch.isfinite(sq).all()):
             raise ValueError("draws contain non-finite entries")
-        self._sum += x.sum(dim=0)
+        self._sum += x.sum(dim=0).double()
         self._draw_sq.append(_to_numpy(sq))
-        self._draw_ref_dot.append(_to_numpy(x @ self._g_ref))
+        self._draw_ref_dot.append(_to_numpy((x @ g_ref).double()))
         # Computed directly, not as ||g||^2 - 2<g,g_ref> + ||g_ref||^2, which cancels
         # catastrophically when g is close to g_ref (large M).
-        err_sq = torch.linalg.vector_norm(x - self._g_ref, dim=1).square()
+        err_sq = torch.linalg.vector_norm(x - g_ref, dim=1).square().double()
         self._draw_err_sq.append(_to_numpy(err_sq))
         self._n += x.shape[0]
 
         rest = x
         if self._carry is not None:
-            self._add_pairs(self._carry.unsqueeze(0), x[:1])
+            self._add_pairs(self._carry.to(x.dtype).unsqueeze(0), x[:1])
             self._carry = None
             rest = x[1:]
         n_pairs = rest.shape[0] // 2
@@ -293,9 +298,10 @@ class StreamingEstimates:
             self._carry = rest[-1].clone()
 
     def _add_pairs(self, a: torch.Tensor, b: torch.Tensor) -> None:
-        self._pair_dot.append(_to_numpy(torch.einsum("kp,kp->k", a, b)))
+        self._pair_dot.append(_to_numpy((a * b).sum(dim=1).double()))
         # Direct difference for the same cancellation reason as ||g - g_ref||^2.
-        self._pair_diff_sq.append(_to_numpy(torch.linalg.vector_norm(a - b, dim=1).square()))
+        self._pair_diff_sq.append(_to_numpy(torch.linalg.vector_norm(a - b, dim=1).square()
+                                            .double()))
 
     # --- per-draw / per-pair scalars (i.i.d. samples that the bootstrap resamples) ---
 

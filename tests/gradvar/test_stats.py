@@ -111,7 +111,9 @@ def test_chunked_streaming_matches_one_chunk(chunks):
     kw = dict(ref_trace_sigma=2.0, ref_num_episodes=1000)
 
     whole = StreamingEstimates(g_ref, 2, **kw)
-    whole.add(draws)
+    whole.add(draws.double())  # the same precision as the float64 buffer below
+    single = StreamingEstimates(g_ref, 2, **kw)
+    single.add(draws)  # float32 draws reduce in float32: equal to ~1e-6
     chunked = StreamingEstimates(g_ref, 2, **kw)
     buf = torch.empty(max(chunks), p, dtype=torch.float64)  # reused, as a harness might
     start = 0
@@ -127,10 +129,11 @@ def test_chunked_streaming_matches_one_chunk(chunks):
     direct = np.sum((x[0:100:2] - x[1:100:2]) ** 2, axis=1) / 2
     np.testing.assert_allclose(chunked.pair_trace_values, direct, rtol=1e-12)
 
-    a, b = whole.summary(), chunked.summary()
+    a, b, c = whole.summary(), chunked.summary(), single.summary()
     assert a.keys() == b.keys()
     for key in a:
         assert b[key] == pytest.approx(a[key], rel=1e-9, abs=1e-12), key
+        assert c[key] == pytest.approx(a[key], rel=1e-5, abs=1e-7), key
 
 
 # --- (3) bootstrap CIs cover at their nominal rate ---------------------------------------
