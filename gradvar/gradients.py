@@ -628,7 +628,7 @@ def minibatch_means(grad_chunks: Iterable[torch.Tensor],
     """Stream per-episode gradient chunks (E, b, P), in bank order, into minibatch draws.
 
     For each M in ``batch_sizes`` draw k is the mean of episodes [k M, (k + 1) M); chunk
-    boundaries do not matter (a block split across chunks is accumulated in float64 and
+    boundaries do not matter (a block split across chunks is accumulated in the draws' dtype and
     emitted by the chunk that completes it). Draws are in the gradients' dtype; for M = 1
     they are the gradients themselves (views, no copy). Episodes of a last incomplete block
     are dropped. Only one chunk and E x P floats of carry per M are held at any time.
@@ -647,7 +647,7 @@ def minibatch_means(grad_chunks: Iterable[torch.Tensor],
             pos = 0
             if filled[m]:
                 take = min(m - filled[m], b)
-                carry[m] += g[:, :take].sum(dim=1, dtype=torch.float64)
+                carry[m] += g[:, :take].sum(dim=1)
                 filled[m] += take
                 pos = take
                 if filled[m] == m:
@@ -662,7 +662,7 @@ def minibatch_means(grad_chunks: Iterable[torch.Tensor],
                 next_draw[m] += full
                 pos += full * m
             if pos < b:
-                carry[m] = g[:, pos:].sum(dim=1, dtype=torch.float64)
+                carry[m] = g[:, pos:].sum(dim=1)
                 filled[m] = b - pos
 
 
