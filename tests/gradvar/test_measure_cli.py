@@ -1,0 +1,112 @@
+"""The real `gradvar measure` entry point with tiny budgets: outputs, verdict, bad input."""
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import agents
+from agents.config import resolve
+from gradvar.cli import main
+
+TINY = ["--batch-sizes", "1,2", "--draws", "8", "--ref-episodes", "40", "--oracle-rollouts", "2",
+        "--fit-updates", "3"]
+SUMMARY_COLUMNS = {"checkpoint_steps", "estimator", "batch_size", "trace_cov",
+                   "per_episode_variance", "cos_ref_mean", "cos_ref_lo", "cos_ref_hi",
+                   "pairwise_cos", "rel_error", "bias_rel", "bias_rel_se", "noise_scale"}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "hh3"
+    cfg = resolve("heavenhell-3", "asym-ac", dict(
+        steps=300, episodes_per_update=4, hidden_size=16, embed_size=8, head_sizes=(32,),
+        max_episode_steps=30, checkpoint_every=2, eval_episodes=4, shadow_critic=True))
+    return agents.train(cfg, out)
+
+
+def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
+    out = tmp_path / "m"
+    assert main(["measure", "--run", str(run), "--checkpoints", "start,final", "--out", str(out),
+                 *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "per-unit variance" in printed and "verdict:" in printed
+    summary = pd.read_parquet(out / "summary.parquet")
+    assert SUMMARY_COLUMNS <= set(summary.columns)
+    assert set(summary.estimator) == {"mc", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state"}
+    assert set(summary.batch_size) == {1, 2}
+    kept = [s for s, _ in agents.list_checkpoints(run)]
+    assert set(summary.checkpoint_steps) == {kept[0], kept[-1]}
+    estimates = pd.read_parquet(out / "estimates.parquet")
+    one = summary[(summary.estimator == "mc") & (summary.batch_size == 1)
+                  & (summary.checkpoint_steps == kept[-1])].iloc[0]
+    rows = estimates[(estimates.estimator == "mc") & (estimates.batch_size == 1)
+                     & (estimates.checkpoint_steps == kept[-1])]
+    assert len(rows) == one["n_draws"] == 16
+    assert rows["cos_ref"].mean() == pytest.approx(one["cos_ref_mean"])
+    decomposition = pd.read_parquet(out / "decomposition.parquet")
+    assert {"oracle_variance_gap", "state_sampling_term", "hopg_critic_error",
+            "shpg_critic_error", "critic_value_mse_h", "critic_value_mse_hs"} <= set(
+        decomposition.term)
+    verdict = json.loads((out / "verdict.json").read_text())
+    assert len(verdict["checkpoints"]) == 2
+    for v in verdict["checkpoints"]:
+        assert v["statement"] and v["learned"]["lower_variance"] in {"shpg", "hopg", "tie"}
+        assert v["oracle"]["variance_ratio_lo"] <= v["oracle"]["variance_ratio_hi"]
+    config = json.loads((out / "config.json").read_text())
+    assert config["measure"]["draws"] == 8 and config["runs"][0]["agent"] == "asym-ac"
+    assert "package_version" in config
+
+
+def test_refuses_to_overwrite_and_rejects_bad_requests(run, tmp_path, capsys):
+    out = tmp_path / "m"
+    assert main(["measure", "--run", str(run), "--out", str(out), *TINY,
+                 "--estimators", "mc,hopg"]) == 0
+    capsys.readouterr()
+    assert main(["measure", "--run", str(run), "--out", str(out), *TINY]) == 2
+    assert "already holds finished measurement results" in capsys.readouterr().err
+    assert main(["measure", "--run", str(run), "--out", str(tmp_path / "x"), *TINY,
+                 "--estimators", "mc,gae"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown estimator(s) ['gae']" in err and "shpg-oracle" in err
+    assert main(["measure", "--run", str(run), "--out", str(tmp_path / "y"), *TINY,
+                 "--checkpoints", "123"]) == 2
+    assert "no checkpoint at 123 steps" in capsys.readouterr().err
+    assert main(["measure", "--out", str(tmp_path / "z")]) == 2
+    assert "give --env" in capsys.readouterr().err
+
+
+def test_transition_units_and_advantage_form(run, tmp_path):
+    out = tmp_path / "t"
+    assert main(["measure", "--run", str(run), "--out", str(out), *TINY,
+                 "--unit", "transitions", "--form", "advantage", "--critics", "run",
+                 "--estimators", "mc,hopg,shpg,hopg-oracle,shpg-oracle"]) == 0
+    summary = pd.read_parquet(out / "summary.parquet")
+    assert set(summary.unit) == {"transitions"} and set(summary.form) == {"advantage"}
+    assert summary.per_episode_variance.notna().all()
+
+
+@pytest.mark.parametrize("env", [pytest.param("car-flag", marks=pytest.mark.slow), "tiger"])
+def test_measure_trains_a_default_policy_first(tmp_path, env):
+    name = env
+    if env == "tiger":
+        path = Path(__file__).resolve().parents[2].parent / "shared" / "reference" / "pomdps"
+        if not (path / "tiger.pomdp").exists():
+            pytest.skip(f"reference pomdps not found at {path}")
+        name = str(path / "tiger.pomdp")
+    out = tmp_path / "m"
+    assert main(["measure", "--env", name, "--out", str(out), "--train-steps", "300", *TINY]) == 0
+    assert (out / "train" / "DONE").exists() and (out / "verdict.json").exists()
+
+
+@pytest.mark.slow
+def test_the_readme_main_command(tmp_path, monkeypatch, capsys):
+    """`gradvar measure --env cleaner` exactly as the README gives it (minutes)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["measure", "--env", "cleaner"]) == 0
+    assert "verdict:" in capsys.readouterr().out
+    verdict = json.loads((tmp_path / "results" / "measure-cleaner" / "verdict.json").read_text())
+    oracle = verdict["checkpoints"][0]["oracle"]
+    # Cleaner's belief is a point mass: with exact critics HOPG and SHPG coincide
+    assert oracle["variance_ratio_shpg_over_hopg"] == pytest.approx(1.0)
