@@ -529,7 +529,7 @@ class _Parser:
             self.R.set_next(idx[0], idx[1], idx[2], o, value)
 
     def build(self) -> TabularModel:
-        S, A, O = self.counts["state"], self.counts["action"], self.counts["observation"]
+        S = self.counts["state"]
         # A row no entry ever wrote is reported at the file's last line with content.
         last_line = self.tokens[-2].line if len(self.tokens) > 1 else 1
         triplets, T_lines = self.T.finish()

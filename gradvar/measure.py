@@ -37,7 +37,7 @@ from gradvar.estimators import (AUXILIARY, ESTIMATORS, UNBIASED, WeightInputs, n
                                 needs_oracle, weights)
 from gradvar.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
 from gradvar.oracle import oracle_values
-from gradvar.stats import StreamingEstimates, bootstrap_ci, paired_difference, paired_ratio
+from gradvar.stats import StreamingEstimates, bootstrap_ci, paired_difference
 from gradvar.verdict import verdict
 
 UNITS = ("episodes", "transitions")

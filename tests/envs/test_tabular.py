@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 from gymnasium.utils.env_checker import check_env
 
 from envs.core import BatchedEnv, SingleEnv
