@@ -98,49 +98,22 @@ def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.
                        n=cfg.td_n, lam=cfg.td_lambda)
 
 
-def length_groups(batch: EpisodeBatch, max_groups: int = 4,
-                  slack: float = 1.5) -> list[tuple[EpisodeBatch, float]]:
-    """Split a batch into groups of similar length, with each group's share of the episodes.
-
-    The recurrent passes cost the padded size B x T_max; when lengths spread widely (an
-    untrained policy hitting a 1000-step cap beside 20-step episodes) sorted groups cut the
-    padding. Losses are means over episodes, so sum_g share_g * loss_g is the whole batch's loss.
-    """
-    real = batch.num_steps
-    if batch.batch_size * batch.horizon <= slack * real:
-        return [(batch, 1.0)]
-    order = torch.argsort(batch.lengths, stable=True)
-    groups = 1
-    while groups < min(max_groups, batch.batch_size):
-        groups *= 2
-        parts = [p for p in torch.tensor_split(order, groups) if len(p)]
-        if sum(len(p) * int(batch.lengths[p].max()) for p in parts) <= slack * real:
-            break
-    parts = [p for p in torch.tensor_split(order, groups) if len(p)]
-    return [(batch.select(p), len(p) / batch.batch_size) for p in parts]
-
-
-def _critic_step(learner: Learner, which: str, groups: list[tuple[EpisodeBatch, float]],
-                 cfg: TrainConfig, shared: bool) -> tuple[list[torch.Tensor], dict[str, float]]:
-    """One critic step over all groups; returns each group's values before the step (no grad)."""
+def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainConfig,
+                 features: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, float]]:
+    """One critic step; returns the values before the step (no grad) and its metrics."""
     agent = learner.agent
     crit = agent.critic_named(which)
     target = learner.target if which == "critic" else learner.target_shadow
     opt = learner.critic_opt if which == "critic" else learner.shadow_opt
-    loss = torch.zeros(())
-    kept = []
-    for sub, share in groups:
-        features = agent.features(sub) if shared else None
-        values = crit(sub, features)
-        with torch.no_grad():
-            # a shared-encoder critic reads the current encoder's features through its target head
-            tgt_features = features.detach() if features is not None else None
-            y = q_hat(sub, target(sub, tgt_features), cfg)
-        T = sub.horizon
-        loss = loss + share * (((values[:, :T] - y) ** 2) * sub.mask).sum(1).mean()
-        kept.append(values.detach())
+    values = crit(batch, features)
+    with torch.no_grad():
+        # a shared-encoder critic reads the current encoder's features through its target head
+        tgt_features = features.detach() if features is not None else None
+        y = q_hat(batch, target(batch, tgt_features), cfg)
+    T = batch.horizon
+    loss = (((values[:, :T] - y) ** 2) * batch.mask).sum(1).mean()
     norm = _step(opt, loss)
-    return kept, {f"{which}_loss": float(loss.detach()), f"{which}_grad_norm": norm}
+    return values.detach(), {f"{which}_loss": float(loss.detach()), f"{which}_grad_norm": norm}
 
 
 def advantages(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -167,39 +140,28 @@ def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
     """One update: AIS step (if any), critic and shadow steps, then the actor step."""
     agent = learner.agent
     metrics: dict[str, float] = {}
-    groups = length_groups(batch)
     if agent.ais is not None:
-        parts: dict[str, torch.Tensor] = {}
-        for sub, share in groups:
-            z = agent.features(sub)
-            phi_s = agent.critic.state_encoder(sub.states) if agent.ais.asymmetric else None
-            losses = agent.ais.losses(z, agent.actor_encoder.phi_a(sub.actions), phi_s,
-                                      sub.rewards, sub.lengths, cfg.detach_ais_targets,
-                                      cfg.ais_weight_z, cfg.ais_weight_s)
-            for k, v in losses.items():
-                parts[k] = parts.get(k, 0.0) + share * v
-        metrics["ais_grad_norm"] = _step(learner.ais_opt, parts["total"])
-        metrics.update({f"ais_loss_{k}": float(v.detach()) for k, v in parts.items()})
+        z = agent.features(batch)
+        phi_s = agent.critic.state_encoder(batch.states) if agent.ais.asymmetric else None
+        losses = agent.ais.losses(z, agent.actor_encoder.phi_a(batch.actions), phi_s,
+                                  batch.rewards, batch.lengths, cfg.detach_ais_targets,
+                                  cfg.ais_weight_z, cfg.ais_weight_s)
+        metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"])
+        metrics.update({f"ais_loss_{k}": float(v.detach()) for k, v in losses.items()})
 
-    shared = agent.shared and "h" in agent.critic.kind
-    values, m = _critic_step(learner, "critic", groups, cfg, shared)
+    shared_features = agent.features(batch) if agent.shared and "h" in agent.critic.kind else None
+    values, m = _critic_step(learner, "critic", batch, cfg, shared_features)
     metrics.update(m)
     if agent.shadow is not None:
-        metrics.update(_critic_step(learner, "shadow", groups, cfg, False)[1])
+        metrics.update(_critic_step(learner, "shadow", batch, cfg, None)[1])
 
-    loss = torch.zeros(())
-    entropy_sum = advantage_sum = 0.0
-    for (sub, share), vals in zip(groups, values):
-        with torch.no_grad():
-            if cfg.advantage_after_critic_step:
-                vals = agent.values(sub, "critic")
-            adv = advantages(sub, vals, cfg)
-        disc = cfg.gamma ** torch.arange(sub.horizon, dtype=torch.float32)
-        part, ent = actor_objective(agent, sub, disc * adv, entropy_weight=entropy_weight)
-        loss = loss + share * part
-        entropy_sum += float(ent.detach()) * sub.batch_size
-        advantage_sum += float(adv.sum())
+    with torch.no_grad():
+        if cfg.advantage_after_critic_step:
+            values = agent.values(batch, "critic")
+        adv = advantages(batch, values, cfg)
+    disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
+    loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
     metrics["actor_grad_norm"] = _step(learner.actor_opt, loss)
-    metrics.update({"actor_loss": float(loss.detach()), "entropy": entropy_sum / batch.num_steps,
-                    "advantage_mean": advantage_sum / batch.num_steps})
+    metrics.update({"actor_loss": float(loss.detach()), "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
+                    "advantage_mean": float(adv.sum() / batch.mask.sum())})
     return metrics

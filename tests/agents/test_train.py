@@ -131,33 +131,3 @@ def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
         agents.load_file(foreign)
     with pytest.raises(agents.CheckpointError, match="no checkpoint at 123 steps"):
         agents.load(run, 123)
-
-
-def test_length_groups_leave_the_update_unchanged():
-    """Grouping episodes by length is an exact rewrite of the batch loss."""
-    import copy
-
-    from agents.a2c import Learner, length_groups, update
-    from agents.rollout import EpisodeBatch, sample_episodes
-
-    cfg = tiny(agent="asym-ac-ais", shadow_critic=True, max_episode_steps=60)
-    torch.manual_seed(0)
-    agent = agents.build_agent(cfg)
-    gen = torch.Generator().manual_seed(0)
-    parts = [sample_episodes(agents.make_env(cfg.replace(max_episode_steps=cap), 3, seed=cap),
-                             agent.policy_step, agent.initial_hidden(3), gen) for cap in (2, 60)]
-    batch = EpisodeBatch.concat(parts)
-    assert len(length_groups(batch)) > 1
-    grouped, whole = Learner.build(agent, cfg), Learner.build(copy.deepcopy(agent), cfg)
-    m1 = update(grouped, batch, cfg, 0.1)
-    import agents.a2c as a2c
-    original = a2c.length_groups
-    a2c.length_groups = lambda b: [(b, 1.0)]
-    try:
-        m2 = update(whole, batch, cfg, 0.1)
-    finally:
-        a2c.length_groups = original
-    for key in ("actor_loss", "critic_loss", "shadow_loss", "ais_loss_total", "entropy"):
-        assert m1[key] == pytest.approx(m2[key], rel=1e-5), key
-    for (n, p), q in zip(grouped.agent.named_parameters(), whole.agent.parameters()):
-        assert torch.allclose(p, q, atol=1e-6), n
