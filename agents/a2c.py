@@ -162,6 +162,7 @@ def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
     disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
     loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
     metrics["actor_grad_norm"] = _step(learner.actor_opt, loss)
-    metrics.update({"actor_loss": float(loss.detach()), "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
+    metrics.update({"actor_loss": float(loss.detach()),
+                    "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
                     "advantage_mean": float(adv.sum() / batch.mask.sum())})
     return metrics
