@@ -31,7 +31,7 @@ K = 2
 TINY = dict(steps=800, episodes_per_update=4, hidden_size=16, embed_size=8, head_sizes=(32,),
             ais_hidden=16, max_episode_steps=40, checkpoint_every=3, eval_episodes=4,
             shadow_critic=True, log_gradients=True, log_gradients_ref_every=K,
-            log_gradients_ref_episodes=16)
+            log_gradients_ref_episodes=16, q_estimator="td0")  # td0: the hand check below
 SEED = 0
 
 
@@ -44,7 +44,7 @@ def cli_args(agent: str, out: Path, log: bool = True) -> list[str]:
             "--steps", str(TINY["steps"]), "--out", str(out)]
     for key in ("episodes_per_update", "hidden_size", "embed_size", "head_sizes", "ais_hidden",
                 "max_episode_steps", "checkpoint_every", "eval_episodes",
-                "log_gradients_ref_episodes"):
+                "log_gradients_ref_episodes", "q_estimator"):
         value = list(TINY[key]) if key == "head_sizes" else TINY[key]
         args += ["--set", f"{key}={json.dumps(value)}"]
     if log:
