@@ -1,0 +1,81 @@
+"""The learning-results table: every agent on every env, several seeds, per-env budgets.
+
+Run: python benchmarks/replication.py --out runs/replication [--seeds 3] [--workers 2]
+     [--scale 1.0] [--envs ...] [--agents ...]
+
+Each job is `agents.train` with the shipped per-env config and the budget below (times
+``--scale``), one torch thread, ``--workers`` processes at once. Finished runs are skipped and
+interrupted ones resumed, so the command can be rerun until the grid is complete. At the end it
+writes ``<out>/summary.csv``: per env, agent and seed the budget, the final sampled and greedy
+evaluation returns and the best training-batch mean return (over windows of 20 updates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import pandas as pd
+
+#: Env steps per run, chosen so the full grid (6 envs x 5 agents x 3 seeds) takes about two hours
+#: on 2 cores at the training speeds measured by benchmarks/train_speed.py.
+BUDGETS = {"heavenhell-3": 300_000, "heavenhell-4": 300_000, "shopping-5": 300_000,
+           "shopping-6": 300_000, "car-flag": 300_000, "cleaner": 500_000}
+AGENTS = ("sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais")
+
+
+def run_one(job: tuple[str, str, int, int, str]) -> str:
+    env, agent, seed, steps, out = job
+    import agents
+    from agents.config import resolve
+
+    cfg = resolve(env, agent, {"steps": steps, "seed": seed, "threads": 1,
+                               "eval_every": max(steps // 10, 1)})
+    agents.train(cfg, out, resume=True, progress=False)
+    return out
+
+
+def summarise(jobs: list[tuple[str, str, int, int, str]]) -> pd.DataFrame:
+    rows = []
+    for env, agent, seed, steps, out in jobs:
+        metrics = Path(out) / "metrics.parquet"
+        if not (Path(out) / "DONE").exists():
+            continue
+        m = pd.read_parquet(metrics)
+        train, evals = m[m.kind == "train"], m[m.kind == "eval"]
+        rows.append({"env": env, "agent": agent, "seed": seed, "budget": steps,
+                     "env_steps": int(train.env_steps.max()),
+                     "final_eval_sampled": evals.eval_return_sampled.iloc[-1],
+                     "final_eval_greedy": evals.eval_return_greedy.iloc[-1],
+                     "best_eval_sampled": evals.eval_return_sampled.max(),
+                     "best_train_return": train.return_mean.rolling(20, min_periods=1)
+                     .mean().max()})
+    return pd.DataFrame(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--scale", type=float, default=1.0, help="multiply every budget")
+    parser.add_argument("--envs", default=",".join(BUDGETS))
+    parser.add_argument("--agents", default=",".join(AGENTS))
+    args = parser.parse_args()
+    jobs = [(env, agent, seed, max(int(BUDGETS[env] * args.scale), 1),
+             str(args.out / env / agent / f"seed{seed}"))
+            for env in args.envs.split(",") for agent in args.agents.split(",")
+            for seed in range(args.seeds)]
+    with ProcessPoolExecutor(args.workers) as pool:
+        for out in pool.map(run_one, jobs):
+            print("done", out, flush=True)
+    table = summarise(jobs)
+    table.to_csv(args.out / "summary.csv", index=False)
+    with pd.option_context("display.width", 160):
+        print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
+
+
+if __name__ == "__main__":
+    main()
