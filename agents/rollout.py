@@ -116,7 +116,8 @@ class EpisodeBatch:
         )
 
 
-def _as_tensor(x: np.ndarray) -> torch.Tensor:
+def as_tensor(x: np.ndarray) -> torch.Tensor:
+    """Env arrays as the policy reads them: ints int64, bools as they are, floats float32."""
     if x.dtype.kind in "iu":
         return torch.from_numpy(x.astype(np.int64))
     if x.dtype == np.bool_:
@@ -146,7 +147,7 @@ def sample_episodes(env: BatchedEnv, policy_step: PolicyStep, initial_hidden: to
     prev_a = torch.full((n,), num_actions, dtype=torch.long)
     prev_r = torch.zeros(n)
     while running.any():
-        logits, h = policy_step(prev_a, _as_tensor(obs), prev_r, h)
+        logits, h = policy_step(prev_a, as_tensor(obs), prev_r, h)
         if greedy:
             actions = logits.argmax(-1)
         else:
@@ -179,7 +180,7 @@ def sample_episodes(env: BatchedEnv, policy_step: PolicyStep, initial_hidden: to
 
     def stack(buf: list[np.ndarray], keep: np.ndarray) -> torch.Tensor:
         arr = np.stack(buf, axis=1)
-        return _as_tensor(np.where(_expand(keep, arr), arr, 0))
+        return as_tensor(np.where(_expand(keep, arr), arr, 0))
 
     return EpisodeBatch(
         obs=stack(obs_buf, valid_next), states=stack(state_buf, valid_next),

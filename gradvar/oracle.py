@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from agents import LoadedAgent
-from agents.rollout import EpisodeBatch
+from agents.rollout import EpisodeBatch, as_tensor
 from agents.train import make_env
 
 __all__ = ["OracleValues", "OraclePoints", "oracle_values", "rollout_returns"]
@@ -123,13 +123,6 @@ class OracleValues:
         return self.q_hist - self.v_hist
 
 
-def _as_tensor(x: np.ndarray) -> torch.Tensor:
-    """Observations as the sampler feeds them to the policy (ints int64, floats float32)."""
-    if x.dtype.kind in "iu":
-        return torch.from_numpy(x.astype(np.int64))
-    return torch.from_numpy(x.astype(np.float32))
-
-
 #: js (job indices, int64 array) -> (start states, elapsed steps, GRU memories (n, H),
 #: first actions (int64, -1 = sample from the policy))
 JobInfo = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, torch.Tensor, np.ndarray]]
@@ -162,7 +155,7 @@ def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma
     h = agent.initial_hidden(n)
     prev_a = torch.zeros(n, dtype=torch.long)
     prev_r = torch.zeros(n)
-    obs = _as_tensor(obs_np)
+    obs = as_tensor(obs_np)
     next_job = 0
     actions = np.zeros(n, dtype=np.int64)
 
@@ -215,7 +208,7 @@ def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma
         first[:] = False
         prev_a = torch.from_numpy(actions.copy())
         prev_r = torch.from_numpy(rewards.astype(np.float32))
-        obs = _as_tensor(obs_np)
+        obs = as_tensor(obs_np)
     return out, lengths
 
 
