@@ -53,7 +53,7 @@ class MeasureConfig:
 
     batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16)
     """Minibatch sizes M (units per estimate), a log grid."""
-    draws: int = 64
+    draws: int = 32
     """Minibatch draws at the largest M (the bank holds draws x max M units)."""
     ref_episodes: int | None = None
     """Episodes of the reference bank; default 100 x the largest minibatch (in episodes)."""
@@ -71,7 +71,7 @@ class MeasureConfig:
     """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
     fit: CriticFit = field(default_factory=CriticFit)
     """Budget of the fitted critics."""
-    oracle_rollouts: int = 8
+    oracle_rollouts: int = 4
     """Monte-Carlo rollouts per (step, candidate state) for the oracle values."""
     n_boot: int = 1000
     """Bootstrap resamples per confidence interval."""
@@ -333,8 +333,8 @@ def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
 _ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
     "cleaner": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 1,
                  "fit": CriticFit(updates=40)}, 20_000),
-    "car-flag": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 2}, 50_000),
-    "shopping-6": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 4}, 50_000),
+    "car-flag": ({"batch_sizes": (1, 2, 4, 8), "oracle_rollouts": 2}, 50_000),
+    "shopping-6": ({"batch_sizes": (1, 2, 4, 8)}, 50_000),
 }
 
 
