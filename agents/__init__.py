@@ -6,9 +6,12 @@ Public API: :class:`TrainConfig`, :func:`train`, :func:`load`, :func:`list_check
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
+
+import torch
 
 from agents.agent import Agent
 from agents.checkpoint import CheckpointError
@@ -34,8 +37,6 @@ class LoadedAgent:
     def sample(self, num_episodes: int, seed: int, belief: bool = False,
                greedy: bool = False) -> EpisodeBatch:
         """``num_episodes`` i.i.d. episodes of the policy, all played at once."""
-        import torch
-
         env = make_env(self.config, num_episodes, seed=seed, belief=belief)
         gen = torch.Generator().manual_seed(seed)
         return sample_episodes(env, self.agent.policy_step, self.agent.initial_hidden(num_episodes),
@@ -54,8 +55,6 @@ def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
 
 def load_file(path: str | Path) -> LoadedAgent:
     """The agent stored in one checkpoint file."""
-    import json
-
     data = load_checkpoint(path)
     cfg = TrainConfig.from_dict(json.loads(data["config"]))
     agent = build_agent(cfg)

@@ -98,6 +98,12 @@ def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.
                        n=cfg.td_n, lam=cfg.td_lambda)
 
 
+def critic_loss(values: torch.Tensor, targets: torch.Tensor,
+                batch: EpisodeBatch) -> torch.Tensor:
+    """Mean over episodes of sum_t (V(x_t) - y_t)^2; ``values`` (B, T+1), ``targets`` (B, T)."""
+    return (((values[:, : batch.horizon] - targets) ** 2) * batch.mask).sum(1).mean()
+
+
 def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainConfig,
                  features: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, float]]:
     """One critic step; returns the values before the step (no grad) and its metrics."""
@@ -110,8 +116,7 @@ def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainCo
         # a shared-encoder critic reads the current encoder's features through its target head
         tgt_features = features.detach() if features is not None else None
         y = q_hat(batch, target(batch, tgt_features), cfg)
-    T = batch.horizon
-    loss = (((values[:, :T] - y) ** 2) * batch.mask).sum(1).mean()
+    loss = critic_loss(values, y, batch)
     norm = _step(opt, loss)
     return values.detach(), {f"{which}_loss": float(loss.detach()), f"{which}_grad_norm": norm}
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from agents import LoadedAgent, sample_episodes
-from agents.a2c import q_hat
+from agents.a2c import critic_loss, q_hat
 from agents.critics import Critic, build_critic
 from agents.train import make_env
 
@@ -54,8 +54,7 @@ def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
         for k in kinds:
             with torch.no_grad():
                 y = q_hat(batch, targets[k](batch), cfg)
-            values = critics[k](batch)[:, : batch.horizon]
-            loss = (((values - y) ** 2) * batch.mask).sum(1).mean()
+            loss = critic_loss(critics[k](batch), y, batch)
             opts[k].zero_grad(set_to_none=True)
             loss.backward()
             opts[k].step()
