@@ -19,27 +19,32 @@ from pathlib import Path
 
 import pandas as pd
 
-#: Env steps per run, chosen so the full grid (6 envs x 5 agents x 3 seeds) takes about two hours
-#: on 2 cores at the training speeds measured by benchmarks/train_speed.py.
-BUDGETS = {"heavenhell-3": 300_000, "heavenhell-4": 300_000, "shopping-5": 300_000,
-           "shopping-6": 300_000, "car-flag": 300_000, "cleaner": 500_000}
+#: Env steps per run, chosen so the full grid (6 envs x 5 agents x 3 seeds, 9M steps) takes about
+#: two hours on 2 cores at the shipped configs' 1-2 episodes per update (1,000-2,000 steps/s per
+#: core, benchmarks/train_speed.py), beside other work.
+BUDGETS = {"heavenhell-3": 100_000, "heavenhell-4": 100_000, "shopping-5": 100_000,
+           "shopping-6": 100_000, "car-flag": 100_000, "cleaner": 100_000}
 AGENTS = ("sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais")
 
 
-def run_one(job: tuple[str, str, int, int, str]) -> str:
-    env, agent, seed, steps, out = job
+def run_one(job: tuple[str, str, int, int, str, float]) -> str:
+    env, agent, seed, steps, out, entropy_frac = job
     import agents
     from agents.config import resolve
 
-    cfg = resolve(env, agent, {"steps": steps, "seed": seed, "threads": 1,
-                               "eval_every": max(steps // 10, 1)})
+    overrides = {"steps": steps, "seed": seed, "threads": 1, "eval_every": max(steps // 20, 1)}
+    if entropy_frac > 0:
+        # The shipped schedules decay over 1-2M steps; a shorter budget would never leave the
+        # high-entropy phase, so the grid decays over a fixed fraction of each run's budget.
+        overrides["entropy_steps"] = int(steps * entropy_frac)
+    cfg = resolve(env, agent, overrides)
     agents.train(cfg, out, resume=True, progress=False)
     return out
 
 
-def summarise(jobs: list[tuple[str, str, int, int, str]]) -> pd.DataFrame:
+def summarise(jobs: list[tuple[str, str, int, int, str, float]]) -> pd.DataFrame:
     rows = []
-    for env, agent, seed, steps, out in jobs:
+    for env, agent, seed, steps, out, _ in jobs:
         metrics = Path(out) / "metrics.parquet"
         if not (Path(out) / "DONE").exists():
             continue
@@ -61,11 +66,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply every budget")
+    parser.add_argument("--steps", type=int, help="one budget for every env (overrides --scale)")
+    parser.add_argument("--entropy-frac", type=float, default=0.5,
+                        help="entropy decays over this fraction of each budget (0: the config's)")
     parser.add_argument("--envs", default=",".join(BUDGETS))
     parser.add_argument("--agents", default=",".join(AGENTS))
     args = parser.parse_args()
-    jobs = [(env, agent, seed, max(int(BUDGETS[env] * args.scale), 1),
-             str(args.out / env / agent / f"seed{seed}"))
+    jobs = [(env, agent, seed, args.steps or max(int(BUDGETS[env] * args.scale), 1),
+             str(args.out / env / agent / f"seed{seed}"), args.entropy_frac)
             for env in args.envs.split(",") for agent in args.agents.split(",")
             for seed in range(args.seeds)]
     with ProcessPoolExecutor(args.workers) as pool:

@@ -51,6 +51,8 @@ def flops_per_step(cfg) -> float:
 
 
 def train_rate(cfg) -> float:
+    # The first optimizer of a process imports torch._dynamo (seconds): pay it before timing.
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
         run = agents.train(cfg, out, progress=False)
