@@ -18,7 +18,8 @@ from torch import nn
 class GRU(nn.Module):
     """A one-layer GRU: ``nn.GRU``'s parameters and init, three ways to run it.
 
-    ``forward`` runs ``nn.GRU`` (its C++ loop: fast for training); ``step`` is one cell step (sampling); ``unrolled`` is the same recurrence written
+    ``forward`` runs ``nn.GRU`` (its C++ loop: fast for training); ``step`` is one fused cell
+    step (sampling); ``unrolled`` is the same recurrence written
     with ``F.linear`` in Python, which ``torch.func.vmap`` can batch (the measurement harness).
     """
 
@@ -37,8 +38,14 @@ class GRU(nn.Module):
         return n + z * (h - n)
 
     def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """One step: ``x`` (..., input), ``h`` (..., hidden) -> next hidden."""
-        return self._cell(F.linear(x, self.rnn.weight_ih_l0, self.rnn.bias_ih_l0), h)
+        """One step: ``x`` (B, input), ``h`` (B, hidden) -> next hidden.
+
+        ATen's fused cell: the same arithmetic as ``_cell`` in one dispatch instead of twelve,
+        which matters at the small batches of sampling.
+        """
+        rnn = self.rnn
+        return torch.gru_cell(x, h, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0,
+                              rnn.bias_hh_l0)
 
     def unrolled(self, x: torch.Tensor) -> torch.Tensor:
         """(..., T, input) -> (..., T, hidden) from a zero state, step by step (vmappable)."""
