@@ -21,7 +21,7 @@ import pandas as pd
 
 #: Env steps per run, chosen so the full grid (6 envs x 5 agents x 3 seeds, 9M steps) takes about
 #: two hours on 2 cores at the shipped configs' 1-2 episodes per update (1,000-2,000 steps/s per
-#: core, benchmarks/train_speed.py), beside other work.
+#: core, benchmarks/train.py), beside other work.
 BUDGETS = {"heavenhell-3": 100_000, "heavenhell-4": 100_000, "shopping-5": 100_000,
            "shopping-6": 100_000, "car-flag": 100_000, "cleaner": 100_000}
 AGENTS = ("sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais")

@@ -1,7 +1,8 @@
 """Env steps per second of `gradvar train` against the reference and the arithmetic limit.
 
-Run: python benchmarks/train_speed.py [--steps 40000]. For asym-ac and asym-ac-ais on
-heavenhell-3 and cleaner at the spec's network sizes, with 1 and 2 torch threads, prints:
+Run: python benchmarks/train.py [--steps 40000] [--episodes-per-update 1,16]. For asym-ac and
+asym-ac-ais on heavenhell-3 and cleaner at the spec's network sizes, with 1 and 2 torch threads,
+and 1 episode per update (the reference's setting) and 16 (batched sampling), prints:
 - steps/s of the real training loop (`agents.train`, fresh run, no evaluation during training);
 - the ratio to the reference implementation's 1,100-1,400 steps/s (its midpoint, 1,250);
 - FLOPs per env step (torch's FlopCounterMode over one sampling + update, matmuls only);
@@ -12,6 +13,7 @@ heavenhell-3 and cleaner at the spec's network sizes, with 1 and 2 torch threads
 from __future__ import annotations
 
 import argparse
+import itertools
 import tempfile
 import time
 
@@ -64,24 +66,26 @@ def train_rate(cfg) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=40_000, help="env steps per measurement")
-    parser.add_argument("--episodes-per-update", type=int, default=16)
+    parser.add_argument("--episodes-per-update", default="1,16",
+                        help="comma-separated episodes per update to measure")
     args = parser.parse_args()
-    print(f"{'env':13s} {'agent':12s} {'thr':>3s} {'steps/s':>8s} {'x ref':>6s} "
+    batches = [int(x) for x in args.episodes_per_update.split(",")]
+    print(f"{'env':13s} {'agent':12s} {'thr':>3s} {'ep/up':>5s} {'steps/s':>8s} {'x ref':>6s} "
           f"{'MFLOP/step':>10s} {'GFLOP/s mm':>10s} {'limit st/s':>10s} {'% limit':>7s}")
     for threads in (1, 2):
         peak = matmul_gflops(threads)
-        for env in ("heavenhell-3", "cleaner"):
-            for agent in ("asym-ac", "asym-ac-ais"):
-                cfg = resolve(env, agent, dict(steps=args.steps, threads=threads,
-                                               episodes_per_update=args.episodes_per_update,
-                                               checkpoint_every=10**6, eval_episodes=4))
-                torch.set_num_threads(threads)
-                flops = flops_per_step(cfg)
-                rate = train_rate(cfg)
-                limit = peak * 1e9 / flops
-                print(f"{env:13s} {agent:12s} {threads:3d} {rate:8.0f} "
-                      f"{rate / REFERENCE_STEPS_PER_SECOND:5.1f}x {flops / 1e6:10.2f} "
-                      f"{peak:10.0f} {limit:10.0f} {100 * rate / limit:6.0f}%")
+        for env, agent, episodes in itertools.product(("heavenhell-3", "cleaner"),
+                                                      ("asym-ac", "asym-ac-ais"), batches):
+            cfg = resolve(env, agent, dict(steps=args.steps, threads=threads,
+                                           episodes_per_update=episodes,
+                                           checkpoint_every=10**6, eval_episodes=4))
+            torch.set_num_threads(threads)
+            flops = flops_per_step(cfg)
+            rate = train_rate(cfg)
+            limit = peak * 1e9 / flops
+            print(f"{env:13s} {agent:12s} {threads:3d} {episodes:5d} {rate:8.0f} "
+                  f"{rate / REFERENCE_STEPS_PER_SECOND:5.1f}x {flops / 1e6:10.2f} "
+                  f"{peak:10.0f} {limit:10.0f} {100 * rate / limit:6.0f}%", flush=True)
 
 
 if __name__ == "__main__":
