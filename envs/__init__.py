@@ -22,7 +22,7 @@ from envs.tabular import TabularCore, TabularModel
 __all__ = [
     "make", "make_batched", "names", "load_pomdp", "heavenhell", "shopping", "TabularModel",
     "PomdpFormatError", "SingleEnv", "BatchedEnv", "BatchedCore", "UnknownEnvError",
-    "GYM_IDS", "family",
+    "GYM_IDS", "family", "OPTIMAL_RETURNS", "optimal_return",
 ]
 
 _DEFAULT = "default"
@@ -61,6 +61,22 @@ GYM_IDS = {
     "car-flag": "gradvar/CarFlag-v0",
     "cleaner": "gradvar/Cleaner-v0",
 }
+
+
+#: The best expected undiscounted return of each built-in env (what learning curves are drawn
+#: against). Heaven-Hell: +1 at heaven. Shopping: query once (-2), walk to the item (-E|d|, the
+#: Manhattan distance from (0, 0): 4 on 5x5, 5 on 6x6), buy (+10); no policy does better, since
+#: any wrong buy costs -5. Car-Flag: +1 at heaven. Cleaner: all 71 dirty cells cleaned, an upper
+#: bound (whether two robots reach it in 200 steps is not known).
+OPTIMAL_RETURNS: dict[str, float] = {
+    "heavenhell-3": 1.0, "heavenhell-4": 1.0, "shopping-5": 4.0, "shopping-6": 3.0,
+    "car-flag": 1.0, "cleaner": 71.0,
+}
+
+
+def optimal_return(name: str) -> float | None:
+    """The optimal undiscounted return of a built-in env, None where unknown (``.pomdp`` files)."""
+    return OPTIMAL_RETURNS.get(name)
 
 
 def names() -> list[str]:

@@ -1,4 +1,4 @@
-"""The command line: ``gradvar train | measure``.
+"""The command line: ``gradvar train | measure | sweep | study | report``.
 
 Errors a user can fix (unknown env, bad config, existing results, corrupt checkpoint) print one
 clear line and exit with status 2; anything else is a bug and keeps its traceback.
@@ -14,6 +14,10 @@ import agents
 import envs
 from agents.config import AGENTS, ConfigError, parse_override, resolve
 from gradvar.measure import MeasureError
+from gradvar.report import ReportError
+from gradvar.results import ResultsError
+from gradvar.studies import StudyError
+from gradvar.sweep import SweepError
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -165,21 +169,261 @@ def _measure(args: argparse.Namespace) -> int:
     return 0
 
 
+_SWEEP_HELP = """\
+Run a grid of envs x agents x seeds of `gradvar train` jobs (each optionally measured) into one
+folder, on this machine (local), a Ray cluster (ray) or SLURM (slurm, through submitit).
+
+  gradvar sweep run SPEC.toml [flags]       flags override the spec's fields
+  gradvar sweep run --envs a,b --agents x,y --seeds N --steps S --out DIR
+  gradvar sweep status SPEC.toml|DIR        done / running / failed / pending, per job
+
+`gradvar sweep SPEC.toml ...` and `gradvar sweep --envs ...` are short for `gradvar sweep run`.
+A rerun skips finished jobs, resumes interrupted ones from their checkpoints and retries failed
+ones; jobs another process is running are left to it.
+"""
+
+
+def _sweep_shorthand(argv: list[str]) -> list[str]:
+    """`gradvar sweep SPEC ...` and `gradvar sweep --envs ...` mean `gradvar sweep run ...`."""
+    if len(argv) >= 2 and argv[0] == "sweep" and argv[1] not in ("run", "status", "-h", "--help"):
+        return ["sweep", "run", *argv[1:]]
+    return argv
+
+
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    from gradvar.executors import EXECUTORS, SUBMITIT_CLUSTERS
+
+    p = sub.add_parser("sweep", help="run a grid of training (and measurement) jobs",
+                       description=_SWEEP_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    actions = p.add_subparsers(dest="sweep_command", required=True, metavar="{run,status}")
+    r = actions.add_parser("run", help="run or continue a sweep (the default action)",
+                           description=_SWEEP_HELP,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("spec", nargs="?", type=Path, help="a sweep TOML file (README: Sweeps)")
+    what = r.add_argument_group("what to run (each overrides the spec's field)")
+    what.add_argument("--envs", type=_names, help=f"comma-separated: {', '.join(envs.names())}, "
+                                                  ".pomdp paths")
+    what.add_argument("--agents", type=_names, help=f"comma-separated: {', '.join(AGENTS)}")
+    what.add_argument("--seeds", type=int, help="seeds per env and agent (default 1)")
+    what.add_argument("--steps", type=int, help="env steps per run (default: each env's config)")
+    what.add_argument("--root-seed", type=int, help="every job's seeds derive from it (default 0)")
+    what.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                      help="a TrainConfig field for every job (JSON value), repeatable")
+    what.add_argument("--config", help="JSON file of TrainConfig fields for every job")
+    what.add_argument("--reference", action="store_true", default=None,
+                      help="the reference implementation's quirks, as gradvar train --reference")
+    what.add_argument("--measure", metavar="CHECKPOINTS",
+                      help="measure every job's checkpoints: start, early, mid, final or env "
+                           "steps, comma-separated")
+    what.add_argument("--measure-set", action="append", default=[], metavar="KEY=VALUE",
+                      help="a MeasureConfig setting (JSON value), e.g. draws=8, "
+                           "batch_sizes=[1,2], fit.updates=20; repeatable")
+    what.add_argument("--out", type=Path, help="the sweep folder (default: the spec's out)")
+    where = r.add_argument_group("where to run it (each overrides the spec's [executor] table)")
+    where.add_argument("--executor", choices=EXECUTORS, help="default local")
+    where.add_argument("--workers", type=int,
+                       help="local: processes (default: the cores); ray: CPUs of a Ray "
+                            "instance started here")
+    where.add_argument("--address", help="ray: join this cluster (auto, host:port)")
+    where.add_argument("--partition", help="slurm: partition")
+    where.add_argument("--time", type=int, metavar="MINUTES",
+                       help="slurm: time limit per job (default 1440; requeued past it)")
+    where.add_argument("--array-parallelism", type=int, help="slurm: array tasks at once")
+    where.add_argument("--cpus-per-task", type=int, help="ray, slurm: CPUs per job (default 1)")
+    where.add_argument("--mem-gb", type=float, help="slurm: memory per job")
+    where.add_argument("--submitit-cluster", choices=SUBMITIT_CLUSTERS,
+                       help="slurm: submitit's cluster (local: run the array as local "
+                            "processes, for testing)")
+    where.add_argument("--wait", action="store_true", default=None,
+                       help="slurm: wait until every job has ended (local and ray always wait)")
+    r.add_argument("--force", action="store_true",
+                   help="use --out although its manifest holds another spec")
+    s = actions.add_parser("status", help="print the state of every job of a sweep",
+                           description="Print done / running / failed / pending per job, with "
+                                       "each failed job's error; exit 0 when all are done.")
+    s.add_argument("target", type=Path, help="the sweep folder, or its TOML spec")
+    s.add_argument("--watch", type=float, metavar="SECONDS",
+                   help="show a progress bar, refreshed every SECONDS, until no job is left "
+                        "pending or running")
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    return _sweep_status(args) if args.sweep_command == "status" else _sweep_run(args)
+
+
+def _sweep_run(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    from gradvar import sweep
+    from gradvar.executors import ExecutorOptions
+
+    flags = {"envs": args.envs and list(args.envs), "agents": args.agents and list(args.agents),
+             "seeds": args.seeds, "steps": args.steps, "root_seed": args.root_seed,
+             "config": args.config, "reference": args.reference}
+    changes = {k: v for k, v in flags.items() if v is not None}
+    if args.set:
+        changes["overrides"] = dict(parse_override(s) for s in args.set)
+    measure: dict = {}
+    if args.measure:
+        measure["checkpoints"] = args.measure
+    for text in args.measure_set:
+        key, value = parse_override(text)
+        if key.startswith("fit."):
+            measure.setdefault("fit", {})[key[len("fit."):]] = value
+        else:
+            measure[key] = value
+    if measure:
+        changes["measure"] = measure
+    spec, out, executor = sweep.load_spec(args.spec, changes)
+    out = args.out or out
+    if out is None:
+        raise sweep.SweepError("give the sweep folder: --out DIR, or out = \"DIR\" in the spec")
+    where = {"kind": args.executor, "workers": args.workers, "address": args.address,
+             "partition": args.partition, "time": args.time,
+             "array_parallelism": args.array_parallelism, "cpus_per_task": args.cpus_per_task,
+             "mem_gb": args.mem_gb, "cluster": args.submitit_cluster, "wait": args.wait}
+    options = ExecutorOptions.from_dict({**executor, **{k: v for k, v in where.items()
+                                                        if v is not None}})
+    jobs = sweep.prepare(spec, out, force=args.force)
+    print(f"sweep of {len(jobs)} job(s) in {out} ({options.kind} executor)", flush=True)
+    bar = tqdm(total=len(jobs), unit="job", desc="sweep", disable=not sys.stderr.isatty())
+
+    def report(job: sweep.Job, outcome: dict) -> None:
+        bar.update(1)
+        if outcome["outcome"] == "skipped":
+            return
+        line = f"{outcome['outcome']:7s} {job.id}  {job.label}"
+        if outcome["outcome"] in ("done", "failed") and outcome["seconds"]:
+            line += f"  ({outcome['seconds']:.0f} s)"
+        if outcome["outcome"] == "busy":
+            line += "  (running in another process: left to it)"
+        if outcome["error"]:
+            line += f": {outcome['error']}"
+        bar.write(line)
+
+    sweep.run_jobs(out, jobs, options, report)
+    bar.close()
+    statuses = sweep.sweep_status(out)
+    print(sweep.format_status(out, statuses))
+    if options.kind == "slurm" and not options.wait:
+        print(f"follow it with: gradvar sweep status {out} --watch 60")
+        return 0
+    return 0 if all(s.state == "done" for s in statuses) else 1
+
+
+def _sweep_status(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm.auto import tqdm
+
+    from gradvar import sweep
+
+    out = sweep.resolve_sweep_dir(args.target)
+    statuses = sweep.sweep_status(out)
+    if args.watch:
+        bar = tqdm(total=sum(s.job.budget for s in statuses), unit="step", desc="env steps",
+                   initial=sum(s.env_steps for s in statuses))
+        while True:
+            bar.update(sum(s.env_steps for s in statuses) - bar.n)
+            bar.set_postfix(sweep.counts(statuses))
+            if not any(s.state in ("pending", "running") for s in statuses):
+                break
+            time.sleep(args.watch)
+            statuses = sweep.sweep_status(out)
+        bar.close()
+    print(sweep.format_status(out, statuses))
+    return 0 if all(s.state == "done" for s in statuses) else 1
+
+
+def _add_params(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-p", "--parameter", nargs=2, action="append", default=[],
+                   metavar=("NAME", "VALUE"), dest="params",
+                   help="a study parameter (see `gradvar study list`), repeatable")
+    p.add_argument("--timeout", type=int, default=600,
+                   help="seconds each notebook cell may run (default 600)")
+
+
+def _add_study(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("study", help="list or run the study notebooks",
+                       description="Run a study notebook (studies/*.ipynb) through papermill on "
+                                   "a results folder, or list the studies and their parameters.")
+    actions = p.add_subparsers(dest="action", required=True)
+    actions.add_parser("list", help="the studies and their parameters")
+    run = actions.add_parser("run", help="execute one study on a results folder",
+                             description="Execute a study; writes <out>/<name>.ipynb and its "
+                                         "tables (CSV) into <out>/tables.")
+    run.add_argument("name", help="the study (see `gradvar study list`)")
+    run.add_argument("--results", required=True, type=Path,
+                     help="results folder: runs, measurements or a sweep")
+    run.add_argument("--out", type=Path, help="output folder (default <results>/studies/<name>)")
+    run.add_argument("--force", action="store_true", help="replace an executed study in --out")
+    _add_params(run)
+
+
+def _study(args: argparse.Namespace) -> int:
+    from gradvar import studies
+
+    if args.action == "list":
+        for study in studies.list_studies():
+            print(f"{study.name}: {study.title}")
+            for param in study.user_parameters.values():
+                print(f"    {param.name} = {param.default!r}".ljust(32) + f"  {param.help}")
+        return 0
+    study = studies.get_study(args.name)
+    params = studies.check_parameters(study, dict(args.params))
+    path = studies.run_study(args.name, args.results, params, out=args.out, force=args.force,
+                             timeout=args.timeout)
+    print(f"study written to {path} (tables in {path.parent / 'tables'})")
+    return 0
+
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="one self-contained HTML report of executed studies",
+                       description="Turn the executed studies of a results folder (running "
+                                   "them first where needed) into one HTML file that opens "
+                                   "from disk: figures inline, code hidden, verdict first.")
+    p.add_argument("results", type=Path, help="results folder: runs, measurements or a sweep")
+    p.add_argument("-o", "--out", type=Path, default=Path("report.html"),
+                   help="the HTML file (default report.html)")
+    p.add_argument("--study", action="append", default=[], dest="studies", metavar="NAME",
+                   help="include only this study, repeatable (default: every study the "
+                        "results can feed)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing report, and rerun studies executed with other "
+                        "parameters")
+    p.add_argument("--rerun", action="store_true", help="execute every study afresh")
+    _add_params(p)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from gradvar.report import build_report
+
+    out = build_report(args.results, args.out, args.studies, dict(args.params), force=args.force,
+                       rerun=args.rerun, timeout=args.timeout)
+    print(f"report written to {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gradvar", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_train(sub)
     _add_measure(sub)
+    _add_sweep(sub)
+    _add_study(sub)
+    _add_report(sub)
     return parser
 
 
-_COMMANDS = {"train": _train, "measure": _measure}
+_COMMANDS = {"train": _train, "measure": _measure, "sweep": _sweep, "study": _study,
+             "report": _report}
 _USER_ERRORS = (MeasureError, ConfigError, envs.UnknownEnvError, envs.PomdpFormatError, agents.CheckpointError,
-                agents.RunExistsError, FileNotFoundError)
+                agents.RunExistsError, FileNotFoundError, SweepError, ResultsError, StudyError,
+                ReportError)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_sweep_shorthand(sys.argv[1:] if argv is None else argv))
     try:
         return _COMMANDS[args.command](args)
     except _USER_ERRORS as err:

@@ -522,9 +522,9 @@ def _paired_values(
     if metric in ("cos_ref", "rel_error") and not torch.equal(a.g_ref, b.g_ref):
         raise ValueError(f"{metric} compares against g_ref: a and b must share it")
     va, vb = getattr(a, _METRIC_VALUES[metric]), getattr(b, _METRIC_VALUES[metric])
-    if metric == "trace_cov":
-        # Point estimates from the lower-variance all-draws form, as in summary().
-        return va, vb, a.trace_cov, b.trace_cov
+    # The point estimates come from the same per-unit values the bootstrap resamples (for
+    # trace_cov the pairs, not the all-draws form of summary()): an interval must be about
+    # its own estimate, or the estimate can fall outside it.
     return va, vb, float(np.mean(va)), float(np.mean(vb))
 
 

@@ -327,7 +327,11 @@ def test_paired_difference_uses_shared_noise():
     sa, sb = a.summary(), b.summary()
 
     diff = paired_difference(b, a, "trace_cov")
-    assert diff["mean"] == pytest.approx(sb["trace_cov"] - sa["trace_cov"])
+    # The estimate is of the resampled pair values (not summary()'s all-draws form), so the
+    # interval is about it and holds it.
+    pair_a, pair_b = a.pair_trace_values.mean(), b.pair_trace_values.mean()
+    assert diff["mean"] == pytest.approx(pair_b - pair_a)
+    assert diff["lo"] <= diff["mean"] <= diff["hi"]
     assert diff["lo"] > 0.0
     assert diff["mean"] == pytest.approx(0.04, abs=2 * (diff["hi"] - diff["lo"]))  # ~4 sd
     # Unpaired (independent resampling): half-widths add in quadrature and 0 is inside.
@@ -338,7 +342,8 @@ def test_paired_difference_uses_shared_noise():
     assert diff["hi"] - diff["lo"] < 0.25 * 2 * unpaired_half
 
     ratio = paired_ratio(b, a, "trace_cov")
-    assert ratio["mean"] == pytest.approx(sb["trace_cov"] / sa["trace_cov"])
+    assert ratio["mean"] == pytest.approx(pair_b / pair_a)
+    assert ratio["lo"] <= ratio["mean"] <= ratio["hi"]
     assert ratio["lo"] > 1.0
     assert ratio["mean"] == pytest.approx(1.01, abs=2 * (ratio["hi"] - ratio["lo"]))
     assert ratio["n"] == k // 2

@@ -1,0 +1,542 @@
+"""Finding and loading what `gradvar train`, `gradvar measure` and `gradvar sweep` wrote.
+
+A results folder may hold, at any depth:
+
+* train run dirs: ``config.json`` + ``metrics.parquet`` (and ``gradients.parquet`` with
+  ``--log-gradients``);
+* measure output dirs: ``config.json`` + ``summary.parquet`` + ``verdict.json`` (with
+  ``decomposition.parquet`` and ``estimates.parquet``);
+* a sweep's hive-partitioned dataset ``dataset/{metrics,measure}/env=E/agent=A/seed=S/*.parquet``.
+  A sweep also writes each job as a normal run dir, which walking finds; dataset rows are used
+  only for (env, agent, seed, job) that no run dir or measure dir already covers.
+
+Everything is returned as tidy DataFrames with ``env``, ``agent``, ``seed`` and ``variant``
+columns. ``variant`` is the agent plus the config fields that differ between the runs of one
+env and agent (``"asym-ac (actor_lr=0.001)"``), so runs of different configs are never averaged
+as if they were seeds. Nothing is recomputed: the numbers are those in the files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+from gradvar.training_log import FILE_NAME as GRADIENTS_FILE
+
+#: Config fields that do not change what a run learns: never part of a variant label.
+_NOT_VARIANT = {"seed", "threads", "tensorboard", "package_version", "checkpoint_every",
+                "milestones", "eval_every", "eval_episodes", "log_gradients",
+                "log_gradients_ref_every", "log_gradients_ref_episodes"}
+#: Folders never searched for results: bulky ones that hold none.
+_SKIP_DIRS = {"checkpoints", "tb", "__pycache__"}
+_DATASET = "dataset"
+#: Top-level folders not searched: the sweep dataset (read apart) and the executed studies.
+STUDIES_SUBDIR = "studies"
+_SKIP_AT_ROOT = {_DATASET, STUDIES_SUBDIR}
+
+
+class ResultsError(ValueError):
+    """A results folder that lacks what was asked for (the message says what it has)."""
+
+
+def env_label(env: str) -> str:
+    """The short name of an env: built-in names as they are, ``.pomdp`` paths by file stem."""
+    return Path(env).stem if str(env).endswith(".pomdp") else str(env)
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run: a `gradvar train` dir, or a sweep job seen only in the dataset."""
+
+    path: Path
+    env: str
+    agent: str
+    seed: int
+    config: dict[str, Any]
+    finished: bool
+    job_id: str | None = None
+    """Set for runs read from a sweep dataset (``path`` is then the dataset partition)."""
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        """(env, agent, seed): what a sweep dataset partition is named by."""
+        return (self.env, self.agent, self.seed)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One `gradvar measure` output dir (or a sweep job's measure rows in the dataset)."""
+
+    path: Path
+    env: str
+    agent: str
+    seed: int
+    config: dict[str, Any]
+    verdict: dict[str, Any]
+    job_id: str | None = None
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        """(env, agent, seed): what a sweep dataset partition is named by."""
+        return (self.env, self.agent, self.seed)
+
+
+def split_list(value: str | Iterable[str] | None) -> tuple[str, ...]:
+    """Notebook parameters give lists as comma-separated strings; "" means no filter."""
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        value = value.split(",")
+    return tuple(v.strip() for v in value if v and v.strip())
+
+
+@dataclass
+class Results:
+    """Everything found under one results folder (see the module doc)."""
+
+    root: Path
+    runs: list[Run] = field(default_factory=list)
+    measurements: list[Measurement] = field(default_factory=list)
+    dataset_metrics: pd.DataFrame | None = None
+    """Metrics rows of sweep jobs that have no run dir (with env, agent, seed, job_id)."""
+    dataset_measure: pd.DataFrame | None = None
+    """Measure summary rows of sweep jobs that have no measure dir."""
+
+    # --- what is there --------------------------------------------------------------------------
+
+    @property
+    def envs(self) -> list[str]:
+        """Every env with a run or a measurement, sorted."""
+        return sorted({r.env for r in self.runs} | {m.env for m in self.measurements})
+
+    @property
+    def agents(self) -> list[str]:
+        """Every agent with a run or a measurement, sorted."""
+        return sorted({r.agent for r in self.runs} | {m.agent for m in self.measurements})
+
+    def describe(self) -> str:
+        """One line on what the folder holds (for error messages)."""
+        if not self.runs and not self.measurements:
+            return "nothing"
+        parts = [f"{len(self.runs)} run(s)", f"{len(self.measurements)} measurement(s)"]
+        return (", ".join(parts) + f" of env(s) {', '.join(self.envs)} and agent(s) "
+                f"{', '.join(self.agents)}")
+
+    def select(self, envs: str | Iterable[str] | None = None,
+               agents: str | Iterable[str] | None = None) -> "Results":
+        """The runs and measurements of the given envs and agents ("" or None: all).
+
+        Raises :class:`ResultsError` when an asked-for env or agent has nothing here, naming
+        what does exist.
+        """
+        want_envs, want_agents = split_list(envs), split_list(agents)
+        for kind, wanted, have in (("env", want_envs, self.envs),
+                                   ("agent", want_agents, self.agents)):
+            missing = [w for w in wanted if w not in have]
+            if missing:
+                raise ResultsError(
+                    f"no results for {kind}(s) {', '.join(missing)} under {self.root}; it holds "
+                    f"{self.describe()}")
+
+        def keep(env: str, agent: str) -> bool:
+            return ((not want_envs or env in want_envs)
+                    and (not want_agents or agent in want_agents))
+
+        def rows(frame: pd.DataFrame | None) -> pd.DataFrame | None:
+            if frame is None:
+                return None
+            return frame[[keep(e, a) for e, a in zip(frame["env"], frame["agent"])]]
+
+        return replace(self, runs=[r for r in self.runs if keep(r.env, r.agent)],
+                       measurements=[m for m in self.measurements if keep(m.env, m.agent)],
+                       dataset_metrics=rows(self.dataset_metrics),
+                       dataset_measure=rows(self.dataset_measure))
+
+    # --- tidy tables ----------------------------------------------------------------------------
+
+    def variants(self) -> dict[Path, str]:
+        """Run path -> variant label (module doc)."""
+        out: dict[Path, str] = {}
+        groups: dict[tuple[str, str], list[Run]] = {}
+        for r in self.runs:
+            groups.setdefault((r.env, r.agent), []).append(r)
+        for (_, agent), runs in groups.items():
+            keys = sorted({k for r in runs for k in r.config} - _NOT_VARIANT - {"env", "agent"})
+            differ = [k for k in keys
+                      if len({json.dumps(r.config.get(k), sort_keys=True) for r in runs}) > 1]
+            for r in runs:
+                extra = ", ".join(f"{k}={_short(r.config.get(k))}" for k in differ)
+                out[r.path] = f"{agent} ({extra})" if extra else agent
+        return out
+
+    def _run_columns(self, run: Run, variants: dict[Path, str]) -> dict[str, Any]:
+        return {"env": run.env, "agent": run.agent, "seed": run.seed,
+                "variant": variants[run.path], "run": self.relative(run.path)}
+
+    def relative(self, path: Path) -> str:
+        """``path`` relative to the results folder (as it is when outside it)."""
+        try:
+            return str(path.relative_to(self.root))
+        except ValueError:
+            return str(path)
+
+    def metrics(self) -> pd.DataFrame:
+        """Every run's ``metrics.parquet`` rows, with env, agent, seed, variant and run."""
+        variants = self.variants()
+        frames = []
+        for run in self.runs:
+            if run.job_id is not None:
+                continue
+            frame = pd.read_parquet(run.path / "metrics.parquet")
+            frames.append(frame.assign(**self._run_columns(run, variants)))
+        if self.dataset_metrics is not None and len(self.dataset_metrics):
+            ds = self.dataset_metrics.copy()
+            ds["variant"] = ds["agent"]
+            ds["run"] = "dataset:" + ds["job_id"].astype(str)
+            frames.append(ds)
+        if not frames:
+            raise ResultsError(f"no training runs (config.json + metrics.parquet) under "
+                               f"{self.root}; it holds {self.describe()}")
+        return pd.concat(frames, ignore_index=True)
+
+    def gradients(self) -> pd.DataFrame:
+        """The ``gradients.parquet`` rows of every run that logged gradients (may be empty)."""
+        variants = self.variants()
+        frames = [pd.read_parquet(r.path / GRADIENTS_FILE).assign(**self._run_columns(r, variants))
+                  for r in self.runs if r.job_id is None and (r.path / GRADIENTS_FILE).exists()]
+        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+    def _measure_frame(self, name: str) -> pd.DataFrame:
+        frames = []
+        for m in self.measurements:
+            if m.job_id is not None or not (m.path / f"{name}.parquet").exists():
+                continue
+            frame = pd.read_parquet(m.path / f"{name}.parquet")
+            frames.append(frame.assign(env=m.env, agent=m.agent, seed=m.seed,
+                                       measurement=self.relative(m.path),
+                                       critics=m.config.get("measure", {}).get("critics")))
+        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+    def summary(self) -> pd.DataFrame:
+        """Every measurement's ``summary.parquet`` (plus sweep dataset rows without a dir)."""
+        frame = self._measure_frame("summary")
+        if self.dataset_measure is not None and len(self.dataset_measure):
+            ds = self.dataset_measure.assign(
+                measurement="dataset:" + self.dataset_measure["job_id"].astype(str))
+            frame = pd.concat([frame, ds], ignore_index=True)
+        return frame
+
+    def decomposition(self) -> pd.DataFrame:
+        """Every measurement's ``decomposition.parquet`` rows."""
+        return self._measure_frame("decomposition")
+
+    def measured(self, checkpoints: str | Iterable[str] = "", estimators: str | Iterable[str] = ""
+                 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+        """(summary, decomposition, verdicts) restricted to the given checkpoint env steps and
+        estimators ("": all); one that was not measured raises :class:`ResultsError`."""
+        summary, decomposition, verdicts = self.summary(), self.decomposition(), self.verdicts()
+        try:
+            steps = [int(s) for s in split_list(checkpoints)]
+        except ValueError:
+            raise ResultsError(f"checkpoints must be env steps, comma-separated, got "
+                               f"{checkpoints!r}") from None
+        names = list(split_list(estimators))
+        if (steps or names) and summary.empty:
+            raise ResultsError(f"no measurements under {self.root} to select checkpoints or "
+                               f"estimators from; it holds {self.describe()}")
+        for col, wanted, what in (("checkpoint_steps", steps, "checkpoint(s) at env steps"),
+                                  ("estimator", names, "estimator(s)")):
+            missing = sorted(set(wanted) - set(summary[col])) if wanted else []
+            if missing:
+                raise ResultsError(f"no measured {what} {', '.join(map(str, missing))}; "
+                                   f"measured: {', '.join(map(str, sorted(set(summary[col]))))}")
+        if steps:
+            summary = summary[summary["checkpoint_steps"].isin(steps)]
+            decomposition = decomposition[decomposition["checkpoint_steps"].isin(steps)]
+            verdicts = verdicts[verdicts["checkpoint_steps"].isin(steps)]
+        if names:
+            summary = summary[summary["estimator"].isin(names)]
+        return summary, decomposition, verdicts
+
+    def verdicts(self) -> pd.DataFrame:
+        """One row per measured checkpoint: the verdict with learned and with oracle critics."""
+        rows = []
+        for m in self.measurements:
+            for c in m.verdict.get("checkpoints", []):
+                row = {"env": m.env, "agent": m.agent, "seed": m.seed,
+                       "measurement": self.relative(m.path),
+                       "critics": m.config.get("measure", {}).get("critics"),
+                       "checkpoint_steps": c["checkpoint_steps"],
+                       "ref_split_half_cos": c.get("ref_split_half_cos"),
+                       "sec33_explanation_holds": c.get("sec33_explanation_holds"),
+                       "statement": c.get("statement", "")}
+                for which in ("learned", "oracle"):
+                    v = c.get(which) or {}
+                    row[f"{which}_variance_ratio"] = v.get("variance_ratio_shpg_over_hopg",
+                                                           math.nan)
+                    row[f"{which}_variance_ratio_lo"] = v.get("variance_ratio_lo", math.nan)
+                    row[f"{which}_variance_ratio_hi"] = v.get("variance_ratio_hi", math.nan)
+                    row[f"{which}_lower_variance"] = v.get("lower_variance")
+                    row[f"{which}_cos_diff"] = v.get("cos_ref_diff_shpg_minus_hopg", math.nan)
+                    row[f"{which}_higher_cosine"] = v.get("higher_cosine")
+                rows.append(row)
+        return pd.DataFrame(rows)
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value) if isinstance(value, (list, dict)) else str(value)
+    return text if len(text) <= 24 else text[:21] + "..."
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None  # a file being written, or not ours: not a result
+    return data if isinstance(data, dict) else None
+
+
+def _measured_run(config: dict[str, Any]) -> tuple[str, str, int] | None:
+    runs = config.get("runs") or []
+    if not runs or not isinstance(runs[0], dict):
+        return None
+    first = runs[0]
+    return env_label(first.get("env", "?")), str(first.get("agent", "?")), int(first.get("seed", 0))
+
+
+def _walk(root: Path) -> tuple[list[Run], list[Measurement]]:
+    runs, measurements = [], []
+    for here, dirs, files in os.walk(root):
+        top = Path(here) == root
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _SKIP_DIRS
+                         and not (top and d in _SKIP_AT_ROOT))
+        if "config.json" not in files:
+            continue
+        path = Path(here)
+        config = _read_json(path / "config.json")
+        if config is None:
+            continue
+        if "metrics.parquet" in files and "env" in config and "agent" in config:
+            runs.append(Run(path, env_label(config["env"]), str(config["agent"]),
+                            int(config.get("seed", 0)), config, (path / "DONE").exists()))
+        if "summary.parquet" in files and "verdict.json" in files:
+            who = _measured_run(config)
+            verdict = _read_json(path / "verdict.json")
+            if who is not None and verdict is not None:
+                measurements.append(Measurement(path, *who, config, verdict))
+    return runs, measurements
+
+
+def _dataset(root: Path, name: str, covered: set[tuple[str, str, int]]) -> pd.DataFrame | None:
+    """A sweep dataset's rows for (env, agent, seed) not ``covered`` by a dir already found."""
+    from gradvar.sweep import load_dataset
+
+    if not (root / _DATASET / name).is_dir():
+        return None
+    frame = load_dataset(root, name)
+    if frame.empty:
+        return None
+    frame["env"] = frame["env"].astype(str).map(env_label)
+    frame["agent"] = frame["agent"].astype(str)
+    frame["seed"] = frame["seed"].astype(int)
+    keys = list(zip(frame["env"], frame["agent"], frame["seed"]))
+    frame = frame[[k not in covered for k in keys]].reset_index(drop=True)
+    return frame if len(frame) else None
+
+
+def discover(root: str | os.PathLike) -> Results:
+    """Everything under ``root`` (module doc); raises :class:`ResultsError` if it is no folder."""
+    root = Path(root).expanduser().resolve()
+    if not root.is_dir():
+        raise ResultsError(f"results folder {root} does not exist")
+    runs, measurements = _walk(root)
+    metrics = _dataset(root, "metrics", {r.key for r in runs})
+    measure = _dataset(root, "measure", {m.key for m in measurements})
+    if metrics is not None:
+        for (env, agent, seed, job), _ in metrics.groupby(["env", "agent", "seed", "job_id"]):
+            runs.append(Run(root / _DATASET / "metrics" / f"env={env}" / f"agent={agent}"
+                            / f"seed={seed}", env, agent, int(seed), {}, True, str(job)))
+    if measure is not None:
+        for (env, agent, seed, job), _ in measure.groupby(["env", "agent", "seed", "job_id"]):
+            measurements.append(Measurement(root / _DATASET / "measure" / f"env={env}"
+                                            / f"agent={agent}" / f"seed={seed}", env, agent,
+                                            int(seed), {}, {}, str(job)))
+    return Results(root, runs, measurements, metrics, measure)
+
+
+# --- derived tables (pure functions of the loaded rows) --------------------------------------------
+
+#: Learning-curve sources: (metrics kind, column).
+CURVE_SOURCES = {"train": ("train", "return_mean"),
+                 "eval_greedy": ("eval", "eval_return_greedy"),
+                 "eval_sampled": ("eval", "eval_return_sampled")}
+BANDS = ("sd", "ci95")
+
+
+def _window_mean(x: np.ndarray, y: np.ndarray, width: float) -> np.ndarray:
+    """Mean of y over the points with x in (x_i - width, x_i] (x sorted): a trailing smoother."""
+    if width <= 0:
+        return y
+    csum = np.concatenate([[0.0], np.cumsum(y)])
+    start = np.searchsorted(x, x - width, side="right")
+    end = np.arange(1, len(x) + 1)
+    return (csum[end] - csum[start]) / (end - start)
+
+
+def seed_curves(rows: pd.DataFrame, value: str, by: list[str], points: int = 200,
+                smooth: float = 0.02) -> pd.DataFrame:
+    """Mean, sd and 95% t-interval over runs of ``value`` against env steps, per ``by`` group.
+
+    Each run's series is smoothed by a trailing window of ``smooth`` x the group's longest run in
+    env steps, then interpolated onto ``points`` env-step values spanning the range that every
+    run of the group covers (so each point averages the same runs). ``rows`` needs columns
+    ``by``, run, env_steps and ``value``. Columns: ``by``, env_steps, mean, sd, n, ci_lo, ci_hi.
+    """
+    out = []
+    rows = rows[rows[value].notna()]
+    for key, group in rows.groupby(by, sort=True):
+        runs = [g.sort_values("env_steps", kind="stable") for _, g in group.groupby("run")]
+        lo = max(float(g["env_steps"].iloc[0]) for g in runs)
+        hi = min(float(g["env_steps"].iloc[-1]) for g in runs)
+        width = smooth * max(float(g["env_steps"].iloc[-1]) for g in runs)
+        grid = np.linspace(lo, hi, points) if hi > lo else np.array([hi])
+        ys = np.stack([np.interp(grid, g["env_steps"].to_numpy(float),
+                                 _window_mean(g["env_steps"].to_numpy(float),
+                                              g[value].to_numpy(float), width)) for g in runs])
+        n = len(runs)
+        mean = ys.mean(0)
+        sd = ys.std(0, ddof=1) if n > 1 else np.zeros_like(mean)
+        half = sps.t.ppf(0.975, n - 1) * sd / math.sqrt(n) if n > 1 else np.full_like(mean, np.nan)
+        labels = dict(zip(by, key if isinstance(key, tuple) else (key,)))
+        out.append(pd.DataFrame({**labels, "env_steps": grid, "mean": mean, "sd": sd, "n": n,
+                                 "ci_lo": mean - half, "ci_hi": mean + half}))
+    cols = [*by, "env_steps", "mean", "sd", "n", "ci_lo", "ci_hi"]
+    return pd.concat(out, ignore_index=True) if out else pd.DataFrame(columns=cols)
+
+
+def learning_curves(metrics: pd.DataFrame, source: str = "train", points: int = 200,
+                    smooth: float = 0.02) -> pd.DataFrame:
+    """The undiscounted return over seeds per env and variant (:func:`seed_curves`).
+
+    ``source``: ``train`` (the mean return of each update's episodes), ``eval_greedy`` or
+    ``eval_sampled`` (the evaluation rows). Columns: env, variant, env_steps, mean, sd, n,
+    ci_lo, ci_hi.
+    """
+    if source not in CURVE_SOURCES:
+        raise ValueError(f"unknown source {source!r}; valid: {', '.join(CURVE_SOURCES)}")
+    kind, col = CURVE_SOURCES[source]
+    rows = metrics[metrics["kind"] == kind]
+    if col not in rows:
+        rows = rows.assign(**{col: np.nan})
+    return seed_curves(rows, col, ["env", "variant"], points, smooth)
+
+
+def final_returns(metrics: pd.DataFrame, last: float = 0.1) -> pd.DataFrame:
+    """Per env and variant, over runs: the last evaluation's greedy and sampled returns and the
+    training return averaged over the last ``last`` fraction of each run's env steps.
+
+    Columns: env, variant, runs, env_steps (the shortest run's), and ``<what>_mean`` /
+    ``<what>_sd`` for what in final_greedy, final_sampled, train_last.
+    """
+    per_run = []
+    for (env, variant, run), g in metrics.groupby(["env", "variant", "run"], sort=True):
+        evals = g[g["kind"] == "eval"].sort_values("env_steps", kind="stable")
+        train = g[g["kind"] == "train"].sort_values("env_steps", kind="stable")
+        end = float(g["env_steps"].max())
+        tail = train[train["env_steps"] >= (1 - last) * end]
+        per_run.append({
+            "env": env, "variant": variant, "run": run, "env_steps": end,
+            "final_greedy": float(evals["eval_return_greedy"].iloc[-1]) if len(evals) else math.nan,
+            "final_sampled": (float(evals["eval_return_sampled"].iloc[-1]) if len(evals)
+                              else math.nan),
+            "train_last": float(tail["return_mean"].mean()) if len(tail) else math.nan})
+    frame = pd.DataFrame(per_run)
+    what = ["final_greedy", "final_sampled", "train_last"]
+    agg: dict[str, Any] = {"runs": ("run", "count"), "env_steps": ("env_steps", "min")}
+    for w in what:
+        agg[f"{w}_mean"] = (w, "mean")
+        agg[f"{w}_sd"] = (w, "std")
+    out = frame.groupby(["env", "variant"], sort=True).agg(**agg).reset_index()
+    return out.astype({"env_steps": "int64"})
+
+
+def critic_errors(decomposition: pd.DataFrame) -> pd.DataFrame:
+    """The critics' value errors against the oracle, one row per measured checkpoint and kind.
+
+    Columns: env, agent, seed, measurement, critics (fitted or run), checkpoint_steps, critic
+    (``V(h)`` or ``V(h,s)``), mse, lo, hi: the rows ``critic_value_mse_h`` / ``_hs`` of
+    ``decomposition.parquet``.
+    """
+    names = {"critic_value_mse_h": "V(h)", "critic_value_mse_hs": "V(h,s)"}
+    cols = ["env", "agent", "seed", "measurement", "critics", "checkpoint_steps"]
+    if decomposition.empty:
+        return pd.DataFrame(columns=cols + ["critic", "mse", "lo", "hi"])
+    rows = decomposition[decomposition["term"].isin(list(names))]
+    out = rows[cols].copy()
+    out["critic"] = rows["term"].map(names)
+    out[["mse", "lo", "hi"]] = rows[["value", "lo", "hi"]].to_numpy()
+    return out.sort_values(cols + ["critic"]).reset_index(drop=True)
+
+
+def critic_losses(metrics: pd.DataFrame) -> pd.DataFrame:
+    """The critics' training TD losses by critic kind, from ``metrics.parquet``.
+
+    ``critic_loss`` belongs to the agent's own critic and ``shadow_loss`` to its shadow (trained
+    on the same batches, never used by the actor); their kinds follow from the agent. Columns:
+    env, variant, run, env_steps, critic (``V(h)``, ``V(h,s)`` or ``V(s)``), role (agent or
+    shadow), loss.
+    """
+    from agents.critics import CRITIC_OF_AGENT, SHADOW_OF
+
+    label = {"h": "V(h)", "hs": "V(h,s)", "s": "V(s)"}
+    frames = []
+    train = metrics[metrics["kind"] == "train"]
+    for agent, rows in train.groupby("agent"):
+        kind = CRITIC_OF_AGENT.get(str(agent))
+        if kind is None:
+            continue
+        for col, role, k in (("critic_loss", "agent", kind), ("shadow_loss", "shadow",
+                                                              SHADOW_OF[kind])):
+            if col in rows and rows[col].notna().any():
+                part = rows[["env", "variant", "run", "env_steps", col]].dropna()
+                frames.append(part.rename(columns={col: "loss"}).assign(critic=label[k],
+                                                                          role=role))
+    cols = ["env", "variant", "run", "env_steps", "critic", "role", "loss"]
+    return pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
+
+
+def _ratio_text(value: float, lo: float, hi: float) -> str:
+    if value is None or not math.isfinite(value):
+        return "–"
+    return f"{value:.3g} [{lo:.3g}, {hi:.3g}]"
+
+
+def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
+    """The verdicts of :meth:`Results.verdicts` as a readable table: one row per measured
+    checkpoint, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and the lower-variance
+    side, with learned and with oracle critics, and whether Sec. 3.3's explanation holds."""
+    cols = ["env", "agent", "seed", "checkpoint (env steps)", "critics",
+            "learned: Var[SHPG]/Var[HOPG]", "learned: lower variance",
+            "oracle: Var[SHPG]/Var[HOPG]", "oracle: lower variance", "Sec. 3.3 explanation holds"]
+    if verdicts.empty:
+        return pd.DataFrame(columns=cols)
+    out = pd.DataFrame({
+        "env": verdicts["env"], "agent": verdicts["agent"], "seed": verdicts["seed"],
+        "checkpoint (env steps)": verdicts["checkpoint_steps"], "critics": verdicts["critics"]})
+    for which in ("learned", "oracle"):
+        out[f"{which}: Var[SHPG]/Var[HOPG]"] = [
+            _ratio_text(v, lo, hi) for v, lo, hi in zip(
+                verdicts[f"{which}_variance_ratio"], verdicts[f"{which}_variance_ratio_lo"],
+                verdicts[f"{which}_variance_ratio_hi"])]
+        out[f"{which}: lower variance"] = verdicts[f"{which}_lower_variance"].fillna("–")
+    out["Sec. 3.3 explanation holds"] = verdicts["sec33_explanation_holds"].map(
+        {True: "yes", False: "no"}).fillna("–")
+    return out[cols]

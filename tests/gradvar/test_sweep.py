@@ -1,0 +1,271 @@
+"""`gradvar sweep` end to end with tiny budgets: every executor, SIGKILL and rerun, failures, specs.
+
+One 2 envs x 2 agents x 2 seeds sweep, run once uninterrupted with the local executor, is the
+reference: the killed-and-rerun sweep, the Ray sweep and the submitit sweep must each end with
+the same dataset rows (timing columns aside), one file per job.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from agents.config import ConfigError
+from envs import UnknownEnvError
+from gradvar.cli import main
+from gradvar.sweep import (SweepError, attempts, expand, is_running, job_dir, job_lock,
+                           load_dataset, load_spec, manifest_jobs, prepare, sweep_status)
+
+ROOT = Path(__file__).resolve().parents[2]
+TIMING = ["wall_time", "steps_per_second"]
+TINY = ["--set", "episodes_per_update=2", "--set", "hidden_size=16", "--set", "embed_size=8",
+        "--set", "head_sizes=[32]", "--set", "max_episode_steps=20", "--set", "checkpoint_every=1",
+        "--set", "eval_episodes=2"]
+GRID = ["--envs", "heavenhell-3,cleaner", "--agents", "asym-ac,sym-ac", "--seeds", "2",
+        "--steps", "400", *TINY]
+
+
+def sweep_args(out: Path, *extra: str) -> list[str]:
+    return ["sweep", *GRID, "--out", str(out), *extra]
+
+
+def rows(out: Path) -> pd.DataFrame:
+    return load_dataset(out, "metrics").drop(columns=TIMING)
+
+
+def check_complete(out: Path) -> None:
+    """Every job done, its run finished once, one dataset file per job, no duplicated row."""
+    jobs = manifest_jobs(out)
+    assert len(jobs) == 8
+    assert [s.state for s in sweep_status(out)] == ["done"] * 8
+    for job in jobs:
+        events = [a["event"] for a in attempts(job_dir(out, job.id))]
+        assert events.count("finished") == 1, (job.label, events)
+        run = pd.read_parquet(job_dir(out, job.id) / "run" / "metrics.parquet")
+        train = run[run.kind == "train"]
+        assert list(train["update"]) == list(range(1, len(train) + 1))
+        assert train.env_steps.is_monotonic_increasing and train.env_steps.iloc[-1] >= 400
+    parts = sorted((out / "dataset" / "metrics").rglob("*.parquet"))
+    assert sorted(p.stem for p in parts) == sorted(f"part-{j.id}" for j in jobs)
+    data = load_dataset(out)
+    assert not data.duplicated(["job_id", "kind", "update"]).any()
+    assert set(data.job_id) == {j.id for j in jobs}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("reference") / "sweep"
+    assert main(sweep_args(out, "--workers", "2")) == 0
+    return out
+
+
+@pytest.mark.timeout(300)
+def test_local_sweep_layout_and_dataset(reference, capsys):
+    check_complete(reference)
+    manifest = json.loads((reference / "manifest.json").read_text())
+    assert manifest["spec"]["envs"] == ["heavenhell-3", "cleaner"] and len(manifest["jobs"]) == 8
+    job = manifest_jobs(reference)[0]
+    run = job_dir(reference, job.id) / "run"
+    assert {"config.json", "metrics.parquet", "DONE"} <= {p.name for p in run.iterdir()}
+    assert json.loads((run / "config.json").read_text())["seed"] == job.seed
+    # the studies read the folder directly: the partition columns come back
+    direct = pd.read_parquet(reference / "dataset" / "metrics")
+    assert {"env", "agent", "seed", "job_id", "kind", "update"} <= set(direct.columns)
+    assert len(direct) == len(load_dataset(reference))
+    assert set(load_dataset(reference).seed) == {j.seed for j in manifest_jobs(reference)}
+    # a rerun finds everything done and runs nothing
+    assert main(sweep_args(reference)) == 0
+    out = capsys.readouterr().out
+    assert "8 done" in out and "\ndone " not in out
+    assert main(["sweep", "status", str(reference)]) == 0
+    assert "8 done, 0 running, 0 failed, 0 pending" in capsys.readouterr().out
+
+
+@pytest.mark.timeout(300)
+def test_sigkill_midway_then_rerun_runs_every_job_exactly_once(reference, tmp_path):
+    out = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "gradvar.cli", *sweep_args(out, "--workers", "2")]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    interrupted = None
+    deadline = time.time() + 180
+    try:
+        while not (out / "manifest.json").exists() and time.time() < deadline:
+            time.sleep(0.01)
+        dirs = {job_dir(out, j.id): j for j in manifest_jobs(out)}
+        # a tiny job trains for well under a second: poll fast, so as to kill one midway
+        while time.time() < deadline and interrupted is None and proc.poll() is None:
+            time.sleep(0.005)
+            if not any((d / "DONE").exists() for d in dirs):
+                continue
+            midway = [j for d, j in dirs.items() if (d / "run" / "checkpoints" / "latest.pt")
+                      .exists() and not (d / "run" / "DONE").exists() and is_running(d)]
+            if midway:
+                interrupted = midway[0]
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers, all at once
+        proc.wait()
+    assert interrupted is not None, "the sweep never had a job done and one midway"
+    # the workers are not our children: their locks go when the kernel has ended them
+    deadline = time.time() + 60
+    while any(is_running(job_dir(out, j.id)) for j in manifest_jobs(out)):
+        assert time.time() < deadline, "a killed worker still holds its job's lock"
+        time.sleep(0.05)
+    assert not (job_dir(out, interrupted.id) / "DONE").exists()
+    assert main(sweep_args(out, "--workers", "2")) == 0
+    check_complete(out)
+    starts = [a["event"] for a in attempts(job_dir(out, interrupted.id))].count("start")
+    assert starts == 2  # killed once, resumed once
+    # resumed runs are bit-exact: the same rows as the uninterrupted sweep
+    pd.testing.assert_frame_equal(rows(out), rows(reference))
+
+
+@pytest.mark.timeout(300)
+def test_ray_executor_on_a_local_ray_cluster(reference, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "sweep"
+    assert main(sweep_args(out, "--executor", "ray", "--workers", "2")) == 0
+    check_complete(out)
+    pd.testing.assert_frame_equal(rows(out), rows(reference))
+
+
+@pytest.mark.timeout(300)
+def test_submitit_local_executor(reference, tmp_path):
+    pytest.importorskip("submitit")
+    out = tmp_path / "sweep"
+    assert main(sweep_args(out, "--executor", "slurm", "--submitit-cluster", "local",
+                           "--wait")) == 0
+    check_complete(out)
+    assert any((out / "slurm").glob("*_log.out"))
+    pd.testing.assert_frame_equal(rows(out), rows(reference))
+
+
+SPEC = """
+envs = ["heavenhell-3", "cleaner"]
+agents = ["asym-ac", "sym-ac"]
+steps = 200
+out = "{out}"
+
+[overrides]
+episodes_per_update = 2
+hidden_size = 16
+embed_size = 8
+head_sizes = [32]
+max_episode_steps = 20
+eval_episodes = 2
+
+[env_overrides.heavenhell-3]
+time_in_state = true           # Cleaner's option: heavenhell-3's runs fail when they start
+
+[agent_overrides.sym-ac]
+td_lambda = 2.0                # not a valid config: sym-ac's jobs fail before they start
+
+[measure]
+checkpoints = ["mid", "final"]
+batch_sizes = [1, 2]
+draws = 8
+ref_episodes = 40
+oracle_rollouts = 2
+fit = {{ updates = 3 }}
+"""
+
+
+@pytest.mark.timeout(300)
+def test_failing_jobs_are_reported_and_do_not_stop_the_others(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SPEC.format(out=out))
+    assert main(["sweep", str(spec)]) == 1
+    printed = capsys.readouterr().out
+    assert "1 done, 0 running, 3 failed, 0 pending" in printed
+    assert "bad option(s) ['time_in_state'] for env 'heavenhell-3'" in printed
+    assert "td_lambda must be in [0, 1]" in printed
+    states = {(s.job.env, s.job.agent): s for s in sweep_status(out)}
+    ok = states[("cleaner", "asym-ac")]
+    assert ok.state == "done"
+    broken = states[("heavenhell-3", "asym-ac")]
+    assert broken.state == "failed" and "Traceback" in (
+        job_dir(out, broken.job.id) / "error.txt").read_text()
+    # the measurements of the finished job, one checkpoint column value per measured checkpoint
+    measure = load_dataset(out, "measure")
+    assert set(measure.job_id) == {ok.job.id} and set(measure.checkpoint) == {"mid", "final"}
+    assert (job_dir(out, ok.job.id) / "measure" / "final" / "verdict.json").exists()
+    assert main(["sweep", "status", str(spec)]) == 1
+    assert "td_lambda must be in [0, 1]" in capsys.readouterr().out
+    # a job another process holds is left alone and shows as running; released, it is retried
+    with job_lock(job_dir(out, broken.job.id)) as held:
+        assert held
+        assert main(["sweep", str(spec)]) == 1
+        assert "running in another process" in capsys.readouterr().out
+        assert {s.job.id: s.state for s in sweep_status(out)}[broken.job.id] == "running"
+    assert main(["sweep", str(spec)]) == 1
+    capsys.readouterr()
+    assert [a["event"] for a in attempts(job_dir(out, broken.job.id))].count("start") == 2
+
+
+def test_ids_and_seeds_are_deterministic_distinct_and_stable_as_the_grid_grows(tmp_path):
+    spec, _, _ = load_spec(changes={"envs": ["heavenhell-3", "cleaner"],
+                                    "agents": ["asym-ac", "sym-ac"], "seeds": 3, "steps": 100})
+    jobs = expand(spec)
+    assert len(jobs) == 12 and expand(spec) == jobs
+    assert len({j.id for j in jobs}) == 12 and len({j.seed for j in jobs}) == 12
+    assert len({j.measure_seed for j in jobs} | {j.seed for j in jobs}) == 24
+    assert all(0 <= j.seed < 2 ** 32 for j in jobs)
+    assert all(j.config["seed"] == j.seed for j in jobs)
+    more, _, _ = load_spec(changes={**spec.to_dict(), "seeds": 5})
+    assert {j.id: j.seed for j in jobs} == {j.id: j.seed for j in expand(more)
+                                            if j.id in {k.id for k in jobs}}
+    other_root, _, _ = load_spec(changes={**spec.to_dict(), "root_seed": 1})
+    assert not {j.seed for j in jobs} & {j.seed for j in expand(other_root)}
+    changed, _, _ = load_spec(changes={**spec.to_dict(), "overrides": {"critic_lr": 3e-4}})
+    assert not {j.id for j in jobs} & {j.id for j in expand(changed)}
+    paper, out, executor = load_spec(ROOT / "sweeps" / "paper.toml")
+    grid = expand(paper)
+    assert len(grid) == 240 and len({j.seed for j in grid}) == 240 and not any(j.error for j in grid)
+    assert out == Path("runs/paper") and executor == {"kind": "local"}
+
+
+def test_bad_specs_get_clear_errors(tmp_path, capsys):
+    base = {"envs": ["heavenhell-3"], "agents": ["asym-ac"]}
+    with pytest.raises(UnknownEnvError, match="unknown env 'heaven'.*cleaner"):
+        load_spec(changes={**base, "envs": ["heaven"]})
+    with pytest.raises(SweepError, match=r"unknown agent\(s\) \['ac'\]; valid: sym-ac"):
+        load_spec(changes={**base, "agents": ["ac"]})
+    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['lr'\] in overrides; "
+                                          r"valid: env, agent"):
+        load_spec(changes={**base, "overrides": {"lr": 1e-3}})
+    with pytest.raises(SweepError, match="derives every seed from root_seed"):
+        load_spec(changes={**base, "overrides": {"seed": 3}})
+    with pytest.raises(SweepError, match="not in the sweep's envs"):
+        load_spec(changes={**base, "env_overrides": {"cleaner": {"steps": 5}}})
+    with pytest.raises(SweepError, match=r"unknown measure key\(s\) \['seed'\]"):
+        load_spec(changes={**base, "measure": {"seed": 1}})
+    with pytest.raises(ConfigError, match="q_estimator"):  # no job has a valid config
+        expand(load_spec(changes={**base, "overrides": {"q_estimator": "gae"}})[0])
+    spec = tmp_path / "s.toml"
+    spec.write_text('envs = ["cleaner"]\nagents = ["asym-ac"]\nstep = 5\n')
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown sweep key(s) ['step']" in err and "steps" in err and "root_seed" in err
+    assert main(["sweep", "--agents", "asym-ac", "--out", str(tmp_path / "x")]) == 2
+    assert "a sweep needs envs" in capsys.readouterr().err
+    # a folder belongs to one spec, unless --force (which drops the other spec's dataset rows)
+    d = tmp_path / "d"
+    one = {"envs": ["cleaner"], "agents": ["asym-ac"]}
+    prepare(load_spec(changes=one)[0], d)
+    stale = d / "dataset" / "metrics" / "env=cleaner" / "agent=asym-ac" / "seed=1" / "part-x.parquet"
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"")
+    assert main(["sweep", "--envs", "cleaner", "--agents", "asym-ac", "--steps", "7",
+                 "--out", str(d)]) == 2
+    assert "holds a sweep of another spec (differs in: steps)" in capsys.readouterr().err
+    prepare(load_spec(changes={**one, "steps": 7})[0], d, force=True)
+    assert json.loads((d / "manifest.json").read_text())["spec"]["steps"] == 7
+    assert not stale.exists()
+    assert main(["sweep", "status", str(tmp_path / "nowhere")]) == 2

@@ -1,0 +1,104 @@
+"""gradvar.results: finding runs, measurements and sweep datasets; the derived tables."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import envs
+from agents.checkpoint import atomic_write_parquet
+from gradvar import results as gr
+
+
+def test_discovery_finds_nested_runs_and_measurements(results_dir, layout):
+    found = gr.discover(results_dir)
+    assert sorted(r.key for r in found.runs) == sorted(
+        (layout.env, a, s) for a in layout.agents for s in layout.seeds)
+    assert all(r.finished for r in found.runs)
+    assert [m.key for m in found.measurements] == [(layout.env, "asym-ac", 0)]
+    assert set(found.variants().values()) == set(layout.agents)  # same config: plain names
+    metrics = found.metrics()
+    assert {"env", "agent", "seed", "variant", "run"} <= set(metrics.columns)
+    assert metrics.groupby("run")["kind"].count().size == 4
+    grads = found.gradients()
+    assert grads["run"].nunique() == 4 and grads["cos_hopg_shpg"].notna().all()
+    assert set(found.summary()["critics"]) == {"fitted"}
+    with pytest.raises(gr.ResultsError, match=r"no results for env\(s\) shopping-5 under .*"
+                                              r"heavenhell-3 and agent\(s\) asym-ac, sym-ac"):
+        found.select(envs="shopping-5,heavenhell-3")
+    only = found.select(agents="sym-ac")
+    assert {r.agent for r in only.runs} == {"sym-ac"} and not only.measurements
+
+
+def test_runs_of_different_configs_are_never_averaged_as_seeds(results_dir, layout, tmp_path):
+    for seed in layout.seeds:
+        shutil.copytree(results_dir / layout.env / "sym-ac" / f"seed{seed}",
+                        tmp_path / f"lr-a{seed}")
+        other = tmp_path / f"lr-b{seed}"
+        shutil.copytree(results_dir / layout.env / "sym-ac" / f"seed{seed}", other)
+        config = json.loads((other / "config.json").read_text())
+        (other / "config.json").write_text(json.dumps({**config, "actor_lr": 0.5}))
+    found = gr.discover(tmp_path)
+    labels = sorted(set(found.variants().values()))
+    assert labels == [f"sym-ac (actor_lr={config['actor_lr']})", "sym-ac (actor_lr=0.5)"]
+    assert set(gr.final_returns(found.metrics())["runs"]) == {2}
+
+
+def _sweep_dataset(results_dir, layout, out) -> None:
+    """The layout `gradvar sweep` writes, from the real runs' metrics."""
+    for agent in layout.agents:
+        for seed in layout.seeds:
+            frame = pd.read_parquet(results_dir / layout.env / agent / f"seed{seed}"
+                                    / "metrics.parquet")
+            frame.insert(0, "job_id", f"{agent}-{seed}")
+            part = (out / "dataset" / "metrics" / f"env={layout.env}" / f"agent={agent}"
+                    / f"seed={seed}" / f"part-{agent}-{seed}.parquet")
+            atomic_write_parquet(part, frame)
+
+
+def test_a_sweep_dataset_is_read_once(results_dir, layout, tmp_path):
+    both = tmp_path / "both"
+    shutil.copytree(results_dir / layout.env, both / "jobs" / layout.env)
+    _sweep_dataset(results_dir, layout, both)
+    found = gr.discover(both)
+    assert len(found.runs) == 4 and found.dataset_metrics is None  # run dirs win: no duplicates
+    alone = tmp_path / "alone"
+    _sweep_dataset(results_dir, layout, alone)
+    found = gr.discover(alone)
+    assert sorted(r.key for r in found.runs) == sorted(
+        (layout.env, a, s) for a in layout.agents for s in layout.seeds)
+    metrics = found.metrics()
+    direct = pd.read_parquet(results_dir / layout.env / "asym-ac" / "seed1" / "metrics.parquet")
+    mine = metrics[metrics["run"] == "dataset:asym-ac-1"]
+    np.testing.assert_array_equal(mine["return_mean"].to_numpy(), direct["return_mean"].to_numpy())
+    assert set(gr.final_returns(metrics)["runs"]) == {2}
+
+
+def test_seed_curves_average_runs_on_their_common_range():
+    rows = pd.DataFrame({"g": "x", "run": ["a"] * 3 + ["b"] * 3,
+                         "env_steps": [0, 10, 20, 5, 15, 30],
+                         "y": [1.0, 1.0, 1.0, 3.0, 3.0, 3.0]})
+    curves = gr.seed_curves(rows, "y", ["g"], points=5, smooth=0.0)
+    assert curves["env_steps"].tolist() == [5, 8.75, 12.5, 16.25, 20]
+    assert np.allclose(curves["mean"], 2.0) and np.allclose(curves["sd"], np.sqrt(2))
+    assert (curves["n"] == 2).all()
+    half = 12.706204736174707 * np.sqrt(2) / np.sqrt(2)  # t(0.975, 1) sd / sqrt(n)
+    assert np.allclose(curves["ci_hi"] - curves["mean"], half)
+
+
+def test_trailing_window_mean():
+    x = np.array([0.0, 1.0, 2.0, 3.0])
+    y = np.array([0.0, 2.0, 4.0, 6.0])
+    assert gr._window_mean(x, y, 1.5).tolist() == [0.0, 1.0, 3.0, 5.0]
+    assert gr._window_mean(x, y, 0).tolist() == y.tolist()
+
+
+def test_optimal_returns():
+    assert envs.optimal_return("heavenhell-3") == 1.0
+    assert envs.optimal_return("shopping-5") == 4.0 and envs.optimal_return("cleaner") == 71.0
+    assert envs.optimal_return("tiger") is None
+    assert set(envs.OPTIMAL_RETURNS) == set(envs.names())

@@ -1,0 +1,159 @@
+"""The study notebooks executed through `gradvar study run` on a tiny real results folder.
+
+Each study must run to the end, show its figures, and write tables whose numbers are exactly
+those of the results files (recomputed here straight from the parquet and JSON files); bad
+input must stop with one clear line before papermill starts (CLI) or in the first cell (a
+notebook run directly).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import papermill as pm
+import pytest
+from papermill.exceptions import PapermillExecutionError
+
+from gradvar import studies
+from gradvar.cli import main
+
+
+def outputs(notebook: Path) -> list[dict]:
+    nb = json.loads(notebook.read_text())
+    return [o for c in nb["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])]
+
+
+def images(notebook: Path) -> int:
+    return sum("image/png" in o.get("data", {}) for o in outputs(notebook))
+
+
+def assert_ran_cleanly(out: Path, name: str, min_images: int) -> None:
+    nb = out / f"{name}.ipynb"
+    assert not [o for o in outputs(nb) if o["output_type"] == "error"]
+    assert images(nb) >= min_images
+    assert studies.executed_parameters(nb)["output_dir"] == "."
+    assert not list(out.parent.glob(f".{name}.*"))  # no temporary folder left behind
+
+
+def test_list_shows_every_study_with_its_parameters(layout, capsys):
+    assert main(["study", "list"]) == 0
+    printed = capsys.readouterr().out
+    for name in layout.studies:
+        assert f"{name}:" in printed
+    assert "band = 'sd'" in printed and "checkpoints = ''" in printed
+    assert "results_dir" not in printed  # set by `study run` itself
+
+
+def test_learning_curves_table_is_the_runs_final_returns(results_dir, executed, layout):
+    out = executed["learning_curves"]
+    assert_ran_cleanly(out, "learning_curves", 1)
+    table = pd.read_csv(out / "tables" / "final_returns.csv")
+    assert sorted(table["variant"]) == sorted(layout.agents)
+    for agent in layout.agents:
+        greedy, sampled, steps = [], [], []
+        for seed in layout.seeds:
+            m = pd.read_parquet(results_dir / layout.env / agent / f"seed{seed}"
+                                / "metrics.parquet")
+            last = m[m["kind"] == "eval"].iloc[-1]
+            greedy.append(last["eval_return_greedy"])
+            sampled.append(last["eval_return_sampled"])
+            steps.append(m["env_steps"].max())
+        row = table[table["variant"] == agent].iloc[0]
+        assert row["env"] == layout.env and row["runs"] == len(layout.seeds)
+        assert row["optimal"] == 1.0
+        assert row["env_steps"] == min(steps)
+        assert row["final_greedy_mean"] == pytest.approx(np.mean(greedy))
+        assert row["final_sampled_mean"] == pytest.approx(np.mean(sampled))
+        assert row["final_sampled_sd"] == pytest.approx(np.std(sampled, ddof=1), nan_ok=True)
+
+
+def test_gradient_variance_tables_are_the_measurement(results_dir, executed):
+    out = executed["gradient_variance"]
+    # minibatch scaling, bias/noise, decomposition, and HOPG vs SHPG over training
+    assert_ran_cleanly(out, "gradient_variance", 4)
+    measured = results_dir / "measure" / "asym-ac-seed0"
+    verdict = json.loads((measured / "verdict.json").read_text())["checkpoints"]
+    table = pd.read_csv(out / "tables" / "verdict.csv").sort_values("checkpoint_steps")
+    assert table["checkpoint_steps"].tolist() == [c["checkpoint_steps"] for c in verdict]
+    for row, v in zip(table.itertuples(), verdict):
+        for which in ("learned", "oracle"):
+            assert getattr(row, f"{which}_variance_ratio") == pytest.approx(
+                v[which]["variance_ratio_shpg_over_hopg"])
+            assert getattr(row, f"{which}_variance_ratio_lo") == pytest.approx(
+                v[which]["variance_ratio_lo"])
+            assert getattr(row, f"{which}_lower_variance") == v[which]["lower_variance"]
+        assert row.statement == v["statement"]
+    summary = pd.read_csv(out / "tables" / "summary.csv")
+    truth = pd.read_parquet(measured / "summary.parquet")
+    key = ["checkpoint_steps", "estimator", "batch_size"]
+    merged = truth.merge(summary, on=key, suffixes=("", "_csv"))
+    assert len(merged) == len(truth) == len(summary)
+    for col in ("per_episode_variance", "trace_cov", "cos_ref_mean", "noise_scale"):
+        np.testing.assert_allclose(merged[f"{col}_csv"], merged[col], rtol=1e-12)
+    decomposition = pd.read_csv(out / "tables" / "decomposition.csv")
+    truth = pd.read_parquet(measured / "decomposition.parquet")
+    np.testing.assert_allclose(decomposition["value"], truth["value"], rtol=1e-12)
+
+
+def test_critic_learning_table_is_the_decomposition(results_dir, executed):
+    out = executed["critic_learning"]
+    assert_ran_cleanly(out, "critic_learning", 2)  # oracle errors and TD losses
+    table = pd.read_csv(out / "tables" / "critic_errors.csv")
+    truth = pd.read_parquet(results_dir / "measure" / "asym-ac-seed0" / "decomposition.parquet")
+    for kind, label in (("h", "V(h)"), ("hs", "V(h,s)")):
+        want = truth[truth["term"] == f"critic_value_mse_{kind}"].sort_values("checkpoint_steps")
+        got = table[table["critic"] == label].sort_values("checkpoint_steps")
+        assert got["checkpoint_steps"].tolist() == want["checkpoint_steps"].tolist()
+        np.testing.assert_allclose(got["mse"], want["value"], rtol=1e-12)
+        np.testing.assert_allclose(got["hi"], want["hi"], rtol=1e-12)
+
+
+def test_bad_input_gives_one_clear_line(results_dir, executed, layout, tmp_path, capsys):
+    def err(*args: str) -> str:
+        assert main(list(args)) == 2
+        return capsys.readouterr().err
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "no results under" in err("study", "run", "learning_curves", "--results", str(empty))
+    msg = err("study", "run", "learning_curves", "--results", str(results_dir), "-p", "envs",
+              "cleaner")
+    assert "no results for env(s) cleaner" in msg and "heavenhell-3" in msg
+    runs_only = tmp_path / "runs"
+    shutil.copytree(results_dir / layout.env, runs_only / layout.env)
+    assert "no critic errors" in err("study", "run", "critic_learning", "--results",
+                                     str(runs_only))
+    msg = err("study", "run", "gradient_variance", "--results", str(results_dir), "-p",
+              "checkpoints", "7")
+    assert "no measured checkpoint(s) at env steps 7; measured: 0," in msg
+    msg = err("study", "run", "figure2", "--results", str(results_dir))
+    assert "unknown study 'figure2'; valid: learning_curves, gradient_variance" in msg
+    msg = err("study", "run", "learning_curves", "--results", str(results_dir), "-p", "colour",
+              "red")
+    assert "has no parameter 'colour'; valid: envs, agents, source, band" in msg
+    assert "set by `gradvar study run` itself" in err(
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "output_dir", "x")
+    assert "takes an integer, got 'many'" in err(
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "points", "many")
+    assert "must be one of train, eval_greedy, eval_sampled" in err(
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "source", "x")
+    before = (executed["learning_curves"] / "learning_curves.ipynb").stat().st_mtime_ns
+    assert "already holds an executed learning_curves study" in err(
+        "study", "run", "learning_curves", "--results", str(results_dir))
+    assert (executed["learning_curves"] / "learning_curves.ipynb").stat().st_mtime_ns == before
+
+
+def test_a_notebook_run_directly_stops_in_its_first_cell_with_the_message(results_dir, tmp_path):
+    with pytest.raises(PapermillExecutionError) as caught:
+        pm.execute_notebook(str(studies.STUDIES_DIR / "learning_curves.ipynb"),
+                            str(tmp_path / "out.ipynb"), kernel_name=studies.KERNEL,
+                            parameters={"results_dir": str(results_dir), "envs": "car-flag"},
+                            progress_bar=False, cwd=str(tmp_path))
+    err = caught.value
+    assert err.ename == "ResultsError" and "no results for env(s) car-flag" in err.evalue
+    # the short traceback mode: the message alone, no frames of gradvar's code
+    assert len(err.traceback) == 1 and "results.py" not in "".join(err.traceback)
