@@ -7,7 +7,9 @@ Each job is `agents.train` with the shipped per-env config and the budget below 
 ``--scale``), one torch thread, ``--workers`` processes at once. Finished runs are skipped and
 interrupted ones resumed, so the command can be rerun until the grid is complete. At the end it
 writes ``<out>/summary.csv``: per env, agent and seed the budget, the final sampled and greedy
-evaluation returns and the best training-batch mean return (over windows of 20 updates).
+evaluation returns, the best training-batch mean return (over windows of 20 updates) and the
+env steps at which that mean first reached 0.9, and
+``<out>/curves.png``, every run's learning curve.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ import pandas as pd
 #: core, benchmarks/train.py), beside other work.
 BUDGETS = {"heavenhell-3": 100_000, "heavenhell-4": 100_000, "shopping-5": 100_000,
            "shopping-6": 100_000, "car-flag": 100_000, "cleaner": 100_000}
+#: The training return (mean over 20 updates) whose first crossing the summary reports.
+REACHED = 0.9
 AGENTS = ("sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais")
 
 
@@ -50,14 +54,43 @@ def summarise(jobs: list[tuple[str, str, int, int, str, float]]) -> pd.DataFrame
             continue
         m = pd.read_parquet(metrics)
         train, evals = m[m.kind == "train"], m[m.kind == "eval"]
+        smooth = train.return_mean.rolling(20, min_periods=1).mean()
+        reached = train.env_steps[(smooth >= REACHED).to_numpy()]
         rows.append({"env": env, "agent": agent, "seed": seed, "budget": steps,
                      "env_steps": int(train.env_steps.max()),
                      "final_eval_sampled": evals.eval_return_sampled.iloc[-1],
                      "final_eval_greedy": evals.eval_return_greedy.iloc[-1],
                      "best_eval_sampled": evals.eval_return_sampled.max(),
-                     "best_train_return": train.return_mean.rolling(20, min_periods=1)
-                     .mean().max()})
+                     "best_train_return": smooth.max(),
+                     f"steps_to_{REACHED}": int(reached.iloc[0]) if len(reached) else None})
     return pd.DataFrame(rows)
+
+
+def plot_curves(jobs: list[tuple[str, str, int, int, str, float]], path: Path) -> None:
+    """Per-seed learning curves (training return, mean over 20 updates), one panel per env."""
+    import seaborn as sns
+
+    frames = []
+    for env, agent, seed, _, out, _ in jobs:
+        metrics = Path(out) / "metrics.parquet"
+        if not metrics.exists():
+            continue
+        train = pd.read_parquet(metrics).query("kind == 'train'")
+        frames.append(pd.DataFrame({
+            "env": env, "agent": agent, "seed": seed, "env steps": train.env_steps,
+            "return (mean of 20 updates)": train.return_mean.rolling(20, min_periods=1).mean(),
+        }).iloc[::10])
+    if not frames:
+        return
+    data = pd.concat(frames)
+    one_agent = data.agent.nunique() == 1  # then colour the seeds apart
+    grid = sns.relplot(data, x="env steps", y="return (mean of 20 updates)",
+                       hue="seed" if one_agent else "agent", units="seed", estimator=None,
+                       col="env", col_wrap=min(3, data.env.nunique()), palette="tab10"
+                       if one_agent else None,
+                       kind="line", linewidth=0.8, facet_kws={"sharey": False},
+                       height=3.0, aspect=1.3)
+    grid.savefig(path, dpi=110)
 
 
 def main() -> None:
@@ -81,6 +114,7 @@ def main() -> None:
             print("done", out, flush=True)
     table = summarise(jobs)
     table.to_csv(args.out / "summary.csv", index=False)
+    plot_curves(jobs, args.out / "curves.png")
     with pd.option_context("display.width", 160):
         print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
 
