@@ -91,6 +91,14 @@ def _log(ax, axis: str = "y") -> None:
     target.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False, minor_thresholds=(1, 0.5)))
 
 
+def _panel(ax, xlabel: str, ylabel: str, title: str, log_y: bool = False) -> None:
+    """Labels, title and legend of one line-plot panel; ``log_y`` for positive quantities."""
+    if log_y:
+        _log(ax)
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    ax.legend(loc="best", fontsize=8)
+
+
 def _batch_axis(ax, sizes) -> None:
     """log2 x axis with a tick at every minibatch size, labelled 1, 2, 4, ..."""
     ax.set_xscale("log", base=2)
@@ -136,11 +144,8 @@ def learning_curves(curves: pd.DataFrame, band: str = "sd",
         best = (optimal or {}).get(env)
         if best is not None:
             ax.axhline(best, color="black", linestyle="--", linewidth=1.2, label="optimal")
-        ax.set_title(env)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel(ylabel)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
-        ax.legend(loc="best", fontsize=8)
+        _panel(ax, "env steps", ylabel, env)
     what = "mean ± 1 sd" if band == "sd" else "mean and 95% CI"
     return _finish(fig, f"Learning curves ({what} over seeds)", legend_rows=0)
 
@@ -310,12 +315,8 @@ def critic_errors(errors: pd.DataFrame) -> Figure:
                     label=f"{critic} ({int(s['n'].max())} seed(s))")
             ax.fill_between(s.index, s["lo"], s["hi"], color=CRITIC_COLOURS[critic], alpha=0.2,
                             linewidth=0)
-        if (g["mse"] > 0).all():
-            _log(ax)
-        ax.set_xlabel("checkpoint (env steps)")
-        ax.set_ylabel("E[(V − V_oracle)²]  (return²)")
-        ax.set_title(f"{env} {agent}, {critics} critics")
-        ax.legend(loc="best", fontsize=8)
+        _panel(ax, "checkpoint (env steps)", "E[(V − V_oracle)²]  (return²)",
+               f"{env} {agent}, {critics} critics", log_y=bool((g["mse"] > 0).all()))
     return _finish(fig, "Critic error against the oracle values", legend_rows=0)
 
 
@@ -330,10 +331,6 @@ def critic_losses(curves: pd.DataFrame) -> Figure:
         for (critic, role), c in g.groupby(["critic", "role"]):
             ax.plot(c["env_steps"], c["mean"], color=CRITIC_COLOURS.get(critic, "black"),
                     linestyle="-" if role == "agent" else "--", label=f"{critic} ({role})")
-        if (g["mean"] > 0).all():
-            _log(ax)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("TD loss  (sum over an episode)")
-        ax.set_title(f"{env} {variant}")
-        ax.legend(loc="best", fontsize=8)
+        _panel(ax, "env steps", "TD loss  (sum over an episode)", f"{env} {variant}",
+               log_y=bool((g["mean"] > 0).all()))
     return _finish(fig, "Critic training losses (TD targets, not oracle errors)", legend_rows=0)
