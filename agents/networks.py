@@ -1,8 +1,8 @@
 """Encoders, the GRU history model, MLP heads and their initialisation.
 
-The GRU is written with ``F.linear`` (same parameters, gate order and init as ``nn.GRU``) so that
-one cell serves step-by-step sampling and whole-sequence training, and so that ``torch.func.vmap``
-can batch it (it does not batch ``nn.GRU``: pytorch issue 134606).
+The GRU keeps ``nn.GRU``'s parameters, gate order and init, and runs three ways: a fused cell step
+(sampling), a whole sequence with a hand-written backward (training), and an ``F.linear`` unrolling
+that ``torch.func.vmap`` can batch (it does not batch ``nn.GRU``: pytorch issue 134606).
 """
 
 from __future__ import annotations
@@ -15,11 +15,61 @@ import torch.nn.functional as F
 from torch import nn
 
 
+class _GRUSequence(torch.autograd.Function):
+    """h_1..h_T of a GRU from h_0 = 0, with backpropagation through time written out.
+
+    Autograd through ``nn.GRU`` on CPU records about a dozen small ops per step, and at the batch
+    sizes of A2C updates (1-16 episodes) that bookkeeping, not arithmetic, is the cost. Here the
+    forward is ``nn.GRU``'s C++ loop without recording, the backward recomputes the gates of all
+    steps at once, runs a recurrence of four ops per step, and forms the weight gradients as one
+    matmul each (sum over steps and episodes inside the matmul). Measured 2x faster per
+    forward+backward at batch 1, T = 80.
+    """
+
+    @staticmethod
+    def forward(ctx, x, rnn: nn.GRU, w_ih, w_hh, b_ih, b_hh):  # type: ignore[override]
+        out = rnn(x)[0]
+        ctx.save_for_backward(x, w_ih, w_hh, b_ih, b_hh, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, d_out):  # type: ignore[override]
+        x, w_ih, w_hh, b_ih, b_hh, out = ctx.saved_tensors
+        B, T, _ = x.shape
+        H = w_hh.shape[1]
+        h_prev = torch.cat([out.new_zeros(B, 1, H), out[:, :-1]], dim=1)
+        gi = F.linear(x, w_ih, b_ih)
+        gh = F.linear(h_prev, w_hh, b_hh)
+        rz = torch.sigmoid(gi[..., : 2 * H] + gh[..., : 2 * H])
+        r, z = rz[..., :H], rz[..., H:]
+        h_n = gh[..., 2 * H:]
+        n = torch.tanh(gi[..., 2 * H:] + r * h_n)
+        # h_t = n + z (h_prev - n): derivatives of the gate pre-activations w.r.t. h_t
+        c_n = (1 - n * n) * (1 - z)
+        coef = torch.cat([c_n * h_n * r * (1 - r), (h_prev - n) * z * (1 - z), c_n * r], dim=-1)
+        d_gh = torch.empty_like(coef)  # d loss / d (W_hh h_prev + b_hh), all steps
+        d_h = torch.empty_like(out)  # d loss / d h_t, all steps
+        carry = x.new_zeros(B, H)
+        # per-step views made once (unbind), not by indexing inside the loop
+        steps = zip(d_out.unbind(1), d_h.unbind(1), d_gh.view(B, T, 3, H).unbind(1),
+                    coef.view(B, T, 3, H).unbind(1), z.unbind(1))
+        for d_out_t, d_h_t, d_gh_t, coef_t, z_t in reversed(list(steps)):
+            dh = torch.add(d_out_t, carry, out=d_h_t)
+            g = torch.mul(coef_t, dh.unsqueeze(1), out=d_gh_t)
+            carry = torch.addmm(dh * z_t, g.view(B, 3 * H), w_hh)
+        d_gi = d_gh.clone()
+        d_gi[..., 2 * H:] = d_h * c_n
+        d_gi, d_gh = d_gi.view(B * T, 3 * H), d_gh.view(B * T, 3 * H)
+        d_x = (d_gi @ w_ih).view(B, T, -1) if ctx.needs_input_grad[0] else None
+        return (d_x, None, d_gi.t() @ x.reshape(B * T, -1), d_gh.t() @ h_prev.reshape(B * T, H),
+                d_gi.sum(0), d_gh.sum(0))
+
+
 class GRU(nn.Module):
     """A one-layer GRU: ``nn.GRU``'s parameters and init, three ways to run it.
 
-    ``forward`` runs ``nn.GRU`` (its C++ loop: fast for training); ``step`` is one fused cell
-    step (sampling); ``unrolled`` is the same recurrence written
+    ``forward`` runs whole sequences (``nn.GRU``'s C++ loop, hand-written backward: training);
+    ``step`` is one fused cell step (sampling); ``unrolled`` is the same recurrence written
     with ``F.linear`` in Python, which ``torch.func.vmap`` can batch (the measurement harness).
     """
 
@@ -60,10 +110,15 @@ class GRU(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, input) -> (B, T, hidden) from a zero state (nn.GRU's C++ loop).
 
-        Padded sequences run unpacked: packing skips the padding but its backward slices
-        every step into a full-size zero buffer, which measured 3x slower on CPU.
+        With gradients on, the backward is :class:`_GRUSequence`'s. Padded sequences run
+        unpacked: packing skips the padding but autograd's backward through it slices every
+        step into a full-size zero buffer, which measured 3x slower on CPU.
         """
-        return self.rnn(x)[0]
+        rnn = self.rnn
+        if torch.is_grad_enabled() and (x.requires_grad or rnn.weight_hh_l0.requires_grad):
+            return _GRUSequence.apply(x, rnn, rnn.weight_ih_l0, rnn.weight_hh_l0,
+                                      rnn.bias_ih_l0, rnn.bias_hh_l0)
+        return rnn(x)[0]
 
 
 def _hidden_linear(in_size: int, out_size: int) -> nn.Linear:

@@ -46,3 +46,21 @@ def test_mlp_init_xavier_gains_and_zero_bias():
         expect_std = gain * math.sqrt(2.0 / (fan_in + fan_out))
         assert abs(layer.weight.std().item() - expect_std) < 0.15 * expect_std
         assert torch.all(layer.bias == 0)
+
+
+def test_gru_sequence_backward_equals_autograd_through_nn_gru():
+    """The hand-written BPTT against autograd through nn.GRU, in float64, T = 1 included."""
+    torch.manual_seed(3)
+    gru = GRU(5, 8).double()
+    rnn = gru.rnn
+    params = (rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0)
+    for B, T in [(1, 1), (1, 9), (4, 6)]:
+        x = torch.randn(B, T, 5, dtype=torch.float64, requires_grad=True)
+        w = torch.randn(B, T, 8, dtype=torch.float64)
+        mine = torch.autograd.grad((gru(x) * w).sum(), (x, *params))
+        ref = torch.autograd.grad((rnn(x)[0] * w).sum(), (x, *params))
+        for a, b in zip(mine, ref):
+            assert torch.allclose(a, b, atol=1e-12, rtol=1e-10)
+    # and against finite differences, so that the two cannot share a mistake
+    x = torch.randn(2, 4, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, *p: gru(x), (x, *params))
