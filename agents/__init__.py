@@ -39,7 +39,8 @@ class LoadedAgent:
         """``num_episodes`` i.i.d. episodes of the policy, all played at once."""
         env = make_env(self.config, num_episodes, seed=seed, belief=belief)
         gen = torch.Generator().manual_seed(seed)
-        return sample_episodes(env, self.agent.policy_step, self.agent.initial_hidden(num_episodes),
+        return sample_episodes(env, self.agent.frozen_policy_step(),
+                               self.agent.initial_hidden(num_episodes),
                                gen, greedy=greedy)
 
 

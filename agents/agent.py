@@ -10,7 +10,7 @@ from agents.ais import AISPredictor
 from agents.config import TrainConfig
 from agents.critics import CRITIC_OF_AGENT, SHADOW_OF, Critic, build_critic, history_encoder
 from agents.networks import mlp
-from agents.rollout import EpisodeBatch
+from agents.rollout import EpisodeBatch, PolicyStep
 
 
 class Agent(nn.Module):
@@ -51,6 +51,57 @@ class Agent(nn.Module):
         """One step of the actor for running episodes: (logits (B, A), next hidden)."""
         h = self.actor_encoder.step(prev_actions, obs, prev_rewards, h)
         return self.policy(h), h
+
+    @torch.no_grad()
+    def frozen_policy_step(self) -> PolicyStep:
+        """``policy_step`` of the current weights, laid out for small-batch sampling.
+
+        The same function as :meth:`policy_step` (to float rounding) at about half its cost at
+        batch 1, where dispatch, not arithmetic, is the price: the embeddings are folded into
+        the GRU's input projection (a table lookup per step), weights are transposed once
+        (``x @ W`` with a contiguous W is twice as fast as ``x @ W.T`` for one row), and no
+        module is called. It copies the weights, so it is valid until they change: build one
+        per batch of episodes.
+        """
+        enc, H = self.actor_encoder, self.hidden_size
+        w_ih = enc.gru.rnn.weight_ih_l0.detach()
+        size_a, size_o = enc.phi_a.size, enc.phi_o.size
+        w_a, w_o = w_ih[:, :size_a], w_ih[:, size_a: size_a + size_o]
+        if enc.phi_a.embedding is not None:
+            table_a = enc.phi_a.embedding.weight @ w_a.t()  # its "nothing yet" row is zero
+        else:  # one-hot actions, "nothing yet" encodes as zeros
+            table_a = torch.cat([w_a.t(), w_a.new_zeros(1, 3 * H)])
+        table_a = table_a + enc.gru.rnn.bias_ih_l0
+        obs_embedded = isinstance(enc.phi_o, nn.Embedding)
+        obs_weight = enc.phi_o.weight @ w_o.t() if obs_embedded else w_o.t().contiguous()
+        w_r = w_ih[:, -1].clone() if enc.with_reward else None
+        w_hh, b_hh = enc.gru.rnn.weight_hh_l0.t().contiguous(), enc.gru.rnn.bias_hh_l0.clone()
+        layers = [(m.weight.t().contiguous(), m.bias.clone()) for m in self.policy
+                  if isinstance(m, nn.Linear)]
+        last = len(layers) - 1
+
+        @torch.no_grad()
+        def step(prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor,
+                 h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            gi = table_a.index_select(0, prev_actions)
+            if obs_embedded:
+                gi += obs_weight.index_select(0, obs)
+            else:
+                gi = torch.addmm(gi, obs, obs_weight)
+            if w_r is not None:
+                gi.addcmul_(prev_rewards.unsqueeze(1), w_r)
+            gh = torch.addmm(b_hh, h, w_hh)
+            rz = torch.add(gi[:, : 2 * H], gh[:, : 2 * H]).sigmoid_()
+            n = torch.addcmul(gi[:, 2 * H:], rz[:, :H], gh[:, 2 * H:]).tanh_()
+            h = torch.lerp(n, h, rz[:, H:])
+            x = h
+            for i, (w, b) in enumerate(layers):
+                x = torch.addmm(b, x, w)
+                if i < last:
+                    x.relu_()
+            return x, h
+
+        return step
 
     def features(self, batch: EpisodeBatch) -> torch.Tensor:
         """(B, T+1, H) actor history features (shared with the critic when the encoder is)."""

@@ -151,7 +151,10 @@ def sample_episodes(env: BatchedEnv, policy_step: PolicyStep, initial_hidden: to
         if greedy:
             actions = logits.argmax(-1)
         else:
-            actions = torch.multinomial(torch.softmax(logits, -1), 1, generator=generator)[:, 0]
+            # Gumbel-max: argmax(logits + G), G = -log E, E ~ Exp(1), is a draw from
+            # softmax(logits) in three small ops; multinomial over softmax cost twice as much
+            noise = torch.empty_like(logits).exponential_(generator=generator).log_()
+            actions = (logits - noise).argmax(-1)
         obs, rewards, term, trunc, info = env.step(actions.numpy())
         done = term | trunc
         # the copies ending now report their last observation and state in the final_* entries

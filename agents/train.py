@@ -94,7 +94,8 @@ def evaluate(agent: Agent, cfg: TrainConfig, index: int) -> dict[str, float]:
     for mode in ("greedy", "sampled"):
         env = make_env(cfg, cfg.eval_episodes, seed=eval_seed)
         gen = torch.Generator().manual_seed(eval_seed)
-        batch = sample_episodes(env, agent.policy_step, agent.initial_hidden(cfg.eval_episodes),
+        batch = sample_episodes(env, agent.frozen_policy_step(),
+                                agent.initial_hidden(cfg.eval_episodes),
                                 gen, greedy=(mode == "greedy"))
         out[f"eval_return_{mode}"] = float(batch.returns().mean())
         out[f"eval_length_{mode}"] = float(batch.lengths.float().mean())
@@ -230,7 +231,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
                 or counters.env_steps - counters.last_target_sync >= cfg.target_update_steps):
             learner.sync_targets()
             counters.last_target_sync = counters.env_steps
-        batch = sample_episodes(env, agent.policy_step, agent.initial_hidden(env.num_envs), gen)
+        batch = sample_episodes(env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs),
+                                gen)
         weight = entropy_weight(cfg, counters.env_steps)
         for hook in hooks:
             hook.before_update(learner, batch, counters.update, counters.env_steps)

@@ -78,7 +78,7 @@ def main() -> None:
         agent = build_agent(cfg)
         for p in agent.parameters():
             p.requires_grad_(False)
-        bank = sample_episodes(make_env(cfg, N, seed=0), agent.policy_step,
+        bank = sample_episodes(make_env(cfg, N, seed=0), agent.frozen_policy_step(),
                                agent.initial_hidden(N), torch.Generator().manual_seed(0))
         weights = torch.randn(E, N, bank.horizon, generator=torch.Generator().manual_seed(1))
         chunk = args.chunk or default_chunk(agent, bank, E)

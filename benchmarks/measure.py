@@ -34,7 +34,7 @@ def bank_and_agent(env: str, episodes: int):
     cfg = resolve(env, "asym-ac", {"max_episode_steps": 100})
     torch.manual_seed(0)
     agent = build_agent(cfg).requires_grad_(False)
-    batch = sample_episodes(make_env(cfg, episodes, seed=0), agent.policy_step,
+    batch = sample_episodes(make_env(cfg, episodes, seed=0), agent.frozen_policy_step(),
                             agent.initial_hidden(episodes), torch.Generator().manual_seed(0))
     w = torch.randn(E, batch.batch_size, batch.horizon) * batch.mask
     return agent, batch, w

@@ -47,11 +47,12 @@ def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
                                     fused=True)
             for k, c in critics.items()}
     agent = loaded.agent
+    policy = agent.frozen_policy_step()  # the policy is fixed while the critics fit
     for step in range(fit.updates):
         if step % fit.target_every == 0:
             for k in kinds:
                 targets[k].load_state_dict(critics[k].state_dict())
-        batch = sample_episodes(env, agent.policy_step, agent.initial_hidden(env.num_envs), gen)
+        batch = sample_episodes(env, policy, agent.initial_hidden(env.num_envs), gen)
         for k in kinds:
             with torch.no_grad():
                 y = q_hat(batch, targets[k](batch), cfg)

@@ -137,7 +137,7 @@ def reference_gradient(agent: Agent, cfg: TrainConfig, update: int
     n = cfg.log_gradients_ref_episodes
     env = make_env(cfg, n, seed=seed)
     gen = torch.Generator().manual_seed(seed)
-    bank = sample_episodes(env, agent.policy_step, agent.initial_hidden(n), gen)
+    bank = sample_episodes(env, agent.frozen_policy_step(), agent.initial_hidden(n), gen)
     w = weights(("mc",), WeightInputs(bank, cfg.gamma, {}))
     result = mean_gradient(agent, bank, w)
     return result.mean[0], result.split_half_cosines()[0], bank
