@@ -47,7 +47,8 @@ def flops_per_step(cfg) -> float:
     env = agents.make_env(cfg, cfg.episodes_per_update, seed=0)
     gen = torch.Generator().manual_seed(0)
     with FlopCounterMode(display=False) as counter:
-        batch = sample_episodes(env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs), gen)
+        batch = sample_episodes(env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs),
+                                gen)
         update(learner, batch, cfg, 0.1)
     return counter.get_total_flops() / batch.num_steps
 
