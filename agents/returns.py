@@ -27,16 +27,20 @@ def lambda_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torc
     """G_t = r_t + gamma [(1 - lam) V_{t+1} + lam G_{t+1}], with G_{T} = V_T (the bootstrap).
 
     lam = 0 is td0, lam = 1 is the Monte-Carlo return (plus the bootstrap at a cut).
+
+    Unrolled, G_t = sum_k (gamma lam)^k c_{t+k} with c_t = r_t + gamma (1 - lam) V_{t+1} before
+    the last step, c = r + gamma V_T at it and 0 after, so all steps come from one matmul with
+    the (T, T) matrix of discounts (in float64), not a Python loop over T.
     """
     B, T = rewards.shape
-    out = torch.zeros_like(rewards)
-    g = torch.zeros(B, dtype=rewards.dtype)
-    for t in range(T - 1, -1, -1):
-        g_next = torch.where(lengths - 1 == t, next_vals[:, t], g)
-        g = rewards[:, t] + gamma * ((1.0 - lam) * next_vals[:, t] + lam * g_next)
-        g = torch.where(t < lengths, g, torch.zeros_like(g))
-        out[:, t] = g
-    return out
+    t = torch.arange(T)
+    last = t[None, :] == (lengths[:, None] - 1)
+    real = t[None, :] < lengths[:, None]
+    keep = torch.where(last, 1.0, 1.0 - lam)
+    c = torch.where(real, rewards + gamma * keep * next_vals, torch.zeros_like(rewards))
+    lag = (t[None, :] - t[:, None]).double()  # [t, t'] = t' - t
+    discount = torch.where(lag >= 0, (gamma * lam) ** lag.clamp(min=0), 0.0)
+    return (c.double() @ discount.t()).to(rewards.dtype)
 
 
 def n_step_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,
