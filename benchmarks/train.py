@@ -1,8 +1,8 @@
 """Env steps per second of `gradvar train` against the reference and the arithmetic limit.
 
-Run: python benchmarks/train.py [--steps 40000] [--episodes-per-update 1,16]. For asym-ac and
+Run: python benchmarks/train.py [--steps 40000] [--episodes-per-update 1,2,16]. For asym-ac and
 asym-ac-ais on heavenhell-3 and cleaner at the spec's network sizes, with 1 and 2 torch threads,
-and 1 episode per update (the reference's setting) and 16 (batched sampling), prints:
+and 1 episode per update (the reference's setting), 2 (the shipped configs') and 16, prints:
 - steps/s of the real training loop (`agents.train`, fresh run, no evaluation during training);
 - the ratio to the reference implementation's 1,100-1,400 steps/s (its midpoint, 1,250);
 - FLOPs per env step (torch's FlopCounterMode over one sampling + update, matmuls only);
@@ -67,7 +67,7 @@ def train_rate(cfg) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=40_000, help="env steps per measurement")
-    parser.add_argument("--episodes-per-update", default="1,16",
+    parser.add_argument("--episodes-per-update", default="1,2,16",
                         help="comma-separated episodes per update to measure")
     args = parser.parse_args()
     batches = [int(x) for x in args.episodes_per_update.split(",")]
