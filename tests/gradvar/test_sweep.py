@@ -127,6 +127,35 @@ def test_sigkill_midway_then_rerun_runs_every_job_exactly_once(reference, tmp_pa
 
 
 @pytest.mark.timeout(300)
+def test_workers_die_with_a_driver_killed_alone(tmp_path):
+    """SIGKILL to the sweep process only (not its group): its pool workers must not go on."""
+    out = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "gradvar.cli", "sweep", "--envs", "heavenhell-3",
+           "--agents", "asym-ac", "--seeds", "2", "--steps", "10000000", *TINY,
+           "--out", str(out), "--workers", "2"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not (out / "manifest.json").exists() and time.time() < deadline:
+            time.sleep(0.05)
+        dirs = [job_dir(out, j.id) for j in manifest_jobs(out)]
+        while not all(is_running(d) for d in dirs):
+            assert time.time() < deadline and proc.poll() is None, "the jobs never started"
+            time.sleep(0.05)
+        proc.kill()
+        proc.wait()
+        deadline = time.time() + 30
+        while any(is_running(d) for d in dirs):
+            assert time.time() < deadline, "a worker of the killed sweep is still training"
+            time.sleep(0.05)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@pytest.mark.timeout(300)
 def test_ray_executor_on_a_local_ray_cluster(reference, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "sweep"
