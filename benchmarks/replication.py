@@ -8,8 +8,8 @@ seeding; this script only reads the sweep's metrics dataset (`gradvar.sweep.load
 writes, into SWEEP_DIR:
 
 - ``summary.csv``: per env, agent and seed index the budget, the final sampled and greedy
-  evaluation returns, the best sampled evaluation, the best training return (mean over windows of
-  20 updates) and the env steps at which that mean first reached ``--reached``;
+  evaluation returns, the best sampled evaluation, the best training return (mean over full
+  windows of 20 updates) and the env steps at which that mean first reached ``--reached``;
 - ``curves.png``: every run's learning curve (training return, mean of 20 updates).
 
 It prints the summary and, per env and agent, the number of seeds that reached the threshold.
@@ -36,7 +36,8 @@ def summarise(sweep_dir: Path, reached: float) -> pd.DataFrame:
         job = jobs[int(seed)]
         train = m[m.kind == "train"].sort_values("update")
         evals = m[m.kind == "eval"].sort_values("env_steps")
-        smooth = train.return_mean.rolling(WINDOW, min_periods=1).mean()
+        # full windows only: one lucky episode in the first update is not "reached 0.9"
+        smooth = train.return_mean.rolling(WINDOW, min_periods=WINDOW).mean()
         hit = train.env_steps[(smooth >= reached).to_numpy()]
         rows.append({"env": env, "agent": agent, "seed_index": job.seed_index, "seed": int(seed),
                      "budget": job.budget, "env_steps": int(train.env_steps.max()),
