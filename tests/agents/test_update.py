@@ -1,0 +1,61 @@
+"""The fast update (hand-written GRU backward, fused Adam, matmul returns) equals the plain one."""
+
+import copy
+
+import pytest
+import torch
+
+import agents
+import agents.a2c as a2c
+import agents.networks as networks
+import agents.returns as returns
+from agents.config import resolve
+from agents.rollout import sample_episodes
+
+
+def looped_lambda_returns(rewards, next_vals, lengths, gamma, lam):
+    """The recursion G_t = r_t + gamma [(1 - lam) V_{t+1} + lam G_{t+1}], step by step."""
+    B, T = rewards.shape
+    out = torch.zeros_like(rewards)
+    g = torch.zeros(B, dtype=rewards.dtype)
+    for t in range(T - 1, -1, -1):
+        g_next = torch.where(lengths - 1 == t, next_vals[:, t], g)
+        g = rewards[:, t] + gamma * ((1.0 - lam) * next_vals[:, t] + lam * g_next)
+        g = torch.where(t < lengths, g, torch.zeros_like(g))
+        out[:, t] = g
+    return out
+
+
+@pytest.mark.parametrize("env_name,agent_name", [("heavenhell-3", "asym-ac"),
+                                                 ("cleaner", "asym-ac-ais")])
+def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
+    cfg = resolve(env_name, agent_name, dict(episodes_per_update=3, hidden_size=16,
+                                             embed_size=8, head_sizes=(32,), ais_hidden=16,
+                                             max_episode_steps=30, q_estimator="td-lambda",
+                                             shadow_critic=True))
+    torch.manual_seed(0)
+    agent = agents.build_agent(cfg)
+    env = agents.make_env(cfg, 3, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    batches = [sample_episodes(env, agent.policy_step, agent.initial_hidden(3), gen)
+               for _ in range(8)]
+
+    def train(a):
+        learner = a2c.Learner.build(a, cfg)
+        for batch in batches:
+            a2c.update(learner, batch, cfg, 0.1)
+        return a.state_dict()
+
+    start = copy.deepcopy(agent.state_dict())
+    fast = train(copy.deepcopy(agent))
+    adam = torch.optim.Adam
+    monkeypatch.setattr(networks.GRU, "forward", lambda self, x: self.rnn(x)[0])
+    monkeypatch.setattr(returns, "lambda_returns", looped_lambda_returns)
+    monkeypatch.setattr(torch.optim, "Adam",
+                        lambda params, fused=None, **kw: adam(params, foreach=False, **kw))
+    plain = train(copy.deepcopy(agent))
+    for name in fast:
+        moved = (plain[name] - start[name]).abs().max()
+        assert torch.allclose(fast[name], plain[name], atol=1e-5), name
+        if "weight" in name and "target" not in name and "embedding" not in name:
+            assert moved > 1e-4, name  # the comparison is not between untouched weights
