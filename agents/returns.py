@@ -7,6 +7,8 @@ terminal), and it is ignored past the end.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
@@ -38,9 +40,18 @@ def lambda_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torc
     real = t[None, :] < lengths[:, None]
     keep = torch.where(last, 1.0, 1.0 - lam)
     c = torch.where(real, rewards + gamma * keep * next_vals, torch.zeros_like(rewards))
-    lag = (t[None, :] - t[:, None]).double()  # [t, t'] = t' - t
-    discount = torch.where(lag >= 0, (gamma * lam) ** lag.clamp(min=0), 0.0)
-    return (c.double() @ discount.t()).to(rewards.dtype)
+    return (c.double() @ _discounts(T, gamma * lam)).to(rewards.dtype)
+
+
+@functools.lru_cache(maxsize=32)
+def _discounts(T: int, factor: float) -> torch.Tensor:
+    """(T, T) float64 with [t', t] = factor^(t' - t) for t' >= t, else 0 (read-only: cached).
+
+    Cached because every update asks for the same one twice (critic targets, advantages).
+    """
+    t = torch.arange(T)
+    lag = (t[:, None] - t[None, :]).double()
+    return torch.where(lag >= 0, factor ** lag.clamp(min=0), 0.0)
 
 
 def n_step_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,

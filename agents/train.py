@@ -91,12 +91,12 @@ def evaluate(agent: Agent, cfg: TrainConfig, index: int) -> dict[str, float]:
     """
     eval_seed = _seeds(cfg.seed)[2] + index
     out = {}
+    policy = agent.frozen_policy_step()
     for mode in ("greedy", "sampled"):
         env = make_env(cfg, cfg.eval_episodes, seed=eval_seed)
         gen = torch.Generator().manual_seed(eval_seed)
-        batch = sample_episodes(env, agent.frozen_policy_step(),
-                                agent.initial_hidden(cfg.eval_episodes),
-                                gen, greedy=(mode == "greedy"))
+        batch = sample_episodes(env, policy, agent.initial_hidden(cfg.eval_episodes), gen,
+                                greedy=(mode == "greedy"))
         out[f"eval_return_{mode}"] = float(batch.returns().mean())
         out[f"eval_length_{mode}"] = float(batch.lengths.float().mean())
     return out

@@ -43,8 +43,7 @@ def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
     torch.manual_seed(seed)
     critics = {k: build_critic(k, cfg, *probe) for k in kinds}
     targets = {k: copy.deepcopy(c).requires_grad_(False) for k, c in critics.items()}
-    opts = {k: torch.optim.Adam(c.parameters(), lr=fit.lr, eps=cfg.critic_eps,
-                                    fused=True)
+    opts = {k: torch.optim.Adam(c.parameters(), lr=fit.lr, eps=cfg.critic_eps, fused=True)
             for k, c in critics.items()}
     agent = loaded.agent
     policy = agent.frozen_policy_step()  # the policy is fixed while the critics fit
