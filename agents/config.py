@@ -202,16 +202,21 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+def read_config_file(path: str) -> dict[str, Any]:
+    """The fields in a JSON config file; a clear ConfigError if it cannot be read."""
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (OSError, json.JSONDecodeError) as err:
+        raise ConfigError(f"cannot read config file {path!r}: {err}") from None
+
+
 def resolve(env: str, agent: str, overrides: dict[str, Any] | None = None,
             config_file: str | None = None) -> TrainConfig:
     """Defaults < per-env JSON < config file < explicit overrides, validated."""
     data: dict[str, Any] = {**env_defaults(env)}
     if config_file is not None:
-        try:
-            with open(config_file) as fh:
-                data.update(json.load(fh))
-        except (OSError, json.JSONDecodeError) as err:
-            raise ConfigError(f"cannot read config file {config_file!r}: {err}") from None
+        data.update(read_config_file(config_file))
     data.update({"env": env, "agent": agent})
     data.update(overrides or {})
     return TrainConfig.from_dict(data)

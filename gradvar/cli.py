@@ -66,12 +66,10 @@ def _train(args: argparse.Namespace) -> int:
         cfg = cfg.reference_quirks()
     if args.log_gradients_every is not None and not cfg.log_gradients:
         raise ConfigError("--log-gradients-every needs --log-gradients")
-    hooks = ()
-    if cfg.log_gradients:  # the flag, or log_gradients=true from --set / --config
-        from gradvar.training_log import GradientLogger
+    from gradvar.training_log import training_hooks
 
-        hooks = (GradientLogger(cfg),)
-    out = agents.train(cfg, args.out, resume=args.resume, force=args.force, hooks=hooks)
+    out = agents.train(cfg, args.out, resume=args.resume, force=args.force,
+                       hooks=training_hooks(cfg))
     print(f"run written to {out}")
     return 0
 

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
+from gradvar.sweep import env_label, load_dataset
 from gradvar.training_log import FILE_NAME as GRADIENTS_FILE
 
 #: Config fields that do not change what a run learns: never part of a variant label.
@@ -45,11 +46,6 @@ _SKIP_AT_ROOT = {_DATASET, STUDIES_SUBDIR}
 
 class ResultsError(ValueError):
     """A results folder that lacks what was asked for (the message says what it has)."""
-
-
-def env_label(env: str) -> str:
-    """The short name of an env: built-in names as they are, ``.pomdp`` paths by file stem."""
-    return Path(env).stem if str(env).endswith(".pomdp") else str(env)
 
 
 @dataclass(frozen=True)
@@ -337,16 +333,11 @@ def _walk(root: Path) -> tuple[list[Run], list[Measurement]]:
 
 def _dataset(root: Path, name: str, covered: set[tuple[str, str, int]]) -> pd.DataFrame | None:
     """A sweep dataset's rows for (env, agent, seed) not ``covered`` by a dir already found."""
-    from gradvar.sweep import load_dataset
-
     if not (root / _DATASET / name).is_dir():
         return None
-    frame = load_dataset(root, name)
+    frame = load_dataset(root, name)  # env (already a label), agent: str; seed: int64
     if frame.empty:
         return None
-    frame["env"] = frame["env"].astype(str).map(env_label)
-    frame["agent"] = frame["agent"].astype(str)
-    frame["seed"] = frame["seed"].astype(int)
     keys = list(zip(frame["env"], frame["agent"], frame["seed"]))
     frame = frame[[k not in covered for k in keys]].reset_index(drop=True)
     return frame if len(frame) else None

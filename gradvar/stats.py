@@ -469,9 +469,9 @@ def paired_difference(
     scalars are resampled jointly: the statistic is a difference of means, which equals the
     mean of the per-unit differences, so the joint resample is the bootstrap of those
     differences. Shared noise cancels in them, which makes this CI far narrower than one
-    from independent resampling. For ``trace_cov`` the point estimate is the difference of
-    the all-draws sample forms and the CI comes from the pair forms (as in
-    :meth:`StreamingEstimates.summary`).
+    from independent resampling. The point estimate is the difference of the means of the
+    same per-unit values (for ``trace_cov`` the pair forms, not the all-draws forms of
+    :meth:`StreamingEstimates.summary`), so that it lies inside its own interval.
 
     Returns ``{"mean", "lo", "hi", "n"}`` (n: number of resampled units).
     """

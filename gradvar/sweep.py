@@ -63,7 +63,7 @@ import pandas as pd
 
 import envs
 from agents.checkpoint import atomic_write_parquet, atomic_write_text
-from agents.config import AGENTS, ConfigError, TrainConfig, resolve
+from agents.config import AGENTS, ConfigError, TrainConfig, read_config_file, resolve
 from agents.train import package_version
 from gradvar.critic_fit import CriticFit
 from gradvar.measure import MeasureConfig, MeasureError, defaults_for
@@ -237,7 +237,7 @@ class SweepSpec:
         overrides: dict[str, Any] = {}
         if data.get("config") is not None:
             overrides.update(_check_config_keys(f"config file {data['config']}",
-                                                _read_json(data["config"])))
+                                                read_config_file(data["config"])))
         overrides.update(_check_config_keys("overrides", data.get("overrides", {})))
         per_env = _per_key("env_overrides", data.get("env_overrides", {}), env_list, "envs")
         per_agent = _per_key("agent_overrides", data.get("agent_overrides", {}), agent_list,
@@ -284,14 +284,6 @@ def _per_key(where: str, table: Any, allowed: tuple[str, ...], what: str
         raise SweepError(f"{where} names {stray}, which are not in the sweep's {what}: "
                          f"{', '.join(allowed)}")
     return {k: _check_config_keys(f"{where}.{k}", v) for k, v in table.items()}
-
-
-def _read_json(path: str) -> dict[str, Any]:
-    try:
-        with open(path) as fh:
-            return json.load(fh)
-    except (OSError, json.JSONDecodeError) as err:
-        raise ConfigError(f"cannot read config file {path!r}: {err}") from None
 
 
 def load_spec(path: str | os.PathLike | None = None, changes: dict[str, Any] | None = None,
@@ -592,19 +584,13 @@ def run_job(sweep_dir: str | os.PathLike, job: dict[str, Any] | Job) -> dict[str
 
 
 def _train_and_measure(out: Path, job: Job, jdir: Path) -> None:
-    import torch
-
     import agents
     from gradvar.measure import checkpoint_paths, measure
+    from gradvar.training_log import training_hooks
 
     cfg = TrainConfig.from_dict(job.config)
-    torch.set_num_threads(cfg.threads)
-    hooks = ()
-    if cfg.log_gradients:
-        from gradvar.training_log import GradientLogger
-
-        hooks = (GradientLogger(cfg),)
-    run = agents.train(cfg, jdir / "run", resume=True, progress=False, hooks=hooks)
+    run = agents.train(cfg, jdir / "run", resume=True, progress=False,
+                       hooks=training_hooks(cfg))
     measured = {}
     if job.measure is not None:
         spec = MeasureSpec.from_dict(job.measure)
@@ -764,12 +750,6 @@ def resolve_sweep_dir(target: str | os.PathLike) -> Path:
             raise SweepError(f"{target} sets no out folder; give the sweep folder instead")
         return out
     raise FileNotFoundError(f"no sweep folder or spec at {target}")
-
-
-def run_sweep(spec: SweepSpec, sweep_dir: str | os.PathLike, options: Any, force: bool = False,
-              report: Callable[[Job, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Prepare ``sweep_dir`` for ``spec`` and run its jobs (:func:`prepare`, :func:`run_jobs`)."""
-    return run_jobs(sweep_dir, prepare(spec, sweep_dir, force), options, report)
 
 
 def run_jobs(sweep_dir: str | os.PathLike, jobs: list[Job], options: Any,

@@ -212,3 +212,9 @@ class GradientLogger:
             return
         frame = pd.read_parquet(path)
         self.rows = frame[frame["update"] < update].to_dict("records")
+
+
+def training_hooks(cfg: TrainConfig) -> tuple[GradientLogger, ...]:
+    """The hooks a config asks ``agents.train`` for: the gradient logger when ``log_gradients``
+    (the CLI flag, ``--set`` or a config file), none otherwise."""
+    return (GradientLogger(cfg),) if cfg.log_gradients else ()
