@@ -5,6 +5,9 @@ A run directory holds ``config.json`` (resolved config, package version), ``metr
 (``latest.pt`` and the kept milestones ``step_<env steps>.pt``) and ``DONE`` once finished.
 Checkpoints and metrics are written together, atomically, so a killed run resumes from the last
 checkpoint and reproduces exactly what an uninterrupted run with the same seed would have done.
+Resuming with a larger ``steps`` (the only field that may change) continues a run, a finished one
+too, to the new budget, as if it had been started with it; milestones of the new budget that the
+run has already passed get no checkpoint.
 """
 
 from __future__ import annotations
@@ -150,6 +153,20 @@ def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
                              "or --force to start over")
 
 
+def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, done: Counters) -> None:
+    """A resumed run must have the stored config; only ``steps`` may change, upwards of the
+    env steps already taken (continuing to a larger budget, a finished run too)."""
+    wanted = json.loads(json.dumps(cfg.to_dict()))
+    diff = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
+    if set(diff) - {"steps"}:
+        raise RunExistsError(f"--resume with a different config than the run's in {out} "
+                             f"(stored, given): { {k: d for k, d in diff.items() if k != 'steps'} }; "
+                             "only --steps may change")
+    if "steps" in diff and cfg.steps <= done.env_steps:
+        raise RunExistsError(f"--resume --steps {cfg.steps}: the run in {out} has already taken "
+                             f"{done.env_steps} env steps; give a larger budget")
+
+
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force: bool = False,
           hooks: tuple[TrainHook, ...] = (), progress: bool | None = None) -> Path:
     """Train ``cfg`` into ``out_dir``; returns the run directory."""
@@ -161,8 +178,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
                          "(gradvar.training_log.GradientLogger) passed as a hook")
     latest = out / "checkpoints" / "latest.pt"
     resuming = resume and latest.exists()
+    data = ckpt.load(latest) if resuming else None
+    if data is not None:
+        _check_resume(out, ckpt.config_of(data), cfg, Counters(**json.loads(data["counters"])))
     if resume and (out / "DONE").exists():
-        return out
+        if data is None or ckpt.config_of(data)["steps"] == cfg.steps:
+            return out
+        (out / "DONE").unlink()  # extending: finished again only at the new budget
     torch.set_num_threads(cfg.threads)
     env_seed, act_seed, _ = _seeds(cfg.seed)
     if cfg.seed_before_init:
@@ -175,12 +197,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     gen = torch.Generator().manual_seed(act_seed)
     rows: list[dict[str, Any]] = []
     counters = Counters()
-    if resuming:
-        data = ckpt.load(latest)
-        stored = ckpt.config_of(data)
-        if stored != json.loads(json.dumps(cfg.to_dict())):
-            diff = {k: (stored.get(k), v) for k, v in cfg.to_dict().items() if stored.get(k) != v}
-            raise RunExistsError(f"--resume with a different config than the run's: {diff}")
+    if data is not None:
         counters = _restore(data, learner, gen, env)
         if (out / "metrics.parquet").exists():
             frame = pd.read_parquet(out / "metrics.parquet")
@@ -221,6 +238,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
 
     if not resuming:
         keep_milestones(final=False)
+    else:  # a raised budget moves the milestones; those already behind the run are not kept
+        missed = [m for m in milestone_steps
+                  if m < counters.env_steps and m not in counters.milestones_done]
+        if missed:
+            print(f"{out}: the milestones at {missed} env steps of the new budget are behind "
+                  "the run; no checkpoint is kept for them", file=sys.stderr)
+        counters.milestones_done += missed
     bar = tqdm(total=cfg.steps, initial=min(counters.env_steps, cfg.steps), unit="step",
                disable=not (sys.stderr.isatty() if progress is None else progress),
                desc=f"{cfg.agent} {cfg.env}")

@@ -35,7 +35,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reference", action="store_true",
                    help="reproduce the reference implementation's quirks exactly")
     p.add_argument("--shadow-critic", action="store_true", help="also train the other critic")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, or a finished one to a larger --steps")
     p.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tb")

@@ -104,6 +104,26 @@ def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_resume_to_a_larger_budget_equals_the_longer_run(tmp_path):
+    short = agents.train(tiny(steps=600), tmp_path / "extended")
+    assert agents.train(tiny(steps=600), short, resume=True) == short  # finished: nothing to do
+    extended = agents.train(tiny(steps=1200), short, resume=True)
+    longer = agents.train(tiny(steps=1200), tmp_path / "longer")
+    train_rows = [m[m.kind == "train"].reset_index(drop=True) for m in (metrics(extended),
+                                                                        metrics(longer))]
+    pd.testing.assert_frame_equal(*train_rows)
+    assert train_rows[0]["env_steps"].iloc[-1] >= 1200
+    wa = agents.load(extended).agent.state_dict()
+    wb = agents.load(longer).agent.state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert json.loads((extended / "config.json").read_text())["steps"] == 1200
+    assert (extended / "DONE").exists()
+    with pytest.raises(agents.RunExistsError, match="actor_lr.*only --steps may change"):
+        agents.train(tiny(steps=2400, actor_lr=1e-2), extended, resume=True)
+    with pytest.raises(agents.RunExistsError, match="already taken"):
+        agents.train(tiny(steps=900), extended, resume=True)
+
+
 def test_refuses_to_overwrite_and_names_the_choices(tmp_path, capsys):
     run = agents.train(tiny(), tmp_path / "r")
     with pytest.raises(agents.RunExistsError, match="finished run"):
