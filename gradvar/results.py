@@ -178,7 +178,10 @@ class Results:
                 "variant": variants[run.path], "run": self.relative(run.path)}
 
     def relative(self, path: Path) -> str:
-        """``path`` relative to the results folder (as it is when outside it)."""
+        """``path`` relative to the results folder (as it is when outside it; the folder
+        itself by its name, since a label "." says nothing)."""
+        if path == self.root:
+            return self.root.name
         try:
             return str(path.relative_to(self.root))
         except ValueError:

@@ -32,6 +32,9 @@ def test_discovery_finds_nested_runs_and_measurements(results_dir, layout):
         found.select(envs="shopping-5,heavenhell-3")
     only = found.select(agents="sym-ac")
     assert {r.agent for r in only.runs} == {"sym-ac"} and not only.measurements
+    # a measurement folder given itself is labelled by its name, not "."
+    alone = gr.discover(results_dir / "measure" / "asym-ac-seed0")
+    assert set(alone.summary()["measurement"]) == {"asym-ac-seed0"}
 
 
 def test_runs_of_different_configs_are_never_averaged_as_seeds(results_dir, layout, tmp_path):
