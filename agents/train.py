@@ -153,6 +153,11 @@ def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
                              "or --force to start over")
 
 
+def _stored_config(out: Path) -> dict[str, Any]:
+    path = out / "config.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, done: Counters) -> None:
     """A resumed run must have the stored config; only ``steps`` may change, upwards of the
     env steps already taken (continuing to a larger budget, a finished run too)."""
@@ -181,10 +186,19 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     data = ckpt.load(latest) if resuming else None
     if data is not None:
         _check_resume(out, ckpt.config_of(data), cfg, Counters(**json.loads(data["counters"])))
-    if resume and (out / "DONE").exists():
-        if data is None or ckpt.config_of(data)["steps"] == cfg.steps:
+    done = out / "DONE"
+    extending = False
+    if resume and done.exists():
+        stored_steps = (ckpt.config_of(data) if data is not None
+                        else _stored_config(out)).get("steps")
+        if stored_steps == cfg.steps:
             return out
-        (out / "DONE").unlink()  # extending: finished again only at the new budget
+        if data is None:
+            raise RunExistsError(f"{out} holds a finished run without checkpoints/latest.pt: "
+                                 "there is nothing to continue to a larger --steps from")
+        # DONE goes (and config.json changes) only with the first checkpoint at the new budget:
+        # until then the finished run stays as it was
+        extending = True
     torch.set_num_threads(cfg.threads)
     env_seed, act_seed, _ = _seeds(cfg.seed)
     if cfg.seed_before_init:
@@ -208,13 +222,21 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         out.mkdir(parents=True, exist_ok=True)
         for stale in (out / "DONE", out / "metrics.parquet"):
             stale.unlink(missing_ok=True)
-    ckpt.atomic_write_text(out / "config.json", json.dumps(
-        {**cfg.to_dict(), "package_version": package_version()}, indent=2))
+    def write_config() -> None:
+        ckpt.atomic_write_text(out / "config.json", json.dumps(
+            {**cfg.to_dict(), "package_version": package_version()}, indent=2))
 
+    if not extending:
+        write_config()
     writer = _tensorboard(out) if cfg.tensorboard else None
     milestone_steps = sorted({int(round(m * cfg.steps)) for m in cfg.milestones})
 
     def save_checkpoint() -> None:
+        nonlocal extending
+        if extending:  # the run is no longer the finished one
+            done.unlink()
+            write_config()
+            extending = False
         # rows first: a kill between the writes leaves extra rows, which resume drops, never a
         # checkpoint ahead of its rows
         ckpt.atomic_write_parquet(out / "metrics.parquet", pd.DataFrame(rows))
@@ -230,17 +252,19 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
                 ckpt.save(out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
                           _payload(cfg, learner, gen, env, counters))
 
-    def eval_row() -> None:
+    def eval_row(scheduled: bool = True) -> None:
         row = {"kind": "eval", "env_steps": counters.env_steps, "update": counters.update,
                "episodes": counters.episodes, **evaluate(agent, cfg, counters.evals_done)}
-        counters.evals_done += 1
+        # the final evaluation is not on the schedule: a run continued to a larger budget
+        # then evaluates when, and with the seeds that, a run started with it does
+        counters.evals_done += scheduled
         rows.append(row)
 
     if not resuming:
         keep_milestones(final=False)
     else:  # a raised budget moves the milestones; those already behind the run are not kept
         missed = [m for m in milestone_steps
-                  if m < counters.env_steps and m not in counters.milestones_done]
+                  if m <= counters.env_steps and m not in counters.milestones_done]
         if missed:
             print(f"{out}: the milestones at {missed} env steps of the new budget are behind "
                   "the run; no checkpoint is kept for them", file=sys.stderr)
@@ -283,7 +307,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         bar.update(min(batch.num_steps, max(cfg.steps - bar.n, 0)))
         bar.set_postfix(ret=f"{row['return_mean']:.2f}", sps=f"{row['steps_per_second']:.0f}")
     bar.close()
-    eval_row()
+    eval_row(scheduled=False)
     keep_milestones(final=True)
     save_checkpoint()
     if writer is not None:

@@ -157,7 +157,12 @@ def _measure(args: argparse.Namespace) -> int:
                                        "seed": args.seed, "shadow_critic": True})
         run_dir = out / "train"
         print(f"training asym-ac on {env} for {cfg.steps} env steps into {run_dir} ...")
-        agents.train(cfg, run_dir, resume=True)
+        try:
+            agents.train(cfg, run_dir, resume=True)
+        except agents.RunExistsError as err:  # trained here before, with other settings
+            if not args.force:
+                raise agents.RunExistsError(f"{err}. Pass --force to train it afresh") from err
+            agents.train(cfg, run_dir, force=True)
         paths = checkpoint_paths(run_dir, args.checkpoints)
         extra["trained_here"] = str(run_dir)
     print(f"measuring {len(paths)} checkpoint(s) of {env} ...")

@@ -105,23 +105,31 @@ def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
 
 
 def test_resume_to_a_larger_budget_equals_the_longer_run(tmp_path):
-    short = agents.train(tiny(steps=600), tmp_path / "extended")
-    assert agents.train(tiny(steps=600), short, resume=True) == short  # finished: nothing to do
-    extended = agents.train(tiny(steps=1200), short, resume=True)
-    longer = agents.train(tiny(steps=1200), tmp_path / "longer")
-    train_rows = [m[m.kind == "train"].reset_index(drop=True) for m in (metrics(extended),
-                                                                        metrics(longer))]
-    pd.testing.assert_frame_equal(*train_rows)
-    assert train_rows[0]["env_steps"].iloc[-1] >= 1200
+    cfg = dict(eval_every=150)
+    short = agents.train(tiny(steps=600, **cfg), tmp_path / "extended")
+    before = metrics(short), (short / "DONE").read_text()
+    assert agents.train(tiny(steps=600, **cfg), short, resume=True) == short  # finished: no-op
+    pd.testing.assert_frame_equal(metrics(short), before[0])
+    assert (short / "DONE").read_text() == before[1]
+    extended = agents.train(tiny(steps=1200, **cfg), short, resume=True)
+    longer = agents.train(tiny(steps=1200, **cfg), tmp_path / "longer")
+    ext, full = metrics(extended), metrics(longer)
+    # the one row a longer run lacks: the short run's final evaluation (its last row), kept
+    final_of_short = len(before[0]) - 1
+    assert ext.kind[final_of_short] == "eval" and (full.kind == "eval").sum() >= 4
+    pd.testing.assert_frame_equal(ext.drop(index=final_of_short).reset_index(drop=True), full)
+    assert (extended / "DONE").read_text() == (longer / "DONE").read_text()
     wa = agents.load(extended).agent.state_dict()
     wb = agents.load(longer).agent.state_dict()
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert json.loads((extended / "config.json").read_text())["steps"] == 1200
-    assert (extended / "DONE").exists()
     with pytest.raises(agents.RunExistsError, match="actor_lr.*only --steps may change"):
-        agents.train(tiny(steps=2400, actor_lr=1e-2), extended, resume=True)
+        agents.train(tiny(steps=2400, actor_lr=1e-2, **cfg), extended, resume=True)
     with pytest.raises(agents.RunExistsError, match="already taken"):
-        agents.train(tiny(steps=900), extended, resume=True)
+        agents.train(tiny(steps=900, **cfg), extended, resume=True)
+    (extended / "checkpoints" / "latest.pt").unlink()
+    with pytest.raises(agents.RunExistsError, match="nothing to continue"):
+        agents.train(tiny(steps=2400, **cfg), extended, resume=True)
 
 
 def test_refuses_to_overwrite_and_names_the_choices(tmp_path, capsys):
