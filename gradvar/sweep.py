@@ -48,6 +48,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
+import io
 import json
 import os
 import socket
@@ -678,8 +679,12 @@ def _steps_done(run: Path) -> int:
         with contextlib.suppress(json.JSONDecodeError, KeyError):
             return int(json.loads(done.read_text())["env_steps"])
     if (run / "metrics.parquet").exists():
-        with contextlib.suppress(Exception):  # a file being replaced reads as its old self
-            steps = pd.read_parquet(run / "metrics.parquet", columns=["env_steps"])["env_steps"]
+        # one read of the bytes: the file is replaced atomically, so one open sees one whole
+        # version; parquet's reader looks the path up more than once (size, then bytes), and a
+        # replace in between made a running job read as 0 steps
+        with contextlib.suppress(Exception):
+            data = io.BytesIO((run / "metrics.parquet").read_bytes())
+            steps = pd.read_parquet(data, columns=["env_steps"])["env_steps"]
             return int(steps.max()) if len(steps) else 0
     return 0
 
