@@ -158,7 +158,7 @@ def _stored_config(out: Path) -> dict[str, Any]:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, done: Counters) -> None:
+def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: int) -> None:
     """A resumed run must have the stored config; only ``steps`` may change, upwards of the
     env steps already taken (continuing to a larger budget, a finished run too)."""
     wanted = json.loads(json.dumps(cfg.to_dict()))
@@ -167,9 +167,9 @@ def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, done: Cou
         raise RunExistsError(f"--resume with a different config than the run's in {out} "
                              f"(stored, given): { {k: d for k, d in diff.items() if k != 'steps'} }; "
                              "only --steps may change")
-    if "steps" in diff and cfg.steps <= done.env_steps:
+    if "steps" in diff and cfg.steps <= taken:
         raise RunExistsError(f"--resume --steps {cfg.steps}: the run in {out} has already taken "
-                             f"{done.env_steps} env steps; give a larger budget")
+                             f"{taken} env steps; give a larger budget")
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force: bool = False,
@@ -184,14 +184,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     latest = out / "checkpoints" / "latest.pt"
     resuming = resume and latest.exists()
     data = ckpt.load(latest) if resuming else None
+    stored = ckpt.config_of(data) if data is not None else None
     if data is not None:
-        _check_resume(out, ckpt.config_of(data), cfg, Counters(**json.loads(data["counters"])))
+        _check_resume(out, stored, cfg, json.loads(data["counters"])["env_steps"])
     done = out / "DONE"
     extending = False
     if resume and done.exists():
-        stored_steps = (ckpt.config_of(data) if data is not None
-                        else _stored_config(out)).get("steps")
-        if stored_steps == cfg.steps:
+        if (stored if stored is not None else _stored_config(out)).get("steps") == cfg.steps:
             return out
         if data is None:
             raise RunExistsError(f"{out} holds a finished run without checkpoints/latest.pt: "
