@@ -141,8 +141,16 @@ def _verdict_html(found: gr.Results) -> str:
                  {"learned: lower variance": _winner, "oracle: lower variance": _winner})
     items = "".join(f"<li><b>{html.escape(f'{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,}')}"
                     f"</b>: {html.escape(r.statement)}</li>" for r in verdicts.itertuples())
-    return (out + "<p>Var[SHPG]/Var[HOPG] per unit with its 95% paired-bootstrap CI; below 1 "
+    out += ("<p>Var[SHPG]/Var[HOPG] per unit with its 95% paired-bootstrap CI; below 1 "
             "favours SHPG.</p><ul class='gv-statements'>" + items + "</ul>")
+    pooled = gr.across_seeds(verdicts)
+    if (pooled["seeds"] > 1).any():
+        out += ("<h3 id='across-seeds'>Across seeds</h3>"
+                + _table(gr.across_seeds_table(pooled), "gv-verdict", "across-seeds-table")
+                + "<p>Per training stage (checkpoint over the run's budget): the geometric mean "
+                  "over seeds with a 95% t-interval over seeds, and how many seeds' own CI "
+                  "favours each side.</p>")
+    return out
 
 
 def _header(found: gr.Results, used: list[tuple[st.Study, Path]],

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
+from gradvar.stats import log_t_interval
 from gradvar.sweep import env_label, load_dataset
 from gradvar.training_log import FILE_NAME as GRADIENTS_FILE
 
@@ -269,11 +270,18 @@ class Results:
         """One row per measured checkpoint: the verdict with learned and with oracle critics."""
         rows = []
         for m in self.measurements:
+            # the measured checkpoints' runs, in order: their budgets give the training stage
+            budgets = dict(zip(m.config.get("checkpoints", []),
+                               (r.get("steps") for r in m.config.get("runs", []))))
             for c in m.verdict.get("checkpoints", []):
+                budget = budgets.get(c.get("checkpoint"))
                 row = {"env": m.env, "agent": m.agent, "seed": m.seed,
                        "measurement": self.relative(m.path),
                        "critics": m.config.get("measure", {}).get("critics"),
                        "checkpoint_steps": c["checkpoint_steps"],
+                       "budget_steps": budget,
+                       "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
+                       "policy_return": c.get("bank_return_mean", math.nan),
                        "ref_split_half_cos": c.get("ref_split_half_cos"),
                        "sec33_explanation_holds": c.get("sec33_explanation_holds"),
                        "statement": c.get("statement", "")}
@@ -507,9 +515,64 @@ def critic_losses(metrics: pd.DataFrame) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
 
 
+def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """The verdicts of :meth:`Results.verdicts` pooled over seeds.
+
+    One row per env, agent, critics setting and training stage (checkpoint env steps over the
+    run's budget, so runs of one budget line up): the number of seeds, their mean policy
+    return, and for learned and for oracle critics the geometric mean over seeds of
+    Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the seed; each
+    seed's bootstrap CI covers measurement noise only), and how many seeds' own CI favours
+    SHPG, HOPG or neither.
+    """
+    keys = ["env", "agent", "critics", "stage"]
+    cols = keys + ["seeds", "checkpoint_steps", "policy_return"] + [
+        f"{which}_{what}" for which in ("learned", "oracle")
+        for what in ("ratio", "ratio_lo", "ratio_hi", "shpg_lower", "hopg_lower", "tie")]
+    if verdicts.empty:
+        return pd.DataFrame(columns=cols)
+    rows = []
+    for key, g in verdicts.groupby(keys, sort=True, dropna=False):
+        steps = sorted(set(g["checkpoint_steps"]))
+        row = dict(zip(keys, key), seeds=g["seed"].nunique(),
+                   checkpoint_steps=(f"{steps[0]:,}" if len(steps) == 1
+                                     else f"{steps[0]:,}-{steps[-1]:,}"),
+                   policy_return=float(g["policy_return"].mean()))
+        for which in ("learned", "oracle"):
+            ratios = g[f"{which}_variance_ratio"].dropna()
+            interval = log_t_interval(ratios.to_numpy(), confidence)
+            sides = g[f"{which}_lower_variance"]
+            row.update({f"{which}_ratio": interval.estimate, f"{which}_ratio_lo": interval.lo,
+                        f"{which}_ratio_hi": interval.hi,
+                        f"{which}_shpg_lower": int((sides == "shpg").sum()),
+                        f"{which}_hopg_lower": int((sides == "hopg").sum()),
+                        f"{which}_tie": int((sides == "tie").sum())})
+        rows.append(row)
+    return pd.DataFrame(rows, columns=cols)
+
+
+def across_seeds_table(pooled: pd.DataFrame) -> pd.DataFrame:
+    """:func:`across_seeds` as a readable table (ratios with their intervals over seeds)."""
+    out = pd.DataFrame({
+        "env": pooled["env"], "agent": pooled["agent"], "critics": pooled["critics"],
+        "stage (of budget)": [f"{s:.0%}" if math.isfinite(s) else "–" for s in pooled["stage"]],
+        "checkpoint (env steps)": pooled["checkpoint_steps"], "seeds": pooled["seeds"],
+        "policy return": pooled["policy_return"].round(3)})
+    for which in ("learned", "oracle"):
+        out[f"{which}: Var[SHPG]/Var[HOPG] over seeds"] = [
+            _ratio_text(v, lo, hi) for v, lo, hi in zip(
+                pooled[f"{which}_ratio"], pooled[f"{which}_ratio_lo"], pooled[f"{which}_ratio_hi"])]
+        counts = zip(pooled[f"{which}_shpg_lower"], pooled[f"{which}_hopg_lower"],
+                     pooled[f"{which}_tie"])
+        out[f"{which}: seeds SHPG / HOPG / tie"] = [f"{a} / {b} / {c}" for a, b, c in counts]
+    return out
+
+
 def _ratio_text(value: float, lo: float, hi: float) -> str:
     if value is None or not math.isfinite(value):
         return "–"
+    if not (math.isfinite(lo) and math.isfinite(hi)):  # one seed: no interval over seeds
+        return f"{value:.3g}"
     return f"{value:.3g} [{lo:.3g}, {hi:.3g}]"
 
 

@@ -36,6 +36,7 @@ __all__ = [
     "StreamingEstimates",
     "bootstrap_ci",
     "cosine",
+    "log_t_interval",
     "noise_scale",
     "paired_difference",
     "paired_ratio",
@@ -138,6 +139,25 @@ def bootstrap_ci(
             )
             lo, hi = res.confidence_interval
     return Interval(estimate, float(lo), float(hi))
+
+
+def log_t_interval(values: ArrayLike, confidence: float = 0.95) -> Interval:
+    """Geometric mean of positive ``values`` with a Student-t interval on their logs.
+
+    For ratios measured once per independent unit (one value per seed): the interval is over
+    units, so it includes the seed-to-seed spread that each unit's own bootstrap CI leaves out.
+    Fewer than two values give NaN bounds.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logs = np.log(np.asarray(values, dtype=float))
+    if logs.size == 0 or not np.all(np.isfinite(logs)):
+        return Interval(math.nan, math.nan, math.nan)
+    estimate = float(np.exp(logs.mean()))
+    if logs.size < 2:
+        return Interval(estimate, math.nan, math.nan)
+    half = scipy.stats.t.ppf(0.5 + confidence / 2, logs.size - 1) * logs.std(ddof=1) \
+        / math.sqrt(logs.size)
+    return Interval(estimate, float(np.exp(logs.mean() - half)), float(np.exp(logs.mean() + half)))
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -105,3 +105,37 @@ def test_optimal_returns():
     assert envs.optimal_return("shopping-5") == 4.0 and envs.optimal_return("cleaner") == 71.0
     assert envs.optimal_return("tiger") is None
     assert set(envs.OPTIMAL_RETURNS) == set(envs.names())
+
+
+def test_verdicts_know_the_training_stage(results_dir):
+    verdicts = gr.discover(results_dir).verdicts()
+    assert len(verdicts) == 2  # the fixture measures the start and final checkpoints
+    assert (verdicts["budget_steps"] == 600).all()
+    # the last update may overshoot the budget by up to one batch of 4 episodes of <= 30 steps
+    assert sorted(verdicts["stage"]) == [0.0, pytest.approx(1.1, abs=0.1)]
+    assert verdicts["policy_return"].between(-1, 1).all()
+
+
+def test_across_seeds_pools_by_stage_with_an_interval_over_seeds():
+    def row(seed, stage, learned, side, oracle=1.0):
+        return {"env": "heavenhell-3", "agent": "asym-ac", "critics": "fitted", "seed": seed,
+                "stage": stage, "checkpoint_steps": int(stage * 1000) + seed,
+                "policy_return": float(seed), "learned_variance_ratio": learned,
+                "learned_lower_variance": side, "oracle_variance_ratio": oracle,
+                "oracle_lower_variance": "tie"}
+
+    verdicts = pd.DataFrame([row(0, 0.5, 2.0, "hopg"), row(1, 0.5, 8.0, "hopg"),
+                             row(2, 0.5, 0.5, "shpg"), row(0, 1.0, 1.5, "tie")])
+    pooled = gr.across_seeds(verdicts).set_index("stage")
+    mid, end = pooled.loc[0.5], pooled.loc[1.0]
+    assert mid["seeds"] == 3 and mid["policy_return"] == pytest.approx(1.0)
+    assert mid["learned_ratio"] == pytest.approx(2.0)  # (2 * 8 * 0.5) ** (1/3)
+    half = 4.302652729911275 * np.log([2.0, 8.0, 0.5]).std(ddof=1) / np.sqrt(3)
+    assert (mid["learned_ratio_lo"], mid["learned_ratio_hi"]) == pytest.approx(
+        (2.0 * np.exp(-half), 2.0 * np.exp(half)))
+    assert (mid["learned_shpg_lower"], mid["learned_hopg_lower"], mid["learned_tie"]) == (1, 2, 0)
+    assert mid["checkpoint_steps"] == "500-502" and mid["oracle_tie"] == 3
+    assert end["seeds"] == 1 and np.isnan(end["learned_ratio_lo"])
+    table = gr.across_seeds_table(gr.across_seeds(verdicts))
+    assert table["learned: Var[SHPG]/Var[HOPG] over seeds"].tolist()[1] == "1.5"
+    assert table["stage (of budget)"].tolist() == ["50%", "100%"]
