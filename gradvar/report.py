@@ -157,7 +157,7 @@ def _header(found: gr.Results, used: list[tuple[st.Study, Path]],
             skipped: dict[str, str], toc: list[tuple[int, str, str]]) -> str:
     now = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     meta = pd.DataFrame({"": ["results folder", "generated", "gradvar version"],
-                         "value": [str(found.root), now, package_version()]})
+                         "value": [_shown_path(found.root), now, package_version()]})
     newest = max([_mtime(r.path / "metrics.parquet") for r in found.runs]
                  + [_mtime(m.path / "summary.parquet") for m in found.measurements], default=0.0)
     rows = []
@@ -184,6 +184,15 @@ def _header(found: gr.Results, used: list[tuple[st.Study, Path]],
               "<h2 id='contents'>Contents</h2>", _toc(toc), "<h2 id='configs'>Configs</h2>",
               _configs(found), "</div>"]
     return "\n".join(parts)
+
+
+def _shown_path(path: Path) -> str:
+    """``path`` relative to the working directory when inside it: a shared report should not
+    show this machine's folders."""
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
 
 
 def _mtime(path: Path) -> float:
