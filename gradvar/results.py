@@ -270,16 +270,16 @@ class Results:
         """One row per measured checkpoint: the verdict with learned and with oracle critics."""
         rows = []
         for m in self.measurements:
-            # the measured checkpoints' runs, in order: their budgets give the training stage
-            budgets = dict(zip(m.config.get("checkpoints", []),
-                               (r.get("steps") for r in m.config.get("runs", []))))
+            # the training stage is a checkpoint's env steps over the run's budget: the largest
+            # in the measured checkpoints' configs, since a run extended with --resume --steps
+            # records the larger budget only in its later checkpoints
+            budget = max((r.get("steps") or 0 for r in m.config.get("runs", [])), default=0)
             for c in m.verdict.get("checkpoints", []):
-                budget = budgets.get(c.get("checkpoint"))
                 row = {"env": m.env, "agent": m.agent, "seed": m.seed,
                        "measurement": self.relative(m.path),
                        "critics": m.config.get("measure", {}).get("critics"),
                        "checkpoint_steps": c["checkpoint_steps"],
-                       "budget_steps": budget,
+                       "budget_steps": budget or None,
                        "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
                        "policy_return": c.get("bank_return_mean", math.nan),
                        "ref_split_half_cos": c.get("ref_split_half_cos"),
@@ -526,6 +526,9 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
     SHPG, HOPG or neither.
     """
     keys = ["env", "agent", "critics", "stage"]
+    # one row per seed and stage: a seed's last checkpoint there, should several round alike
+    verdicts = verdicts.sort_values("checkpoint_steps", kind="stable").drop_duplicates(
+        keys + ["seed"], keep="last")
     cols = keys + ["seeds", "checkpoint_steps", "policy_return"] + [
         f"{which}_{what}" for which in ("learned", "oracle")
         for what in ("ratio", "ratio_lo", "ratio_hi", "shpg_lower", "hopg_lower", "tie")]

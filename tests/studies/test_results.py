@@ -126,6 +126,9 @@ def test_across_seeds_pools_by_stage_with_an_interval_over_seeds():
 
     verdicts = pd.DataFrame([row(0, 0.5, 2.0, "hopg"), row(1, 0.5, 8.0, "hopg"),
                              row(2, 0.5, 0.5, "shpg"), row(0, 1.0, 1.5, "tie")])
+    # a seed measured twice at one stage counts once, with its later checkpoint
+    twice = row(2, 0.5, 100.0, "hopg") | {"checkpoint_steps": 400}
+    verdicts = pd.concat([verdicts, pd.DataFrame([twice])], ignore_index=True)
     pooled = gr.across_seeds(verdicts).set_index("stage")
     mid, end = pooled.loc[0.5], pooled.loc[1.0]
     assert mid["seeds"] == 3 and mid["policy_return"] == pytest.approx(1.0)
@@ -139,3 +142,13 @@ def test_across_seeds_pools_by_stage_with_an_interval_over_seeds():
     table = gr.across_seeds_table(gr.across_seeds(verdicts))
     assert table["learned: Var[SHPG]/Var[HOPG] over seeds"].tolist()[1] == "1.5"
     assert table["stage (of budget)"].tolist() == ["50%", "100%"]
+
+
+def test_the_stage_of_an_extended_run_uses_its_largest_budget(tmp_path):
+    # checkpoints written before `gradvar train --resume --steps 3000000` hold budget 1.5M
+    config = {"checkpoints": ["a.pt", "b.pt"], "measure": {"critics": "fitted"},
+              "runs": [{"steps": 1_500_000}, {"steps": 3_000_000}]}
+    verdict = {"checkpoints": [{"checkpoint_steps": 150_000}, {"checkpoint_steps": 3_000_000}]}
+    found = gr.Results(tmp_path, [], [gr.Measurement(tmp_path / "m", "heavenhell-3", "asym-ac",
+                                                     0, config, verdict)])
+    assert found.verdicts()["stage"].tolist() == [0.05, 1.0]
