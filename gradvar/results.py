@@ -523,17 +523,18 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
     return, and for learned and for oracle critics the geometric mean over seeds of
     Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the seed; each
     seed's bootstrap CI covers measurement noise only), and how many seeds' own CI favours
-    SHPG, HOPG or neither.
+    SHPG, HOPG or neither. ``<which>_seeds`` counts the seeds with a ratio (a positive, finite
+    one), which the interval is over.
     """
     keys = ["env", "agent", "critics", "stage"]
+    cols = keys + ["seeds", "checkpoint_steps", "policy_return"] + [
+        f"{which}_{what}" for which in ("learned", "oracle")
+        for what in ("ratio", "ratio_lo", "ratio_hi", "seeds", "shpg_lower", "hopg_lower", "tie")]
+    if verdicts.empty:
+        return pd.DataFrame(columns=cols)
     # one row per seed and stage: a seed's last checkpoint there, should several round alike
     verdicts = verdicts.sort_values("checkpoint_steps", kind="stable").drop_duplicates(
         keys + ["seed"], keep="last")
-    cols = keys + ["seeds", "checkpoint_steps", "policy_return"] + [
-        f"{which}_{what}" for which in ("learned", "oracle")
-        for what in ("ratio", "ratio_lo", "ratio_hi", "shpg_lower", "hopg_lower", "tie")]
-    if verdicts.empty:
-        return pd.DataFrame(columns=cols)
     rows = []
     for key, g in verdicts.groupby(keys, sort=True, dropna=False):
         steps = sorted(set(g["checkpoint_steps"]))
@@ -542,11 +543,12 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
                                      else f"{steps[0]:,}-{steps[-1]:,}"),
                    policy_return=float(g["policy_return"].mean()))
         for which in ("learned", "oracle"):
-            ratios = g[f"{which}_variance_ratio"].dropna()
-            interval = log_t_interval(ratios.to_numpy(), confidence)
+            ratios = g[f"{which}_variance_ratio"].to_numpy(dtype=float)
+            ratios = ratios[np.isfinite(ratios) & (ratios > 0)]
+            interval = log_t_interval(ratios, confidence)
             sides = g[f"{which}_lower_variance"]
             row.update({f"{which}_ratio": interval.estimate, f"{which}_ratio_lo": interval.lo,
-                        f"{which}_ratio_hi": interval.hi,
+                        f"{which}_ratio_hi": interval.hi, f"{which}_seeds": len(ratios),
                         f"{which}_shpg_lower": int((sides == "shpg").sum()),
                         f"{which}_hopg_lower": int((sides == "hopg").sum()),
                         f"{which}_tie": int((sides == "tie").sum())})
@@ -563,8 +565,10 @@ def across_seeds_table(pooled: pd.DataFrame) -> pd.DataFrame:
         "policy return": pooled["policy_return"].round(3)})
     for which in ("learned", "oracle"):
         out[f"{which}: Var[SHPG]/Var[HOPG] over seeds"] = [
-            _ratio_text(v, lo, hi) for v, lo, hi in zip(
-                pooled[f"{which}_ratio"], pooled[f"{which}_ratio_lo"], pooled[f"{which}_ratio_hi"])]
+            _ratio_text(v, lo, hi) + (f" ({used} of {n} seeds)" if used < n else "")
+            for v, lo, hi, used, n in zip(
+                pooled[f"{which}_ratio"], pooled[f"{which}_ratio_lo"], pooled[f"{which}_ratio_hi"],
+                pooled[f"{which}_seeds"], pooled["seeds"])]
         counts = zip(pooled[f"{which}_shpg_lower"], pooled[f"{which}_hopg_lower"],
                      pooled[f"{which}_tie"])
         out[f"{which}: seeds SHPG / HOPG / tie"] = [f"{a} / {b} / {c}" for a, b, c in counts]

@@ -400,6 +400,8 @@ def test_log_t_interval_is_a_t_interval_on_logs():
     assert est.estimate == pytest.approx(math.e)
     assert (est.lo, est.hi) == pytest.approx((math.exp(1 - half), math.exp(1 + half)))
     assert log_t_interval([2.0, 2.0]) == pytest.approx((2.0, 2.0, 2.0))
+    # skewed in log, so neither the median (1) nor the arithmetic mean passes for it
+    assert log_t_interval([1.0, 1.0, math.e ** 3]).estimate == pytest.approx(math.e)
     one = log_t_interval([3.0])
     assert one.estimate == pytest.approx(3.0) and math.isnan(one.lo) and math.isnan(one.hi)
     assert all(math.isnan(x) for x in log_t_interval([1.0, 0.0]))  # a ratio is positive

@@ -139,6 +139,14 @@ def test_across_seeds_pools_by_stage_with_an_interval_over_seeds():
     assert (mid["learned_shpg_lower"], mid["learned_hopg_lower"], mid["learned_tie"]) == (1, 2, 0)
     assert mid["checkpoint_steps"] == "500-502" and mid["oracle_tie"] == 3
     assert end["seeds"] == 1 and np.isnan(end["learned_ratio_lo"])
+    assert gr.across_seeds(pd.DataFrame()).empty  # a folder without verdicts
+    # a seed without a ratio (an estimator not measured) is left out of the interval, and said so
+    gap = pd.concat([verdicts, pd.DataFrame([row(3, 0.5, np.nan, None)])], ignore_index=True)
+    pooled = gr.across_seeds(gap).set_index("stage")
+    assert (pooled.loc[0.5, "seeds"], pooled.loc[0.5, "learned_seeds"]) == (4, 3)
+    assert pooled.loc[0.5, "learned_ratio"] == pytest.approx(2.0)
+    assert gr.across_seeds_table(gr.across_seeds(gap))[
+        "learned: Var[SHPG]/Var[HOPG] over seeds"].tolist()[0].endswith("(3 of 4 seeds)")
     table = gr.across_seeds_table(gr.across_seeds(verdicts))
     assert table["learned: Var[SHPG]/Var[HOPG] over seeds"].tolist()[1] == "1.5"
     assert table["stage (of budget)"].tolist() == ["50%", "100%"]
