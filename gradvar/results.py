@@ -27,9 +27,8 @@ from typing import Any, Iterable
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
-from gradvar.stats import log_t_interval
+from gradvar.stats import log_t_interval, t_half_width
 from gradvar.sweep import env_label, load_dataset
 from gradvar.training_log import FILE_NAME as GRADIENTS_FILE
 
@@ -416,7 +415,7 @@ def seed_curves(rows: pd.DataFrame, value: str, by: list[str], points: int = 200
         n = len(runs)
         mean = ys.mean(0)
         sd = ys.std(0, ddof=1) if n > 1 else np.zeros_like(mean)
-        half = sps.t.ppf(0.975, n - 1) * sd / math.sqrt(n) if n > 1 else np.full_like(mean, np.nan)
+        half = t_half_width(ys)
         labels = dict(zip(by, key if isinstance(key, tuple) else (key,)))
         out.append(pd.DataFrame({**labels, "env_steps": grid, "mean": mean, "sd": sd, "n": n,
                                  "ci_lo": mean - half, "ci_hi": mean + half}))

@@ -41,6 +41,7 @@ __all__ = [
     "paired_difference",
     "paired_ratio",
     "split_half_cosine",
+    "t_half_width",
 ]
 
 DEFAULT_N_BOOT = 2000
@@ -155,9 +156,21 @@ def log_t_interval(values: ArrayLike, confidence: float = 0.95) -> Interval:
     estimate = float(np.exp(logs.mean()))
     if logs.size < 2:
         return Interval(estimate, math.nan, math.nan)
-    half = scipy.stats.t.ppf(0.5 + confidence / 2, logs.size - 1) * logs.std(ddof=1) \
-        / math.sqrt(logs.size)
+    half = float(t_half_width(logs, confidence=confidence))
     return Interval(estimate, float(np.exp(logs.mean() - half)), float(np.exp(logs.mean() + half)))
+
+
+def t_half_width(values: ArrayLike, axis: int = 0, confidence: float = 0.95) -> np.ndarray:
+    """Half-width of the Student-t interval of the mean of ``values`` along ``axis``.
+
+    NaN where there is only one value along ``axis`` (at least one is needed).
+    """
+    values = np.asarray(values, dtype=float)
+    n = values.shape[axis]
+    if n < 2:
+        return np.full(values.mean(axis=axis).shape, np.nan)
+    return (scipy.stats.t.ppf(0.5 + confidence / 2, n - 1) * values.std(axis=axis, ddof=1)
+            / math.sqrt(n))
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
