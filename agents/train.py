@@ -221,6 +221,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         out.mkdir(parents=True, exist_ok=True)
         for stale in (out / "DONE", out / "metrics.parquet"):
             stale.unlink(missing_ok=True)
+
     def write_config() -> None:
         ckpt.atomic_write_text(out / "config.json", json.dumps(
             {**cfg.to_dict(), "package_version": package_version()}, indent=2))
