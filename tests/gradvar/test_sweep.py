@@ -260,6 +260,14 @@ def test_ids_and_seeds_are_deterministic_distinct_and_stable_as_the_grid_grows(t
     assert out == Path("runs/paper") and executor == {"kind": "local"}
 
 
+@pytest.mark.parametrize("path", sorted((ROOT / "sweeps").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_sweep_spec_expands_without_errors(path):
+    spec, out, _ = load_spec(path)
+    jobs = expand(spec)
+    assert jobs and not [j.error for j in jobs if j.error]
+    assert out == Path("runs") / path.stem
+
+
 def test_bad_specs_get_clear_errors(tmp_path, capsys):
     base = {"envs": ["heavenhell-3"], "agents": ["asym-ac"]}
     with pytest.raises(UnknownEnvError, match="unknown env 'heaven'.*cleaner"):
