@@ -3,8 +3,8 @@
 A run directory holds ``config.json`` (resolved config, package version), ``metrics.parquet``
 (one ``kind="train"`` row per update, ``kind="eval"`` rows at evaluations), ``checkpoints/``
 (``latest.pt`` and the kept milestones ``step_<env steps>.pt``) and ``DONE`` once finished.
-Checkpoints and metrics are written together, atomically, so a killed run resumes from the last
-checkpoint and reproduces exactly what an uninterrupted run with the same seed would have done.
+Checkpoints and metrics are written atomically, so a killed run resumes from the last checkpoint
+and reproduces exactly what an uninterrupted run with the same seed would have done.
 Resuming with a larger ``steps`` (the only field that may change) continues a run, a finished one
 too, to the new budget, as if it had been started with it; milestones of the new budget that the
 run has already passed get no checkpoint.
@@ -142,6 +142,56 @@ def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) 
     return Counters(**json.loads(data["counters"]))
 
 
+#: A parquet file cannot be appended to, so each write of ``metrics.parquet`` costs O(rows): done
+#: with every checkpoint that is O(rows^2) over a run, about half the time of a 3M-step
+#: Heaven-Hell-3 run near its end. It is rewritten at most this often; the rows since then
+#: travel in the latest checkpoint, which is what a resume reads them from.
+METRICS_WRITE_SECONDS = 30.0
+
+
+class _Metrics:
+    """A run's metrics rows: those already in ``metrics.parquet`` and the newer ``tail``."""
+
+    def __init__(self, written: pd.DataFrame | None = None,
+                 tail: list[dict[str, Any]] | None = None):
+        self.written = written if written is not None else pd.DataFrame()
+        self.tail = list(tail or [])
+        self._next_write = 0.0  # the first checkpoint writes the file
+
+    def append(self, row: dict[str, Any]) -> None:
+        self.tail.append(row)
+
+    def last(self) -> dict[str, Any]:
+        return self.tail[-1] if self.tail else self.written.iloc[-1].to_dict()
+
+    def write(self, path: Path, force: bool = False) -> None:
+        """Rewrite ``path`` with every row, if forced or due."""
+        now = time.monotonic()
+        if not (force or now >= self._next_write) or not self.tail:
+            return
+        new = pd.DataFrame(self.tail)
+        frame = new if self.written.empty else pd.concat([self.written, new], ignore_index=True)
+        ckpt.atomic_write_parquet(path, frame)
+        self.written, self.tail = frame, []
+        self._next_write = now + METRICS_WRITE_SECONDS
+
+    def state(self) -> dict[str, Any]:
+        """What a checkpoint needs to restore the rows up to it (plain data: weights_only)."""
+        return {"metrics_rows": len(self.written), "metrics_tail": self.tail}
+
+    @classmethod
+    def restore(cls, data: dict[str, Any], path: Path, update: int) -> "_Metrics":
+        """The rows up to checkpoint ``data``: a prefix of ``path`` and the tail it carries."""
+        frame = pd.read_parquet(path) if path.exists() else pd.DataFrame()
+        if "metrics_rows" not in data:  # older checkpoints: the file was written with each one
+            return cls(frame[frame["update"] <= update] if len(frame) else None)
+        n = data["metrics_rows"]
+        if len(frame) < n:
+            raise ckpt.CheckpointError(f"{path} has {len(frame)} rows, fewer than the {n} its "
+                                       "latest checkpoint was written after")
+        return cls(frame.iloc[:n] if n else None, data["metrics_tail"])
+
+
 def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
     done, latest = out / "DONE", out / "checkpoints" / "latest.pt"
     if force or resume:
@@ -208,13 +258,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     learner = Learner.build(agent, cfg)
     env = make_env(cfg, cfg.episodes_per_update, seed=env_seed)
     gen = torch.Generator().manual_seed(act_seed)
-    rows: list[dict[str, Any]] = []
+    log = _Metrics()
     counters = Counters()
     if data is not None:
         counters = _restore(data, learner, gen, env)
-        if (out / "metrics.parquet").exists():
-            frame = pd.read_parquet(out / "metrics.parquet")
-            rows = frame[frame["update"] <= counters.update].to_dict("records")
+        log = _Metrics.restore(data, out / "metrics.parquet", counters.update)
         for hook in hooks:
             hook.restore(out, counters.update)
     else:
@@ -231,18 +279,18 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     writer = _tensorboard(out) if cfg.tensorboard else None
     milestone_steps = sorted({int(round(m * cfg.steps)) for m in cfg.milestones})
 
-    def save_checkpoint() -> None:
+    def save_checkpoint(final: bool = False) -> None:
         nonlocal extending
         if extending:  # the run is no longer the finished one
             done.unlink()
             write_config()
             extending = False
-        # rows first: a kill between the writes leaves extra rows, which resume drops, never a
-        # checkpoint ahead of its rows
-        ckpt.atomic_write_parquet(out / "metrics.parquet", pd.DataFrame(rows))
+        # rows first: a kill between the writes leaves metrics.parquet ahead of the checkpoint,
+        # and a resume reads only the prefix the checkpoint names
+        log.write(out / "metrics.parquet", force=final)
         for hook in hooks:
             hook.write(out)
-        ckpt.save(latest, _payload(cfg, learner, gen, env, counters))
+        ckpt.save(latest, {**_payload(cfg, learner, gen, env, counters), **log.state()})
 
     def keep_milestones(final: bool) -> None:
         for m in milestone_steps:
@@ -258,7 +306,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         # the final evaluation is not on the schedule: a run continued to a larger budget
         # then evaluates when, and with the seeds that, a run started with it does
         counters.evals_done += scheduled
-        rows.append(row)
+        log.append(row)
 
     if not resuming:
         keep_milestones(final=False)
@@ -294,7 +342,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
                "length_mean": float(batch.lengths.float().mean()), "entropy_weight": weight,
                **metrics, "wall_time": elapsed,
                "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9)}
-        rows.append(row)
+        log.append(row)
         if writer is not None:
             for k, v in row.items():
                 if isinstance(v, float):
@@ -309,12 +357,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     bar.close()
     eval_row(scheduled=False)
     keep_milestones(final=True)
-    save_checkpoint()
+    save_checkpoint(final=True)
     if writer is not None:
         writer.close()
+    last = log.last()
     summary = {"env_steps": counters.env_steps, "updates": counters.update,
-               "final_eval_return_greedy": rows[-1]["eval_return_greedy"],
-               "final_eval_return_sampled": rows[-1]["eval_return_sampled"]}
+               "final_eval_return_greedy": last["eval_return_greedy"],
+               "final_eval_return_sampled": last["eval_return_sampled"]}
     ckpt.atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
     return out
 

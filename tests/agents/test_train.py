@@ -1,6 +1,8 @@
 """The real training entry point with tiny budgets: outputs, determinism, resume, bad input."""
 
+import importlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -101,6 +103,49 @@ def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
     pd.testing.assert_frame_equal(metrics(full), metrics(killed))
     wa = agents.load(full).agent.state_dict()
     wb = agents.load(killed).agent.state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+class _Killed(Exception):
+    pass
+
+
+class _KillBeforeCheckpoint:
+    """A hook whose n-th write raises: a kill after metrics.parquet is written, before latest.pt."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def before_update(self, learner, batch, update, env_steps):
+        pass
+
+    def write(self, run_dir):
+        self.n -= 1
+        if self.n == 0:
+            raise _Killed
+
+    def restore(self, run_dir, update):
+        pass
+
+
+@pytest.mark.parametrize("seconds", [0.0, math.inf], ids=["file-every-checkpoint", "file-once"])
+def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, seconds):
+    # 0: metrics.parquet is rewritten with every checkpoint, and the kill leaves it ahead of
+    # latest.pt; inf: only the first checkpoint writes it, the rows since travel in latest.pt
+    monkeypatch.setattr(importlib.import_module("agents.train"), "METRICS_WRITE_SECONDS", seconds)
+    cfg = tiny(steps=3000)
+    full = agents.train(cfg, tmp_path / "full")
+    assert metrics(full)["update"].max() > 8
+    killed = tmp_path / "killed"
+    with pytest.raises(_Killed):
+        agents.train(cfg, killed, hooks=(_KillBeforeCheckpoint(4),))
+    on_disk = len(pd.read_parquet(killed / "metrics.parquet"))
+    data = agents.load_checkpoint(killed / "checkpoints" / "latest.pt")
+    upto = data["metrics_rows"] + len(data["metrics_tail"])
+    assert (on_disk > upto) if seconds == 0 else (on_disk < upto and data["metrics_tail"])
+    agents.train(cfg, killed, resume=True)
+    pd.testing.assert_frame_equal(metrics(full), metrics(killed))
+    wa, wb = agents.load(full).agent.state_dict(), agents.load(killed).agent.state_dict()
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
