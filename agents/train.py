@@ -143,9 +143,9 @@ def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) 
 
 
 #: A parquet file cannot be appended to, so each write of ``metrics.parquet`` costs O(rows): done
-#: with every checkpoint that is O(rows^2) over a run, about half the time of a 3M-step
-#: Heaven-Hell-3 run near its end. It is rewritten at most this often; the rows since then
-#: travel in the latest checkpoint, which is what a resume reads them from.
+#: with every checkpoint that is O(rows^2) over a run, a third of the training time at the 50k
+#: rows of a 3M-step Heaven-Hell-3 run (benchmarks/checkpoint.py). It is rewritten at most this
+#: often; the rows since then travel in the latest checkpoint, which a resume reads them from.
 METRICS_WRITE_SECONDS = 30.0
 
 
