@@ -4,6 +4,7 @@ import importlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -143,6 +144,11 @@ def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, secon
     data = agents.load_checkpoint(killed / "checkpoints" / "latest.pt")
     upto = data["metrics_rows"] + len(data["metrics_tail"])
     assert (on_disk > upto) if seconds == 0 else (on_disk < upto and data["metrics_tail"])
+    lost = tmp_path / "lost"
+    shutil.copytree(killed, lost)
+    (lost / "metrics.parquet").unlink()
+    with pytest.raises(agents.CheckpointError, match="0 rows, fewer than the [1-9]"):
+        agents.train(cfg, lost, resume=True)
     agents.train(cfg, killed, resume=True)
     pd.testing.assert_frame_equal(metrics(full), metrics(killed))
     wa, wb = agents.load(full).agent.state_dict(), agents.load(killed).agent.state_dict()
