@@ -84,10 +84,15 @@ def _grad_norm(opt: torch.optim.Optimizer) -> float:
     return float(torch.stack(grads).norm()) if grads else 0.0
 
 
-def _step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> float:
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float | None) -> float:
+    """One optimiser step on ``loss``; returns the gradient norm before any clipping."""
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    norm = _grad_norm(opt)
+    if max_norm is None:
+        norm = _grad_norm(opt)
+    else:
+        params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+        norm = float(nn.utils.clip_grad_norm_(params, max_norm))
     opt.step()
     return norm
 
@@ -118,7 +123,7 @@ def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainCo
         tgt_features = features.detach() if features is not None else None
         y = q_hat(batch, target(batch, tgt_features), cfg)
     loss = critic_loss(values, y, batch)
-    norm = _step(opt, loss)
+    norm = _step(opt, loss, cfg.max_grad_norm)
     return values.detach(), {f"{which}_loss": float(loss.detach()), f"{which}_grad_norm": norm}
 
 
@@ -152,7 +157,7 @@ def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
         losses = agent.ais.losses(z, agent.actor_encoder.phi_a(batch.actions), phi_s,
                                   batch.rewards, batch.lengths, cfg.detach_ais_targets,
                                   cfg.ais_weight_z, cfg.ais_weight_s)
-        metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"])
+        metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"], cfg.max_grad_norm)
         metrics.update({f"ais_loss_{k}": float(v.detach()) for k, v in losses.items()})
 
     shared_features = agent.features(batch) if agent.shared and "h" in agent.critic.kind else None
@@ -167,7 +172,7 @@ def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
         adv = advantages(batch, values, cfg)
     disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
     loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
-    metrics["actor_grad_norm"] = _step(learner.actor_opt, loss)
+    metrics["actor_grad_norm"] = _step(learner.actor_opt, loss, cfg.max_grad_norm)
     metrics.update({"actor_loss": float(loss.detach()),
                     "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
                     "advantage_mean": float(adv.sum() / batch.mask.sum())})

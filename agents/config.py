@@ -60,6 +60,9 @@ class TrainConfig:
     """Adam learning rate of the AIS loss's own optimiser."""
     ais_eps: float = 2e-4
     """Adam epsilon of the AIS optimiser."""
+    max_grad_norm: float | None = None
+    """Clip each optimiser's gradient to this global 2-norm before its step; None: no clipping
+    (the reference). The logged ``*_grad_norm`` is the norm before clipping."""
     entropy_start: float = 1.0
     """Entropy weight at step 0 (linear schedule)."""
     entropy_end: float = 0.01
@@ -150,6 +153,8 @@ class TrainConfig:
         for name in ("actor_lr", "critic_lr", "ais_lr", "actor_eps", "critic_eps", "ais_eps"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.max_grad_norm is not None and not self.max_grad_norm > 0:
+            raise ConfigError(f"max_grad_norm must be > 0 or null, got {self.max_grad_norm}")
         return self
 
     def to_dict(self) -> dict[str, Any]:

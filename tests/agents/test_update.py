@@ -59,3 +59,27 @@ def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
         assert torch.allclose(fast[name], plain[name], atol=1e-5), name
         if "weight" in name and "target" not in name and "embedding" not in name:
             assert moved > 1e-4, name  # the comparison is not between untouched weights
+
+
+def test_max_grad_norm_clips_every_step_and_logs_the_norm_before():
+    cfg = resolve("cleaner", "asym-ac-ais", dict(episodes_per_update=2, hidden_size=16,
+                                                 embed_size=8, head_sizes=(32,), ais_hidden=16,
+                                                 max_episode_steps=20, max_grad_norm=1e-3))
+    torch.manual_seed(0)
+    agent = agents.build_agent(cfg)
+    batch = sample_episodes(agents.make_env(cfg, 2, seed=0), agent.policy_step,
+                            agent.initial_hidden(2), torch.Generator().manual_seed(0))
+    learner = a2c.Learner.build(agent, cfg)
+    steps = []  # (optimiser, gradient norm it stepped with)
+    for name, opt in learner.optimisers().items():
+        def record(opt, args, kwargs, name=name):
+            grads = [p.grad for g in opt.param_groups for p in g["params"] if p.grad is not None]
+            steps.append((name, float(torch.stack([g.norm() for g in grads]).norm())))
+        opt.register_step_pre_hook(record)
+    metrics = a2c.update(learner, batch, cfg, 0.1)
+    assert [n for n, _ in steps] == ["ais", "critic", "actor"]
+    for name, norm in steps:
+        assert norm == pytest.approx(1e-3, rel=1e-4), name
+        assert metrics[f"{name}_grad_norm"] > 1e-2, name  # the logged norm is the unclipped one
+    with pytest.raises(agents.ConfigError, match="max_grad_norm must be > 0 or null"):
+        resolve("cleaner", "asym-ac", dict(max_grad_norm=0.0)).validate()
