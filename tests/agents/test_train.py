@@ -107,30 +107,9 @@ def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-class _Killed(Exception):
-    pass
-
-
-class _KillBeforeCheckpoint:
-    """A hook whose n-th write raises: a kill after metrics.parquet is written, before latest.pt."""
-
-    def __init__(self, n: int):
-        self.n = n
-
-    def before_update(self, learner, batch, update, env_steps):
-        pass
-
-    def write(self, run_dir):
-        self.n -= 1
-        if self.n == 0:
-            raise _Killed
-
-    def restore(self, run_dir, update):
-        pass
-
-
 @pytest.mark.parametrize("seconds", [0.0, math.inf], ids=["file-every-checkpoint", "file-once"])
-def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, seconds):
+def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, seconds,
+                                                    crash_on_write):
     # 0: metrics.parquet is rewritten with every checkpoint, and the kill leaves it ahead of
     # latest.pt; inf: only the first checkpoint writes it, the rows since travel in latest.pt
     monkeypatch.setattr(importlib.import_module("agents.train"), "METRICS_WRITE_SECONDS", seconds)
@@ -138,8 +117,8 @@ def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, secon
     full = agents.train(cfg, tmp_path / "full")
     assert metrics(full)["update"].max() > 8
     killed = tmp_path / "killed"
-    with pytest.raises(_Killed):
-        agents.train(cfg, killed, hooks=(_KillBeforeCheckpoint(4),))
+    with pytest.raises(KeyboardInterrupt):
+        agents.train(cfg, killed, hooks=(crash_on_write(4),))
     on_disk = len(pd.read_parquet(killed / "metrics.parquet"))
     data = agents.load_checkpoint(killed / "checkpoints" / "latest.pt")
     upto = data["metrics_rows"] + len(data["metrics_tail"])

@@ -219,30 +219,12 @@ def test_logged_values_match_plain_autograd_from_checkpoints(runs, agent):
 # --- resume ----------------------------------------------------------------------------------
 
 
-class CrashOnSecondWrite:
-    """A hook after the logger: the second checkpoint dies after the log, before latest.pt."""
-
-    def __init__(self):
-        self.writes = 0
-
-    def before_update(self, learner, batch, update, env_steps):
-        pass
-
-    def write(self, run_dir):
-        self.writes += 1
-        if self.writes == 2:
-            raise KeyboardInterrupt("simulated kill")
-
-    def restore(self, run_dir, update):
-        pass
-
-
-def test_resume_after_a_crash_gives_the_uninterrupted_log(runs, tmp_path):
+def test_resume_after_a_crash_gives_the_uninterrupted_log(runs, tmp_path, crash_on_write):
     full = runs("asym-ac")
     cfg = tiny("asym-ac")
     out = tmp_path / "crashed"
     with pytest.raises(KeyboardInterrupt):
-        agents.train(cfg, out, hooks=(GradientLogger(cfg), CrashOnSecondWrite()))
+        agents.train(cfg, out, hooks=(GradientLogger(cfg), crash_on_write(2)))
     assert not (out / "DONE").exists()
     resumed_at = json.loads(ckpt.load(out / "checkpoints" / "latest.pt")["counters"])["update"]
     assert resumed_at > 0
