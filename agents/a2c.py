@@ -79,8 +79,12 @@ def _frozen_copy(module: nn.Module) -> nn.Module:
     return target
 
 
+def _with_grad(opt: torch.optim.Optimizer) -> list[nn.Parameter]:
+    return [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+
+
 def _grad_norm(opt: torch.optim.Optimizer) -> float:
-    grads = [p.grad.norm() for g in opt.param_groups for p in g["params"] if p.grad is not None]
+    grads = [p.grad.norm() for p in _with_grad(opt)]
     return float(torch.stack(grads).norm()) if grads else 0.0
 
 
@@ -91,8 +95,7 @@ def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float | None
     if max_norm is None:
         norm = _grad_norm(opt)
     else:
-        params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
-        norm = float(nn.utils.clip_grad_norm_(params, max_norm))
+        norm = float(nn.utils.clip_grad_norm_(_with_grad(opt), max_norm))
     opt.step()
     return norm
 

@@ -161,9 +161,6 @@ class _Metrics:
     def append(self, row: dict[str, Any]) -> None:
         self.tail.append(row)
 
-    def last(self) -> dict[str, Any]:
-        return self.tail[-1] if self.tail else self.written.iloc[-1].to_dict()
-
     def write(self, path: Path, force: bool = False) -> None:
         """Rewrite ``path`` with every row, if forced or due."""
         now = time.monotonic()
@@ -300,13 +297,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
                 ckpt.save(out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
                           _payload(cfg, learner, gen, env, counters))
 
-    def eval_row(scheduled: bool = True) -> None:
+    def eval_row(scheduled: bool = True) -> dict[str, Any]:
         row = {"kind": "eval", "env_steps": counters.env_steps, "update": counters.update,
                "episodes": counters.episodes, **evaluate(agent, cfg, counters.evals_done)}
         # the final evaluation is not on the schedule: a run continued to a larger budget
         # then evaluates when, and with the seeds that, a run started with it does
         counters.evals_done += scheduled
         log.append(row)
+        return row
 
     if not resuming:
         keep_milestones(final=False)
@@ -355,15 +353,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         bar.update(min(batch.num_steps, max(cfg.steps - bar.n, 0)))
         bar.set_postfix(ret=f"{row['return_mean']:.2f}", sps=f"{row['steps_per_second']:.0f}")
     bar.close()
-    eval_row(scheduled=False)
+    final = eval_row(scheduled=False)
     keep_milestones(final=True)
     save_checkpoint(final=True)
     if writer is not None:
         writer.close()
-    last = log.last()
     summary = {"env_steps": counters.env_steps, "updates": counters.update,
-               "final_eval_return_greedy": last["eval_return_greedy"],
-               "final_eval_return_sampled": last["eval_return_sampled"]}
+               "final_eval_return_greedy": final["eval_return_greedy"],
+               "final_eval_return_sampled": final["eval_return_sampled"]}
     ckpt.atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
     return out
 
