@@ -1,7 +1,8 @@
 """The training loop: sample whole episodes in parallel, update, log, checkpoint, resume.
 
 A run directory holds ``config.json`` (resolved config, package version), ``metrics.parquet``
-(one ``kind="train"`` row per update, ``kind="eval"`` rows at evaluations), ``checkpoints/``
+(one ``kind="train"`` row per update, ``kind="eval"`` rows at evaluations; rewritten at most
+every ``agents.rowlog.WRITE_SECONDS``, the newer rows travel in ``latest.pt``), ``checkpoints/``
 (``latest.pt`` and the kept milestones ``step_<env steps>.pt``) and ``DONE`` once finished.
 Checkpoints and metrics are written atomically, so a killed run resumes from the last checkpoint
 and reproduces exactly what an uninterrupted run with the same seed would have done.
@@ -21,7 +22,6 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
@@ -31,6 +31,7 @@ from agents.a2c import Learner, update
 from agents.agent import Agent
 from agents.config import TrainConfig
 from agents.rollout import EpisodeBatch, sample_episodes
+from agents.rowlog import RowLog
 
 
 class RunExistsError(RuntimeError):
@@ -51,11 +52,17 @@ class TrainHook(Protocol):
                       env_steps: int) -> None:
         """See the batch and the agent just before the update that uses them."""
 
-    def write(self, run_dir: Path) -> None:
-        """Flush what was collected, atomically (called with every checkpoint)."""
+    def write(self, run_dir: Path, final: bool) -> None:
+        """Flush what was collected, atomically, if due or ``final`` (called with every
+        checkpoint, before it is saved)."""
 
-    def restore(self, run_dir: Path, update: int) -> None:
-        """Drop what was collected after ``update`` (called on resume)."""
+    def state(self) -> dict[str, Any]:
+        """Plain data saved in every checkpoint, under keys of the hook's own (what
+        ``restore`` needs besides the files)."""
+
+    def restore(self, run_dir: Path, update: int, data: dict[str, Any]) -> None:
+        """Keep what was collected before ``update``, from the files and ``data`` (the
+        checkpoint resumed from)."""
 
 
 def env_options(cfg: TrainConfig) -> dict[str, Any]:
@@ -142,53 +149,6 @@ def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) 
     return Counters(**json.loads(data["counters"]))
 
 
-#: A parquet file cannot be appended to, so each write of ``metrics.parquet`` costs O(rows): done
-#: with every checkpoint that is O(rows^2) over a run, a third of the training time at the 50k
-#: rows of a 3M-step Heaven-Hell-3 run (benchmarks/checkpoint.py). It is rewritten at most this
-#: often; the rows since then travel in the latest checkpoint, which a resume reads them from.
-METRICS_WRITE_SECONDS = 30.0
-
-
-class _Metrics:
-    """A run's metrics rows: those already in ``metrics.parquet`` and the newer ``tail``."""
-
-    def __init__(self, written: pd.DataFrame | None = None,
-                 tail: list[dict[str, Any]] | None = None):
-        self.written = written if written is not None else pd.DataFrame()
-        self.tail = list(tail or [])
-        self._next_write = 0.0  # the first checkpoint writes the file
-
-    def append(self, row: dict[str, Any]) -> None:
-        self.tail.append(row)
-
-    def write(self, path: Path, force: bool = False) -> None:
-        """Rewrite ``path`` with every row, if forced or due."""
-        now = time.monotonic()
-        if not (force or now >= self._next_write) or not self.tail:
-            return
-        new = pd.DataFrame(self.tail)
-        frame = new if self.written.empty else pd.concat([self.written, new], ignore_index=True)
-        ckpt.atomic_write_parquet(path, frame)
-        self.written, self.tail = frame, []
-        self._next_write = now + METRICS_WRITE_SECONDS
-
-    def state(self) -> dict[str, Any]:
-        """What a checkpoint needs to restore the rows up to it (plain data: weights_only)."""
-        return {"metrics_rows": len(self.written), "metrics_tail": self.tail}
-
-    @classmethod
-    def restore(cls, data: dict[str, Any], path: Path, update: int) -> "_Metrics":
-        """The rows up to checkpoint ``data``: a prefix of ``path`` and the tail it carries."""
-        frame = pd.read_parquet(path) if path.exists() else pd.DataFrame()
-        if "metrics_rows" not in data:  # older checkpoints: the file was written with each one
-            return cls(frame[frame["update"] <= update] if len(frame) else None)
-        n = data["metrics_rows"]
-        if len(frame) < n:
-            raise ckpt.CheckpointError(f"{path} has {len(frame)} rows, fewer than the {n} its "
-                                       "latest checkpoint was written after")
-        return cls(frame.iloc[:n] if n else None, data["metrics_tail"])
-
-
 def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
     done, latest = out / "DONE", out / "checkpoints" / "latest.pt"
     if force or resume:
@@ -255,13 +215,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     learner = Learner.build(agent, cfg)
     env = make_env(cfg, cfg.episodes_per_update, seed=env_seed)
     gen = torch.Generator().manual_seed(act_seed)
-    log = _Metrics()
+    log = RowLog("metrics")
     counters = Counters()
     if data is not None:
         counters = _restore(data, learner, gen, env)
-        log = _Metrics.restore(data, out / "metrics.parquet", counters.update)
+        log.restore(out / "metrics.parquet", data,
+                    legacy=lambda frame: frame[frame["update"] <= counters.update])
         for hook in hooks:
-            hook.restore(out, counters.update)
+            hook.restore(out, counters.update, data)
     else:
         out.mkdir(parents=True, exist_ok=True)
         for stale in (out / "DONE", out / "metrics.parquet"):
@@ -285,9 +246,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         # rows first: a kill between the writes leaves metrics.parquet ahead of the checkpoint,
         # and a resume reads only the prefix the checkpoint names
         log.write(out / "metrics.parquet", force=final)
+        states = {}
         for hook in hooks:
-            hook.write(out)
-        ckpt.save(latest, {**_payload(cfg, learner, gen, env, counters), **log.state()})
+            hook.write(out, final)
+            states.update(hook.state())
+        ckpt.save(latest, {**_payload(cfg, learner, gen, env, counters), **log.state(), **states})
 
     def keep_milestones(final: bool) -> None:
         for m in milestone_steps:

@@ -7,7 +7,7 @@ table size:
   O(rows) per checkpoint);
 - "tail": one checkpoint that carries the rows since the last rewrite (a 30-s window's worth at
   the rate below) in latest.pt, plus its share of the rewrite done every
-  ``METRICS_WRITE_SECONDS``;
+  ``agents.rowlog.WRITE_SECONDS``;
 - each as a share of the training time between two checkpoints (``checkpoint_every`` updates at
   ``--steps-per-update`` env steps and ``--rate`` steps/s; the defaults are a late 3M-step
   Heaven-Hell-3 run: 30 steps per update, 2,500 steps/s).
@@ -28,7 +28,8 @@ import agents
 from agents import checkpoint as ckpt
 from agents.a2c import Learner
 from agents.config import resolve
-from agents.train import METRICS_WRITE_SECONDS, Counters, _Metrics, _payload
+from agents.rowlog import WRITE_SECONDS, RowLog
+from agents.train import Counters, _payload
 
 COLUMNS = ("return_mean", "length_mean", "entropy_weight", "critic_loss", "critic_grad_norm",
            "actor_grad_norm", "actor_loss", "entropy", "advantage_mean", "wall_time",
@@ -62,10 +63,10 @@ def main() -> None:
     env = agents.make_env(cfg, 2, seed=0)
     payload = _payload(cfg, learner, torch.Generator(), env, Counters())
     between = cfg.checkpoint_every * args.steps_per_update / args.rate  # training s per checkpoint
-    window = int(METRICS_WRITE_SECONDS * args.rate / args.steps_per_update)  # rows per rewrite
+    window = int(WRITE_SECONDS * args.rate / args.steps_per_update)  # rows per rewrite
     rng = np.random.default_rng(0)
     print(f"one checkpoint every {between:.2f} s of training; metrics.parquet rewritten every "
-          f"{METRICS_WRITE_SECONDS:.0f} s ({window} rows)")
+          f"{WRITE_SECONDS:.0f} s ({window} rows)")
     print(f"{'rows':>8s} {'whole ms':>9s} {'% train':>8s} {'tail ms':>8s} {'% train':>8s} "
           f"{'ratio':>6s}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -78,16 +79,19 @@ def main() -> None:
                 ckpt.atomic_write_parquet(path, pd.DataFrame(table))
                 ckpt.save(latest, payload)
 
+            def log_of(tail: list[dict]) -> RowLog:
+                log = RowLog("metrics")
+                log.written, log.tail = written, tail
+                return log
+
             def tail() -> None:  # a checkpoint halfway through a window: half a window of rows
-                log = _Metrics(written, table[-window: -window // 2])
-                ckpt.save(latest, {**payload, **log.state()})
+                ckpt.save(latest, {**payload, **log_of(table[-window: -window // 2]).state()})
 
             def rewrite() -> None:
-                log = _Metrics(written, table[-window:])
-                log.write(path, force=True)
+                log_of(table[-window:]).write(path, force=True)
 
             t_whole = timed(whole)
-            t_tail = timed(tail) + timed(rewrite) * between / METRICS_WRITE_SECONDS
+            t_tail = timed(tail) + timed(rewrite) * between / WRITE_SECONDS
             print(f"{n:8d} {1e3 * t_whole:9.0f} {100 * t_whole / between:7.0f}% "
                   f"{1e3 * t_tail:8.0f} {100 * t_tail / between:7.1f}% "
                   f"{t_whole / t_tail:5.1f}x", flush=True)

@@ -34,6 +34,9 @@ step, move the encoder before the actor step; and with ``advantage_after_critic_
 update's advantages use the critic after its step. The logger always evaluates the pre-update
 agent, which is the same policy for both estimates.
 
+``gradients.parquet`` is kept like ``metrics.parquet`` (:class:`agents.rowlog.RowLog`): rewritten
+at most every 30 s, the rows since in the latest checkpoint, so a resume keeps every row up to it.
+
 Columns of ``gradients.parquet``, one row per update:
 
 =====================  =========================================================================
@@ -65,9 +68,9 @@ import torch
 
 from agents.a2c import Learner, advantages
 from agents.agent import Agent
-from agents.checkpoint import atomic_write_parquet
 from agents.config import ConfigError, TrainConfig
 from agents.rollout import EpisodeBatch, sample_episodes
+from agents.rowlog import RowLog
 from agents.train import make_env
 from gradvar.estimators import WeightInputs, weights
 from gradvar.gradients import _actor_requires_grad, _unique_actor_parameters, mean_gradient
@@ -83,6 +86,10 @@ COLUMNS = ("update", "env_steps", "agent_critic", "hopg_norm", "shpg_norm", "cos
 _REFERENCE_TAG = 0x67726164  # "grad"
 #: Estimator name -> the critic kind its advantages come from.
 _KINDS = {"hopg": "h", "shpg": "hs"}
+#: The file's columns and dtypes while there are no rows.
+_EMPTY = pd.DataFrame({c: pd.Series(dtype="int64" if c in ("update", "env_steps") else
+                                    "object" if c == "agent_critic" else "float64")
+                       for c in COLUMNS})
 
 
 def update_gradients(agent: Agent, batch: EpisodeBatch, cfg: TrainConfig
@@ -159,7 +166,7 @@ class GradientLogger:
             raise ConfigError("log_gradients_ref_episodes must be >= 2 (the split-half cosine "
                               f"needs two halves), got {cfg.log_gradients_ref_episodes}")
         self.cfg = cfg
-        self.rows: list[dict[str, Any]] = []
+        self.log = RowLog("gradients", _EMPTY)
 
     def row(self, agent: Agent, batch: EpisodeBatch, update: int, env_steps: int
             ) -> dict[str, Any]:
@@ -186,32 +193,28 @@ class GradientLogger:
 
     def before_update(self, learner: Learner, batch: EpisodeBatch, update: int,
                       env_steps: int) -> None:
-        self.rows.append(self.row(learner.agent, batch, update, env_steps))
+        self.log.append(self.row(learner.agent, batch, update, env_steps))
 
     def frame(self) -> pd.DataFrame:
         """The rows collected so far (every column present even when there are none)."""
-        frame = pd.DataFrame(self.rows, columns=list(COLUMNS))
-        if not self.rows:
-            frame = frame.astype({c: "int64" if c in ("update", "env_steps") else
-                                  "object" if c == "agent_critic" else "float64"
-                                  for c in COLUMNS})
-        return frame
+        return self.log.frame()
 
-    def write(self, run_dir: Path) -> None:
-        atomic_write_parquet(Path(run_dir) / FILE_NAME, self.frame())
+    def write(self, run_dir: Path, final: bool) -> None:
+        self.log.write(Path(run_dir) / FILE_NAME, force=final)
 
-    def restore(self, run_dir: Path, update: int) -> None:
-        """Keep the stored rows of the updates done before the resumed counter ``update``.
+    def state(self) -> dict[str, Any]:
+        return self.log.state()
+
+    def restore(self, run_dir: Path, update: int, data: dict[str, Any] | None = None) -> None:
+        """Keep the rows of the updates done before the resumed counter ``update``.
 
         ``agents.train`` resumes with ``counters.update`` = updates done (U) and calls
-        ``before_update`` next with U, so the kept rows are those with ``update < U``.
+        ``before_update`` next with U, so the kept rows are those with ``update < U``: the
+        prefix and tail checkpoint ``data`` names, or without ``data`` (or from a checkpoint
+        older than the tail) those of the file.
         """
-        path = Path(run_dir) / FILE_NAME
-        if not path.exists():
-            self.rows = []
-            return
-        frame = pd.read_parquet(path)
-        self.rows = frame[frame["update"] < update].to_dict("records")
+        self.log.restore(Path(run_dir) / FILE_NAME, data,
+                         legacy=lambda frame: frame[frame["update"] < update])
 
 
 def training_hooks(cfg: TrainConfig) -> tuple[GradientLogger, ...]:

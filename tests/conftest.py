@@ -13,12 +13,15 @@ class CrashOnWrite:
     def before_update(self, learner, batch, update, env_steps):
         pass
 
-    def write(self, run_dir):
+    def write(self, run_dir, final):
         self.n -= 1
         if self.n == 0:
             raise KeyboardInterrupt("simulated kill")
 
-    def restore(self, run_dir, update):
+    def state(self):
+        return {}
+
+    def restore(self, run_dir, update, data):
         pass
 
 

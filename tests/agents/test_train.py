@@ -112,7 +112,7 @@ def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, secon
                                                     crash_on_write):
     # 0: metrics.parquet is rewritten with every checkpoint, and the kill leaves it ahead of
     # latest.pt; inf: only the first checkpoint writes it, the rows since travel in latest.pt
-    monkeypatch.setattr(importlib.import_module("agents.train"), "METRICS_WRITE_SECONDS", seconds)
+    monkeypatch.setattr(importlib.import_module("agents.rowlog"), "WRITE_SECONDS", seconds)
     cfg = tiny(steps=3000)
     full = agents.train(cfg, tmp_path / "full")
     assert metrics(full)["update"].max() > 8

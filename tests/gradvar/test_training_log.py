@@ -7,6 +7,7 @@ off-by-one (a crash after the log was written but before its checkpoint), for as
 and asym-ac-ais (shared encoder).
 """
 
+import importlib
 import json
 import math
 from pathlib import Path
@@ -219,17 +220,27 @@ def test_logged_values_match_plain_autograd_from_checkpoints(runs, agent):
 # --- resume ----------------------------------------------------------------------------------
 
 
-def test_resume_after_a_crash_gives_the_uninterrupted_log(runs, tmp_path, crash_on_write):
+@pytest.mark.parametrize("seconds", [0.0, math.inf], ids=["file-every-checkpoint", "file-once"])
+def test_resume_after_a_crash_gives_the_uninterrupted_log(runs, tmp_path, crash_on_write,
+                                                          monkeypatch, seconds):
+    # 0: gradients.parquet is rewritten with every checkpoint and the crash leaves it ahead of
+    # latest.pt; inf: only the first checkpoint writes it, the newer rows travel in latest.pt
+    monkeypatch.setattr(importlib.import_module("agents.rowlog"), "WRITE_SECONDS", seconds)
     full = runs("asym-ac")
-    cfg = tiny("asym-ac")
+    cfg = resolve("heavenhell-3", "asym-ac", dict(TINY, seed=SEED, checkpoint_every=1))
     out = tmp_path / "crashed"
     with pytest.raises(KeyboardInterrupt):
-        agents.train(cfg, out, hooks=(GradientLogger(cfg), crash_on_write(2)))
+        agents.train(cfg, out, hooks=(GradientLogger(cfg), crash_on_write(4)))
     assert not (out / "DONE").exists()
-    resumed_at = json.loads(ckpt.load(out / "checkpoints" / "latest.pt")["counters"])["update"]
+    data = ckpt.load(out / "checkpoints" / "latest.pt")
+    resumed_at = json.loads(data["counters"])["update"]
     assert resumed_at > 0
-    assert grads_of(out)["update"].max() >= resumed_at  # rows the resume must drop
-    assert main(cli_args("asym-ac", out) + ["--resume"]) == 0
+    assert data["gradients_rows"] + len(data["gradients_tail"]) == resumed_at
+    if seconds == 0:
+        assert grads_of(out)["update"].max() >= resumed_at  # rows the resume must drop
+    else:
+        assert len(grads_of(out)) < resumed_at  # rows only the checkpoint holds
+    assert main(cli_args("asym-ac", out) + ["--set", "checkpoint_every=1", "--resume"]) == 0
     pd.testing.assert_frame_equal(grads_of(out), grads_of(full))
     pd.testing.assert_frame_equal(metrics(out), metrics(full))
 
@@ -239,9 +250,9 @@ def test_restore_keeps_exactly_the_updates_before_the_counter(runs):
     full = grads_of(run)
     logger = GradientLogger(tiny("asym-ac"))
     logger.restore(run, 3)
-    assert [r["update"] for r in logger.rows] == [0, 1, 2]
+    assert logger.frame()["update"].tolist() == [0, 1, 2]
     pd.testing.assert_frame_equal(logger.frame(), full.iloc[:3])
     logger.restore(run, 0)
-    assert logger.rows == []
+    assert logger.frame().empty and list(logger.frame()) == list(COLUMNS)
     logger.restore(run / "nowhere", 5)
-    assert logger.rows == []
+    assert logger.frame().empty
