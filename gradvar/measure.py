@@ -11,7 +11,9 @@ Per checkpoint:
 4. one pass of the batched gradient engine streams per-unit gradients of every estimator into
    minibatch draws for every M and into streaming statistics (no N x P matrix is stored).
 The unit is the episode (the i.i.d. unit) or, with ``unit="transitions"``, single transitions
-drawn uniformly from the bank (the paper's formula; g_ref is then the per-transition mean).
+(the paper's formula; g_ref is then the per-transition mean): i.i.d. draws of the policy's
+transitions, one from each of ``draws`` x the largest M episodes (:func:`_transition_bank`), so
+that the draws are independent and every interval over them holds.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from gradvar.estimators import (AUXILIARY, ESTIMATORS, UNBIASED, WeightInputs, n
                                 needs_oracle, weights)
 from gradvar.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
 from gradvar.oracle import oracle_values
-from gradvar.stats import StreamingEstimates, bootstrap_ci, paired_difference
+from gradvar.stats import StreamingEstimates, bootstrap_ci, paired_difference, ratio_of_means
 from gradvar.verdict import verdict
 
 UNITS = ("episodes", "transitions")
@@ -60,7 +62,8 @@ class MeasureConfig:
     ref_estimator: str = "mc"
     """The unbiased estimator whose bank mean is g_ref."""
     unit: str = "episodes"
-    """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula)."""
+    """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula; one step from each
+    of as many episodes, so that draws stay independent)."""
     estimators: tuple[str, ...] = ESTIMATORS
     """Estimators to measure (see gradvar.estimators)."""
     form: str = "q"
@@ -137,17 +140,41 @@ class _SharedFeatures(torch.nn.Module):
         return self.agent.values(batch, self.which)
 
 
-def _transition_stream(agent, bank: EpisodeBatch, w: torch.Tensor, order: np.ndarray,
+def _transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, belief: bool
+                     ) -> tuple[EpisodeBatch, np.ndarray]:
+    """``n`` episodes and one step of each: i.i.d. draws of the policy's transitions.
+
+    A transition drawn uniformly from all the transitions the policy makes comes from an episode
+    of length L with probability proportional to L. So episodes of a pool are kept with
+    probability L / (the pool's longest) and one step of each kept one is drawn uniformly: the
+    kept steps are i.i.d. from that distribution, and no two share an episode, so minibatches
+    of M of them are independent, like episode minibatches (transitions of one episode are
+    correlated: drawn several per episode, the draws would share episodes and every interval
+    over draws would be too narrow). A pool with too few kept episodes is replaced by a larger
+    one with the next seed.
+    """
+    rng = np.random.default_rng(seed)
+    for attempt in range(20):
+        pool = loaded.sample(pool_size, seed=seed + attempt, belief=belief)
+        lengths = pool.lengths.numpy()
+        kept = np.flatnonzero(rng.random(len(lengths)) * lengths.max() < lengths)
+        if len(kept) >= n:
+            kept = kept[:n]
+            steps = np.minimum((rng.random(n) * lengths[kept]).astype(np.int64), lengths[kept] - 1)
+            return pool.select(torch.from_numpy(kept)), steps
+        pool_size = int(math.ceil(1.5 * pool_size * n / max(len(kept), 1)))
+    raise MeasureError(f"could not draw {n} transitions from pools of up to {pool_size} episodes")
+
+
+def _transition_stream(agent, bank: EpisodeBatch, w: torch.Tensor, steps: np.ndarray,
                        block: int = 256) -> Iterator[torch.Tensor]:
-    """Per-transition gradients (E, b, P) in the shuffled transition ``order``."""
-    episode = np.repeat(np.arange(bank.batch_size), bank.lengths.numpy())
-    step = np.concatenate([np.arange(n) for n in bank.lengths.numpy()])
-    for start in range(0, len(order), block):
-        idx = order[start: start + block]
-        ep, t = torch.from_numpy(episode[idx]), torch.from_numpy(step[idx])
+    """Per-transition gradients (E, b, P): step ``steps[i]`` of episode i, in bank order."""
+    for start in range(0, len(steps), block):
+        ep = torch.arange(start, min(start + block, len(steps)))
+        t = torch.from_numpy(steps[start: start + block])
         sub = bank.select(ep)
-        one_hot = torch.zeros(w.shape[0], len(idx), sub.horizon)
-        one_hot[:, torch.arange(len(idx)), t] = w[:, ep, t]
+        one_hot = torch.zeros(w.shape[0], len(ep), sub.horizon)
+        one_hot[:, torch.arange(len(ep)), t] = w[:, ep, t]
         yield from per_episode_gradients(agent, sub, one_hot)
 
 
@@ -191,24 +218,22 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     if mc.unit == "transitions":
         g_ref = g_ref * ref_n / ref_bank.num_steps  # the per-transition mean
 
-    # measurement bank
+    # measurement bank: draws x max M units
+    bank_n = mc.draws * mc.max_batch
     if mc.unit == "episodes":
-        bank_n = mc.draws * mc.max_batch
-    else:  # enough episodes for draws x max M transitions
-        mean_len = max(ref_bank.num_steps / ref_n, 1.0)
-        bank_n = int(math.ceil(mc.draws * mc.max_batch / mean_len * 1.1)) + 2
-    bank = loaded.sample(bank_n, seed=bank_seed, belief=needs_oracle(names))
+        bank = loaded.sample(bank_n, seed=bank_seed, belief=needs_oracle(names))
+    else:  # a pool big enough that about 1.2 bank_n episodes are kept (see _transition_bank)
+        longest = int(ref_bank.lengths.max())
+        pool = int(math.ceil(1.2 * bank_n * longest * ref_n / max(ref_bank.num_steps, 1))) + 8
+        bank, steps_drawn = _transition_bank(loaded, bank_n, pool, bank_seed,
+                                             needs_oracle(names))
     oracle = (oracle_values(loaded, bank, mc.oracle_rollouts, roll_seed)
               if needs_oracle(names) else None)
     w = weights(names, inputs(bank, oracle), mc.form)
     bare = _strip_states(bank)
-    if mc.unit == "episodes":
-        stream = per_episode_gradients(agent, bare, w)
-        units = bank_n
-    else:
-        order = np.random.default_rng(bank_seed).permutation(bank.num_steps)
-        units = (bank.num_steps // mc.max_batch) * mc.max_batch
-        stream = _transition_stream(agent, bare, w, order[:units])
+    stream = (per_episode_gradients(agent, bare, w) if mc.unit == "episodes"
+              else _transition_stream(agent, bare, w, steps_drawn))
+    units = bank_n
     sinks = {}
     for e in names:
         for m in mc.batch_sizes:
@@ -217,10 +242,21 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
             sinks[(e, m)] = StreamingEstimates(g_ref, m)
     minibatch_estimates(stream, list(mc.batch_sizes), sinks, estimators=names)
 
-    # the reference's own noise, from its estimator's per-unit variance on the measurement bank
-    if (mc.ref_estimator, 1) in sinks:
-        ref_units = ref_n if mc.unit == "episodes" else ref_bank.num_steps
-        ref_noise = sinks[(mc.ref_estimator, 1)].trace_cov / ref_units
+    # the reference's own noise tr Cov(g_ref)
+    ref_noise = None
+    if mc.unit == "episodes" and (mc.ref_estimator, 1) in sinks:
+        # its estimator's per-episode variance on the (larger) measurement bank, over ref_n
+        ref_noise = sinks[(mc.ref_estimator, 1)].trace_cov / ref_n
+    elif mc.unit == "transitions":
+        # g_ref = sum of ref_n episode gradients / the bank's steps, so tr Cov(g_ref) =
+        # ref_n tr Sigma_episode / steps^2; per-transition variances would miss the correlation
+        # within episodes. tr Sigma_episode from the half means: E||h1 - h2||^2 = tr Sigma
+        # (1/n1 + 1/n2)
+        n1 = ref_n // 2
+        d = (ref.half1[0] - ref.half2[0]).double()
+        tr_sigma = float(d @ d) / (1 / n1 + 1 / (ref_n - n1))
+        ref_noise = ref_n * tr_sigma / ref_bank.num_steps ** 2
+    if ref_noise is not None:
         for s in sinks.values():
             s.ref_trace_cov = ref_noise
 
@@ -297,11 +333,14 @@ def _decomposition(sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInp
         targets = {"h": oracle.v_hist, "hs": oracle.v_state}
         for kind, target in targets.items():
             if kind in inputs.values:
-                err = (inputs.values[kind][:, : bank.horizon] - target)[mask].numpy()
-                ci = bootstrap_ci(err ** 2, confidence=mc.confidence, seed=mc.seed,
-                                  n_resamples=mc.n_boot)
+                err = torch.where(mask, inputs.values[kind][:, : bank.horizon] - target, 0.0)
+                # the steps of an episode are correlated: the episodes (their sums of squared
+                # errors and their lengths) are what is resampled
+                per_episode = np.stack([(err ** 2).sum(1).numpy(), mask.sum(1).numpy()])
+                ci = bootstrap_ci(per_episode.astype(np.float64), ratio_of_means,
+                                  confidence=mc.confidence, seed=mc.seed, n_resamples=mc.n_boot)
                 row(f"critic_value_mse_{kind}", ci.estimate, ci.lo, ci.hi,
-                    f"mean (V_{kind} - oracle V)^2 over the bank's steps")
+                    f"mean (V_{kind} - oracle V)^2 over the bank's steps (CI over episodes)")
     return pd.DataFrame(rows)
 
 

@@ -31,6 +31,7 @@ import pandas as pd
 from gradvar.stats import log_t_interval, t_half_width
 from gradvar.sweep import env_label, load_dataset
 from gradvar.training_log import FILE_NAME as GRADIENTS_FILE
+from gradvar.verdict import sec33
 
 #: Config fields that do not change what a run learns: never part of a variant label.
 _NOT_VARIANT = {"seed", "threads", "tensorboard", "package_version", "checkpoint_every",
@@ -273,16 +274,16 @@ class Results:
             # in the measured checkpoints' configs, since a run extended with --resume --steps
             # records the larger budget only in its later checkpoints
             budget = max((r.get("steps") or 0 for r in m.config.get("runs", [])), default=0)
+            settings = m.config.get("measure", {})
             for c in m.verdict.get("checkpoints", []):
                 row = {"env": m.env, "agent": m.agent, "seed": m.seed,
                        "measurement": self.relative(m.path),
-                       "critics": m.config.get("measure", {}).get("critics"),
+                       "critics": settings.get("critics"), "setting": setting_label(settings),
                        "checkpoint_steps": c["checkpoint_steps"],
                        "budget_steps": budget or None,
                        "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
                        "policy_return": c.get("bank_return_mean", math.nan),
                        "ref_split_half_cos": c.get("ref_split_half_cos"),
-                       "sec33_explanation_holds": c.get("sec33_explanation_holds"),
                        "statement": c.get("statement", "")}
                 for which in ("learned", "oracle"):
                     v = c.get(which) or {}
@@ -293,8 +294,20 @@ class Results:
                     row[f"{which}_lower_variance"] = v.get("lower_variance")
                     row[f"{which}_cos_diff"] = v.get("cos_ref_diff_shpg_minus_hopg", math.nan)
                     row[f"{which}_higher_cosine"] = v.get("higher_cosine")
+                # from the sides, not the stored flags: verdicts written before the claim and
+                # the explanation were told apart read with today's rule
+                row["sec33_claim_holds"], row["sec33_explanation_holds"] = sec33(
+                    row["learned_lower_variance"], row["oracle_lower_variance"])
                 rows.append(row)
         return pd.DataFrame(rows)
+
+
+def setting_label(measure: dict[str, Any]) -> str:
+    """The measurement settings that change what a variance ratio estimates (not only its
+    precision), as a label: unit, weight form, Q estimator and oracle rollouts."""
+    q = measure.get("q_estimator") or "of the run"
+    return (f"{measure.get('unit', 'episodes')}, form {measure.get('form', 'q')}, Q {q}, "
+            f"{measure.get('oracle_rollouts', '?')} oracle rollouts")
 
 
 def _short(value: Any) -> str:
@@ -517,20 +530,34 @@ def critic_losses(metrics: pd.DataFrame) -> pd.DataFrame:
 def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
     """The verdicts of :meth:`Results.verdicts` pooled over seeds.
 
-    One row per env, agent, critics setting and training stage (checkpoint env steps over the
-    run's budget, so runs of one budget line up): the number of seeds, their mean policy
+    One row per env, agent, critics, measurement setting (:func:`setting_label`: measurements
+    of other units, forms, Q estimators or oracle rollouts are never pooled) and training stage
+    (checkpoint env steps over the run's budget, so runs of one budget line up): the number of
+    seeds, their mean policy
     return, and for learned and for oracle critics the geometric mean over seeds of
     Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the seed; each
     seed's bootstrap CI covers measurement noise only), and how many seeds' own CI favours
     SHPG, HOPG or neither. ``<which>_seeds`` counts the seeds with a ratio (a positive, finite
-    one), which the interval is over.
+    one), which the interval is over. A seed whose checkpoint was measured more than once with
+    one setting, with different results, is refused (ValueError naming the folders): which one
+    to pool is the caller's choice.
     """
-    keys = ["env", "agent", "critics", "stage"]
+    keys = ["env", "agent", "critics", "setting", "stage"]
     cols = keys + ["seeds", "checkpoint_steps", "policy_return"] + [
         f"{which}_{what}" for which in ("learned", "oracle")
         for what in ("ratio", "ratio_lo", "ratio_hi", "seeds", "shpg_lower", "hopg_lower", "tie")]
     if verdicts.empty:
         return pd.DataFrame(columns=cols)
+    if "setting" not in verdicts:
+        verdicts = verdicts.assign(setting="")
+    ratios = ["learned_variance_ratio", "oracle_variance_ratio"]
+    same = keys + ["seed", "checkpoint_steps"]
+    for key, g in verdicts.groupby(same, sort=False, dropna=False):
+        if len(g.drop_duplicates(ratios)) > 1:
+            where = ", ".join(str(x) for x in g.get("measurement", pd.Series(["?"])).unique())
+            raise ValueError(f"{key[0]} {key[1]} seed {key[5]}: checkpoint {key[6]:,} was "
+                             f"measured more than once with one setting ({key[3]}) and the "
+                             f"results differ: {where}; pool a folder that holds one of them")
     # one row per seed and stage: a seed's last checkpoint there, should several round alike
     verdicts = verdicts.sort_values("checkpoint_steps", kind="stable").drop_duplicates(
         keys + ["seed"], keep="last")
@@ -559,6 +586,7 @@ def across_seeds_table(pooled: pd.DataFrame) -> pd.DataFrame:
     """:func:`across_seeds` as a readable table (ratios with their intervals over seeds)."""
     out = pd.DataFrame({
         "env": pooled["env"], "agent": pooled["agent"], "critics": pooled["critics"],
+        "measurement": pooled["setting"],
         "stage (of budget)": [f"{s:.0%}" if math.isfinite(s) else "–" for s in pooled["stage"]],
         "checkpoint (env steps)": pooled["checkpoint_steps"], "seeds": pooled["seeds"],
         "policy return": pooled["policy_return"].round(3)})
@@ -585,10 +613,12 @@ def _ratio_text(value: float, lo: float, hi: float) -> str:
 def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
     """The verdicts of :meth:`Results.verdicts` as a readable table: one row per measured
     checkpoint, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and the lower-variance
-    side, with learned and with oracle critics, and whether Sec. 3.3's explanation holds."""
+    side, with learned and with oracle critics, and whether Sec. 3.3's claim and its explanation
+    hold (:func:`gradvar.verdict.sec33`; "–": open)."""
     cols = ["env", "agent", "seed", "checkpoint (env steps)", "critics",
             "learned: Var[SHPG]/Var[HOPG]", "learned: lower variance",
-            "oracle: Var[SHPG]/Var[HOPG]", "oracle: lower variance", "Sec. 3.3 explanation holds"]
+            "oracle: Var[SHPG]/Var[HOPG]", "oracle: lower variance", "Sec. 3.3 claim holds",
+            "Sec. 3.3 explanation holds"]
     if verdicts.empty:
         return pd.DataFrame(columns=cols)
     out = pd.DataFrame({
@@ -600,6 +630,7 @@ def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
                 verdicts[f"{which}_variance_ratio"], verdicts[f"{which}_variance_ratio_lo"],
                 verdicts[f"{which}_variance_ratio_hi"])]
         out[f"{which}: lower variance"] = verdicts[f"{which}_lower_variance"].fillna("–")
-    out["Sec. 3.3 explanation holds"] = verdicts["sec33_explanation_holds"].map(
-        {True: "yes", False: "no"}).fillna("–")
+    for what in ("claim", "explanation"):
+        out[f"Sec. 3.3 {what} holds"] = verdicts[f"sec33_{what}_holds"].map(
+            {True: "yes", False: "no"}).fillna("–")
     return out[cols]

@@ -40,6 +40,7 @@ __all__ = [
     "noise_scale",
     "paired_difference",
     "paired_ratio",
+    "ratio_of_means",
     "split_half_cosine",
     "t_half_width",
 ]
@@ -529,13 +530,14 @@ def paired_ratio(
     """
     va, vb, est_a, est_b = _paired_values(a, b, metric)
     interval = bootstrap_ci(
-        np.stack([va, vb]), _ratio_of_means, confidence=confidence, seed=seed, n_resamples=n_boot
+        np.stack([va, vb]), ratio_of_means, confidence=confidence, seed=seed, n_resamples=n_boot
     )
     mean = est_a / est_b if est_b != 0.0 else math.nan
     return {"mean": mean, "lo": interval.lo, "hi": interval.hi, "n": va.shape[0]}
 
 
-def _ratio_of_means(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+def ratio_of_means(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    """mean(x) / mean(y) along ``axis``: a :func:`bootstrap_ci` statistic for paired units."""
     return np.mean(x, axis=axis) / np.mean(y, axis=axis)
 
 

@@ -3,7 +3,8 @@
 Variance is compared by the paired ratio tr Cov[SHPG] / tr Cov[HOPG] at M = 1 (the per-unit
 variance: the ratio does not depend on M, and M = 1 has the most draws); alignment by the paired
 difference of the mean cosine to g_ref at the largest M. A comparison is decided only when its
-confidence interval excludes 1 (ratio) or 0 (difference).
+confidence interval excludes 1 (ratio) or 0 (difference); :func:`sec33` turns the two variance
+comparisons into what they say of Sec. 3.3's claim and of its explanation.
 """
 
 from __future__ import annotations
@@ -50,6 +51,31 @@ def _fmt(c: dict[str, Any]) -> str:
             f"(95% CI {c['variance_ratio_lo']:.3g}-{c['variance_ratio_hi']:.3g})")
 
 
+#: The Sec. 3.3 sentence of a verdict, by (learned side, oracle side); None: any oracle side.
+_SEC33 = {
+    ("shpg", "hopg"): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics, "
+                      "but its explanation does not: with exact critics HOPG is lower, so the "
+                      "gain comes from how the critics learn (compare the critic-error terms), "
+                      "not from sampling (s, h) jointly.",
+    ("shpg", "tie"): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics, "
+                     "but its explanation does not: with exact critics SHPG is not "
+                     "significantly lower, so the gain comes from how the critics learn "
+                     "(compare the critic-error terms), not from sampling (s, h) jointly.",
+    ("shpg", "shpg"): "SHPG is lower with learned and with oracle critics; the oracle result "
+                      "contradicts theory, so check the oracle's Monte-Carlo noise first; "
+                      "whether Sec. 3.3's explanation holds is left open.",
+    ("shpg", None): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics; "
+                    "the oracle comparison is missing or undetermined, so whether its "
+                    "explanation holds is open.",
+    ("hopg", None): "Sec. 3.3's claim does not hold here: HOPG has lower variance than SHPG "
+                    "with learned critics.",
+    ("tie", None): "Sec. 3.3's claim is neither supported nor refuted here: with learned "
+                   "critics the two variances do not differ significantly.",
+    ("undetermined", None): "Sec. 3.3's claim is not decided here: the learned comparison is "
+                            "undetermined.",
+}
+
+
 def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dict[str, Any]:
     """Which estimator wins with learned and with oracle critics, and what that says of Sec. 3.3."""
     learned = _compare(sinks, "hopg", "shpg", mc)
@@ -73,21 +99,26 @@ def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dic
                        "mass: the state-sampling term is small)",
                 "undetermined": "the comparison is undetermined"}[oracle["lower_variance"]]
         lines.append(f"With oracle critics, {word}: {_fmt(oracle)}.")
-    holds = None
-    if learned and oracle:
-        if learned["lower_variance"] == "shpg" and oracle["lower_variance"] != "shpg":
-            holds = False
-            lines.append("Sec. 3.3's claim (SHPG has lower variance) holds here for learned "
-                         "critics, but its explanation does not: with exact critics SHPG is not "
-                         "lower, so the gain comes from how the critics learn (compare the "
-                         "critic-error terms), not from sampling (s, h) jointly.")
-        elif learned["lower_variance"] == "shpg":
-            holds = True
-            lines.append("SHPG is lower with learned and with oracle critics; the oracle result "
-                         "contradicts theory, so check the oracle's Monte-Carlo noise first.")
-        else:
-            holds = False
-            lines.append("Sec. 3.3's claim does not hold here: SHPG does not have lower variance "
-                         "than HOPG with learned critics.")
-    return {"learned": learned, "oracle": oracle, "sec33_explanation_holds": holds,
-            "statement": " ".join(lines)}
+    sides = (learned and learned["lower_variance"], oracle and oracle["lower_variance"])
+    claim, explanation = sec33(*sides)
+    if learned:
+        lines.append(_SEC33.get(sides, _SEC33[sides[0], None]))
+    return {"learned": learned, "oracle": oracle, "sec33_claim_holds": claim,
+            "sec33_explanation_holds": explanation, "statement": " ".join(lines)}
+
+
+def sec33(learned: str | None, oracle: str | None) -> tuple[bool | None, bool | None]:
+    """(claim holds, explanation holds) of Sec. 3.3 from the two variance comparisons' sides.
+
+    The claim (SHPG has lower variance with the critics an agent learns) holds when the learned
+    comparison favours SHPG, fails when it favours HOPG, and is open (None) on a tie or an
+    undetermined comparison: a non-significant result is not a negative finding. The
+    explanation (the gain comes from sampling (s, h) jointly, so it must show with exact critics
+    too) is judged only where the claim holds: it fails when the oracle comparison favours HOPG
+    or ties (with exact critics SHPG is not lower), and is open when that comparison is
+    undetermined or favours SHPG, which exact critics forbid (a measurement problem first).
+    """
+    claim = {"shpg": True, "hopg": False}.get(learned or "")
+    explanation = {"hopg": False, "tie": False}.get(oracle or "") if claim else None
+    return claim, explanation
+

@@ -152,6 +152,40 @@ def test_across_seeds_pools_by_stage_with_an_interval_over_seeds():
     assert table["stage (of budget)"].tolist() == ["50%", "100%"]
 
 
+def test_across_seeds_never_pools_two_measurement_settings():
+    def row(seed, learned, setting, steps=1000, where="m"):
+        return {"env": "cleaner", "agent": "asym-ac", "critics": "fitted", "seed": seed,
+                "setting": setting, "measurement": where, "stage": 1.0,
+                "checkpoint_steps": steps, "policy_return": 0.0,
+                "learned_variance_ratio": learned, "learned_lower_variance": "hopg",
+                "oracle_variance_ratio": 1.0, "oracle_lower_variance": "tie"}
+
+    episodes, transitions = "episodes, form q", "transitions, form q"
+    verdicts = pd.DataFrame([row(1, 2.0, episodes), row(1, 0.5, transitions),
+                             row(2, 2.2, episodes), row(3, 1.8, episodes)])
+    pooled = gr.across_seeds(verdicts).set_index("setting")
+    assert pooled.loc[episodes, "seeds"] == 3 and pooled.loc[transitions, "seeds"] == 1
+    assert pooled.loc[episodes, "learned_ratio"] == pytest.approx((2.0 * 2.2 * 1.8) ** (1 / 3))
+    assert gr.across_seeds_table(gr.across_seeds(verdicts))["measurement"].tolist() == [
+        episodes, transitions]
+    # one checkpoint measured twice alike (a copied folder) counts once; measured twice with
+    # different results, it is refused rather than one of them kept by folder order
+    copied = pd.concat([verdicts, pd.DataFrame([row(2, 2.2, episodes, where="copy")])])
+    assert gr.across_seeds(copied).set_index("setting").loc[episodes, "seeds"] == 3
+    again = pd.concat([verdicts, pd.DataFrame([row(2, 9.0, episodes, where="again")])])
+    with pytest.raises(ValueError, match="measured more than once.*m, again"):
+        gr.across_seeds(again)
+
+
+def test_setting_label_names_what_changes_the_estimand():
+    base = {"unit": "episodes", "form": "q", "q_estimator": None, "oracle_rollouts": 1}
+    labels = {gr.setting_label(base | change) for change in (
+        {}, {"unit": "transitions"}, {"form": "advantage"}, {"q_estimator": "mc"},
+        {"oracle_rollouts": 16})}
+    assert len(labels) == 5
+    assert gr.setting_label(base | {"draws": 64, "n_boot": 10}) == gr.setting_label(base)
+
+
 def test_the_stage_of_an_extended_run_uses_its_largest_budget(tmp_path):
     # checkpoints written before `gradvar train --resume --steps 3000000` hold budget 1.5M
     config = {"checkpoints": ["a.pt", "b.pt"], "measure": {"critics": "fitted"},

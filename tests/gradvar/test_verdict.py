@@ -1,0 +1,45 @@
+"""The Sec. 3.3 rules of the verdict (gradvar.verdict.sec33) and the sentence each case gets.
+
+Pins: a non-significant or undetermined learned comparison leaves the claim open (it is not a
+negative finding); the explanation is judged only where the claim holds, fails when exact
+critics do not make SHPG lower, and stays open when the oracle comparison is undetermined or
+favours SHPG (which exact critics forbid).
+"""
+
+import pytest
+
+from gradvar.verdict import _SEC33, sec33
+
+SIDES = ("shpg", "hopg", "tie", "undetermined", None)
+
+
+@pytest.mark.parametrize(("learned", "oracle", "claim", "explanation"), [
+    ("shpg", "hopg", True, False),
+    ("shpg", "tie", True, False),
+    ("shpg", "shpg", True, None),
+    ("shpg", "undetermined", True, None),
+    ("shpg", None, True, None),
+    ("hopg", "hopg", False, None),
+    ("hopg", "tie", False, None),
+    ("tie", "hopg", None, None),
+    ("tie", "tie", None, None),
+    ("undetermined", "hopg", None, None),
+    (None, "hopg", None, None),
+])
+def test_sec33_rules(learned, oracle, claim, explanation):
+    assert sec33(learned, oracle) == (claim, explanation)
+
+
+@pytest.mark.parametrize("learned", SIDES[:4])
+@pytest.mark.parametrize("oracle", SIDES)
+def test_every_case_has_a_sentence_that_matches_its_flags(learned, oracle):
+    text = _SEC33.get((learned, oracle), _SEC33[learned, None])
+    claim, explanation = sec33(learned, oracle)
+    if claim is None:
+        assert "does not hold" not in text and "holds here" not in text
+    if claim is False:
+        assert "claim does not hold" in text
+    if explanation is False:
+        assert "explanation does not" in text
+    if claim and explanation is None:
+        assert "open" in text
