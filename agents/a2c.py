@@ -31,11 +31,18 @@ class Learner:
     ais_opt: torch.optim.Adam | None
     target: Critic
     target_shadow: Critic | None
+    target_encoder: nn.Module | None = None
+    """With a shared encoder, the encoder the target critic reads (a full copy, as the
+    reference's target models are); None when the critic has its own."""
 
     @classmethod
     def build(cls, agent: Agent, cfg: TrainConfig) -> "Learner":
         enc = list(agent.actor_encoder.parameters())
         critic_params = list(agent.critic.parameters()) + (enc if agent.shared else [])
+        # the AIS loss reaches a learned phi_s through the predictor's input (and, undetached,
+        # its target); the reference's optimisers all cover every parameter, so it moves phi_s
+        phi_s = (list(agent.critic.state_encoder.parameters())
+                 if agent.ais is not None and agent.ais.asymmetric else [])
 
         def adam(params: list[nn.Parameter], lr: float, eps: float) -> torch.optim.Adam:
             # fused: one kernel per step instead of a dozen passes; 5x faster at these sizes
@@ -47,17 +54,20 @@ class Learner:
             critic_opt=adam(critic_params, cfg.critic_lr, cfg.critic_eps),
             shadow_opt=adam(list(agent.shadow.parameters()), cfg.critic_lr, cfg.critic_eps)
             if agent.shadow is not None else None,
-            ais_opt=adam(list(agent.ais.parameters()) + enc, cfg.ais_lr, cfg.ais_eps)
+            ais_opt=adam(list(agent.ais.parameters()) + enc + phi_s, cfg.ais_lr, cfg.ais_eps)
             if agent.ais is not None else None,
             target=_frozen_copy(agent.critic),
             target_shadow=_frozen_copy(agent.shadow) if agent.shadow is not None else None,
+            target_encoder=_frozen_copy(agent.actor_encoder) if agent.shared else None,
         )
 
     def sync_targets(self) -> None:
-        """Copy the online critics into the target critics."""
+        """Copy the online critics (and a shared encoder) into the target critics."""
         self.target.load_state_dict(self.agent.critic.state_dict())
         if self.target_shadow is not None:
             self.target_shadow.load_state_dict(self.agent.shadow.state_dict())
+        if self.target_encoder is not None:
+            self.target_encoder.load_state_dict(self.agent.actor_encoder.state_dict())
 
     def optimisers(self) -> dict[str, torch.optim.Adam]:
         named = {"actor": self.actor_opt, "critic": self.critic_opt, "shadow": self.shadow_opt,
@@ -122,8 +132,9 @@ def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainCo
     opt = learner.critic_opt if which == "critic" else learner.shadow_opt
     values = crit(batch, features)
     with torch.no_grad():
-        # a shared-encoder critic reads the current encoder's features through its target head
-        tgt_features = features.detach() if features is not None else None
+        # a shared-encoder critic's target reads the encoder as it was at the last sync
+        tgt_features = (learner.target_encoder(batch.prev_actions, batch.obs, batch.prev_rewards)
+                        if features is not None and which == "critic" else None)
         y = q_hat(batch, target(batch, tgt_features), cfg)
     loss = critic_loss(values, y, batch)
     norm = _step(opt, loss, cfg.max_grad_norm)

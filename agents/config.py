@@ -216,15 +216,30 @@ def read_config_file(path: str) -> dict[str, Any]:
         raise ConfigError(f"cannot read config file {path!r}: {err}") from None
 
 
+#: The reference implementation's default run length (its code; the dataclass's is shorter).
+REFERENCE_STEPS = 2_000_000
+
+
 def resolve(env: str, agent: str, overrides: dict[str, Any] | None = None,
-            config_file: str | None = None) -> TrainConfig:
-    """Defaults < per-env JSON < config file < explicit overrides, validated."""
-    data: dict[str, Any] = {**env_defaults(env)}
+            config_file: str | None = None, reference: bool = False) -> TrainConfig:
+    """Defaults < per-env JSON < config file < explicit overrides, validated.
+
+    ``reference``: the reference implementation as its code runs: its hyper-parameters (the
+    dataclass defaults, which are the reference's, and its 2M env steps) in place of the
+    per-env JSON, of which only the episode cap (a property of the env setup) is kept, and its
+    quirks (:meth:`TrainConfig.reference_quirks`, applied last, over the overrides too).
+    """
+    shipped = env_defaults(env)
+    if reference:
+        shipped = {"steps": REFERENCE_STEPS,
+                   **{k: v for k, v in shipped.items() if k == "max_episode_steps"}}
+    data: dict[str, Any] = {**shipped}
     if config_file is not None:
         data.update(read_config_file(config_file))
     data.update({"env": env, "agent": agent})
     data.update(overrides or {})
-    return TrainConfig.from_dict(data)
+    cfg = TrainConfig.from_dict(data)
+    return cfg.reference_quirks() if reference else cfg
 
 
 __all__ = ["TrainConfig", "ConfigError", "AGENTS", "Q_ESTIMATORS", "resolve", "env_defaults",

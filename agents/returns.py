@@ -38,8 +38,9 @@ def lambda_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torc
     t = torch.arange(T)
     last = t[None, :] == (lengths[:, None] - 1)
     real = t[None, :] < lengths[:, None]
-    keep = torch.where(last, 1.0, 1.0 - lam)
-    c = torch.where(real, rewards + gamma * keep * next_vals, torch.zeros_like(rewards))
+    # in the rewards' dtype: a float32 factor would round gamma for float64 inputs
+    keep = torch.where(last, 1.0, 1.0 - lam).to(rewards.dtype)
+    c = torch.where(real, rewards + (gamma * keep) * next_vals, torch.zeros_like(rewards))
     return (c.double() @ _discounts(T, gamma * lam)).to(rewards.dtype)
 
 

@@ -130,6 +130,8 @@ def _payload(cfg: TrainConfig, learner: Learner, gen: torch.Generator, env, coun
         "agent": learner.agent.state_dict(),
         "target": learner.target.state_dict(),
         "target_shadow": learner.target_shadow.state_dict() if learner.target_shadow else None,
+        "target_encoder": (learner.target_encoder.state_dict()
+                           if learner.target_encoder is not None else None),
         "optimisers": {k: v.state_dict() for k, v in learner.optimisers().items()},
         "action_rng": gen.get_state(),
         "env_rng": json.dumps(env.rng.bit_generator.state),
@@ -142,6 +144,10 @@ def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) 
     learner.target.load_state_dict(data["target"])
     if learner.target_shadow is not None:
         learner.target_shadow.load_state_dict(data["target_shadow"])
+    if learner.target_encoder is not None:
+        # checkpoints from before the target had its own encoder: the encoder at the checkpoint
+        learner.target_encoder.load_state_dict(data.get("target_encoder")
+                                               or learner.agent.actor_encoder.state_dict())
     for name, opt in learner.optimisers().items():
         opt.load_state_dict(data["optimisers"][name])
     gen.set_state(data["action_rng"])

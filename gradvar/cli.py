@@ -33,7 +33,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a TrainConfig field (JSON value), repeatable")
     p.add_argument("--reference", action="store_true",
-                   help="reproduce the reference implementation's quirks exactly")
+                   help="run as the reference implementation's code does: its "
+                        "hyper-parameters (not the per-env config's; the episode cap is kept) "
+                        "and its quirks")
     p.add_argument("--shadow-critic", action="store_true", help="also train the other critic")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, or a finished one to a larger --steps")
     p.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
@@ -61,9 +63,7 @@ def _train(args: argparse.Namespace) -> int:
         overrides["shadow_critic"] = True
     if args.log_gradients_every is not None:
         overrides["log_gradients_ref_every"] = args.log_gradients_every
-    cfg = resolve(args.env, args.agent, overrides, args.config)
-    if args.reference:
-        cfg = cfg.reference_quirks()
+    cfg = resolve(args.env, args.agent, overrides, args.config, reference=args.reference)
     if args.log_gradients_every is not None and not cfg.log_gradients:
         raise ConfigError("--log-gradients-every needs --log-gradients")
     from gradvar.training_log import training_hooks
@@ -106,8 +106,9 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unit", choices=("episodes", "transitions"), help="minibatch unit")
     p.add_argument("--estimators", type=_names, help=f"subset of {', '.join(ESTIMATORS)}")
     p.add_argument("--form", choices=("q", "advantage"), help="psi: Q (paper) or advantage (A2C)")
-    p.add_argument("--q-estimator", choices=("td0", "mc", "td-n", "td-lambda"),
-                   help="Q estimator of the learned critics' weights (default: the run's)")
+    p.add_argument("--q-estimator", choices=("td0", "mc", "td-n", "td-lambda", "run"),
+                   help="Q estimator of the learned critics' weights (default td0, the "
+                        "spec's r + gamma V; run: the run's own)")
     p.add_argument("--critics", choices=("fitted", "run"),
                    help="fresh critics with equal budgets (default) or the run's own")
     p.add_argument("--fit-updates", type=int, help="gradient steps of each fitted critic")
@@ -145,8 +146,10 @@ def _measure(args: argparse.Namespace) -> int:
         ("batch_sizes", args.batch_sizes), ("draws", args.draws),
         ("ref_episodes", args.ref_episodes), ("ref_estimator", args.ref_estimator),
         ("unit", args.unit), ("estimators", args.estimators), ("form", args.form),
-        ("q_estimator", args.q_estimator), ("critics", args.critics),
-        ("oracle_rollouts", args.oracle_rollouts), ("seed", args.seed)) if v is not None}
+        ("q_estimator", None if args.q_estimator == "run" else args.q_estimator),
+        ("critics", args.critics),
+        ("oracle_rollouts", args.oracle_rollouts), ("seed", args.seed))
+        if v is not None or (k == "q_estimator" and args.q_estimator == "run")}
     mc = replace(mc, **changes)
     if args.fit_updates is not None:
         mc = replace(mc, fit=replace(mc.fit, updates=args.fit_updates))

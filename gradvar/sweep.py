@@ -200,7 +200,8 @@ class SweepSpec:
     agent_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per agent: TrainConfig fields for that agent's jobs."""
     reference: bool = False
-    """Switch the reference implementation's quirks back on (``gradvar train --reference``)."""
+    """Run as the reference implementation's code does: its hyper-parameters and quirks
+    (``gradvar train --reference``)."""
     measure: MeasureSpec | None = None
     """Measurements of every job's checkpoints; None: train only."""
 
@@ -390,8 +391,9 @@ def expand(spec: SweepSpec) -> list[Job]:
                        "reference": spec.reference, "measure": measure}
                 config, error = None, None
                 try:
-                    cfg = resolve(env, agent, {**overrides, "seed": seed})
-                    config = (cfg.reference_quirks() if spec.reference else cfg).to_dict()
+                    cfg = resolve(env, agent, {**overrides, "seed": seed},
+                                  reference=spec.reference)
+                    config = cfg.to_dict()
                     config = json.loads(json.dumps(config))  # tuples as lists, as in the manifest
                 except ConfigError as err:
                     error = f"ConfigError: {err}"

@@ -83,3 +83,48 @@ def test_max_grad_norm_clips_every_step_and_logs_the_norm_before():
         assert metrics[f"{name}_grad_norm"] > 1e-2, name  # the logged norm is the unclipped one
     with pytest.raises(agents.ConfigError, match="max_grad_norm must be > 0 or null"):
         resolve("cleaner", "asym-ac", dict(max_grad_norm=0.0)).validate()
+
+
+def tiny_ais(env: str, **changes):
+    cfg = resolve(env, "asym-ac-ais", dict(episodes_per_update=2, hidden_size=16, embed_size=8,
+                                           head_sizes=(32,), ais_hidden=16, max_episode_steps=20,
+                                           **changes))
+    torch.manual_seed(0)
+    agent = agents.build_agent(cfg)
+    env_ = agents.make_env(cfg, 2, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    batches = [sample_episodes(env_, agent.policy_step, agent.initial_hidden(2), gen)
+               for _ in range(3)]
+    return cfg, agent, a2c.Learner.build(agent, cfg), batches
+
+
+def test_the_ais_step_moves_a_learned_state_embedding():
+    # only the AIS step has a learning rate: whatever moves phi_s is the AIS loss (through the
+    # predictor's input, the target being detached by default), as in the reference
+    cfg, agent, learner, batches = tiny_ais("heavenhell-3")
+    for opt in (learner.actor_opt, learner.critic_opt):
+        for group in opt.param_groups:
+            group["lr"] = 0.0
+    phi_s = copy.deepcopy(agent.critic.state_encoder.state_dict())
+    a2c.update(learner, batches[0], cfg, 0.1)
+    moved = agent.critic.state_encoder.state_dict()
+    assert any(not torch.equal(phi_s[k], moved[k]) for k in phi_s)
+
+
+def test_a_shared_encoder_target_reads_the_encoder_of_the_last_sync():
+    cfg, agent, learner, batches = tiny_ais("car-flag")
+    learner.sync_targets()
+    synced = copy.deepcopy(agent.actor_encoder.state_dict())
+    seen = []  # the features the target critic is given
+    learner.target.register_forward_pre_hook(lambda m, args: seen.append(args[1].clone()))
+    for batch in batches:  # no sync in between: the online encoder moves, the target's does not
+        a2c.update(learner, batch, cfg, 0.1)
+    online = agent.actor_encoder.state_dict()
+    assert any(not torch.equal(synced[k], online[k]) for k in synced)
+    frozen = copy.deepcopy(agent.actor_encoder)
+    frozen.load_state_dict(synced)
+    with torch.no_grad():
+        expected = frozen(batches[-1].prev_actions, batches[-1].obs, batches[-1].prev_rewards)
+    torch.testing.assert_close(seen[-1], expected)
+    learner.sync_targets()
+    assert all(torch.equal(learner.target_encoder.state_dict()[k], online[k]) for k in online)
