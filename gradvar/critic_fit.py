@@ -3,7 +3,8 @@
 The run's own critic was trained while the policy moved and only one kind exists per agent, so a
 fair comparison of HOPG and SHPG fits every critic kind afresh: the same on-policy batches, the
 same number of updates, the same optimiser and the same TD targets as the agent's training
-(``agents.a2c.q_hat`` with the run's Q estimator), target networks synced at the same period.
+(``agents.a2c.q_hat`` with the run's Q estimator), target networks synced at the same period;
+targets of a truncated episode stop at the cap, as the measured objective does.
 """
 
 from __future__ import annotations
@@ -47,6 +48,9 @@ def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
             for k, c in critics.items()}
     agent = loaded.agent
     policy = agent.frozen_policy_step()  # the policy is fixed while the critics fit
+    # the measured objective is the return up to the episode cap (the estimators, the oracle and
+    # mc all stop there), so the critics learn that value: no bootstrap at a truncation
+    capped = cfg.replace(bootstrap_truncation=False)
     for step in range(fit.updates):
         if step % fit.target_every == 0:
             for k in kinds:
@@ -54,7 +58,7 @@ def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
         batch = sample_episodes(env, policy, agent.initial_hidden(env.num_envs), gen)
         for k in kinds:
             with torch.no_grad():
-                y = q_hat(batch, targets[k](batch), cfg)
+                y = q_hat(batch, targets[k](batch), capped)
             loss = critic_loss(critics[k](batch), y, batch)
             opts[k].zero_grad(set_to_none=True)
             loss.backward()

@@ -4,11 +4,14 @@ Each estimator is g = grad sum_t gamma^t psi_t log pi(a_t | h_t); this module co
 w_t = gamma^t psi_t (masked) for all of them at once. The measured objective is the return of the
 episode as the env ends it (a step cap included), so no value follows an episode's last step.
 
-Besides the estimators, three auxiliary weightings give the decomposition terms as squared norms
-of their per-unit gradients:
+Besides the estimators, auxiliary weightings give the decomposition terms as squared norms of
+their per-unit gradients:
 - ``diff-oracle``: psi = psi_shpg-oracle - psi_hopg-oracle, so ||g||^2 = ||g_S - g_H||^2;
-- ``state-sampling``: psi = sqrt(Var_{s ~ P(.|h)} Qtilde(s, h, a)), so per transition
-  ||g||^2 = ||gamma^t grad log pi||^2 Var_{s|h} Qtilde (the term SHPG adds, measurement.md);
+- ``state-sampling``: psi = sqrt(Var_{s ~ P(.|h)} Qtilde(s, h, a)) (in the advantage form, of
+  Atilde = Qtilde - Vtilde), so per transition ||g||^2 = ||gamma^t grad log pi||^2 Var_{s|h}
+  Qtilde (the term SHPG adds, measurement.md);
+- ``state-sampling-noise``: psi = sqrt(sum_s b(1 - b) se_s^2), the Monte-Carlo noise of the
+  oracle values that inflates both that term and the measured oracle variance gap;
 - ``hopg-critic-error`` / ``shpg-critic-error``: psi_learned - psi_oracle.
 """
 
@@ -22,7 +25,8 @@ from agents.returns import next_values, q_estimates
 from agents.rollout import EpisodeBatch
 
 ESTIMATORS = ("mc", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state")
-AUXILIARY = ("diff-oracle", "state-sampling", "hopg-critic-error", "shpg-critic-error")
+AUXILIARY = ("diff-oracle", "state-sampling", "state-sampling-noise", "hopg-critic-error",
+             "shpg-critic-error")
 #: Estimators whose mean is the true policy gradient (the oracle ones up to Monte-Carlo noise
 #: in Qtilde, which is independent of the score and so leaves them unbiased).
 UNBIASED = ("mc", "hopg-oracle", "shpg-oracle")
@@ -91,8 +95,13 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
         return _oracle(inputs, "state", form)
     if name == "diff-oracle":
         return _oracle(inputs, "state", form) - _oracle(inputs, "hist", form)
-    if name == "state-sampling":
-        return inputs.oracle.q_var_state.clamp(min=0).sqrt()
+    if name in ("state-sampling", "state-sampling-noise"):
+        o = inputs.oracle
+        var = {("state-sampling", "q"): o.q_var_state,
+               ("state-sampling", "advantage"): o.a_var_state,
+               ("state-sampling-noise", "q"): o.q_var_state_noise,
+               ("state-sampling-noise", "advantage"): o.a_var_state_noise}[name, form]
+        return var.clamp(min=0).sqrt()
     if name in ("hopg-critic-error", "shpg-critic-error"):
         base = name.split("-")[0]
         return psi(base, inputs, form) - psi(f"{base}-oracle", inputs, form)

@@ -68,8 +68,9 @@ class MeasureConfig:
     """Estimators to measure (see gradvar.estimators)."""
     form: str = "q"
     """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
-    q_estimator: str | None = None
-    """Q estimator of the learned critics' weights; None: the run's."""
+    q_estimator: str | None = "td0"
+    """Q estimator of the learned critics' weights: td0 (the spec's r_t + gamma V(x_{t+1}), the
+    paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the run's own."""
     critics: str = "fitted"
     """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
     fit: CriticFit = field(default_factory=CriticFit)
@@ -190,7 +191,9 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     agent = loaded.agent
     names = tuple(mc.estimators)
     if needs_oracle(names):
-        names += tuple(a for a in AUXILIARY if a in ("diff-oracle", "state-sampling"))
+        names += ("diff-oracle", "state-sampling")
+        if mc.oracle_rollouts >= 2:  # one rollout has no error estimate
+            names += ("state-sampling-noise",)
     kinds = needed_critics(names)
     for est, kind in (("hopg", "h"), ("shpg", "hs")):
         if est in mc.estimators and "hopg-oracle" in mc.estimators:
@@ -318,6 +321,11 @@ def _decomposition(sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInp
             if mc.unit == "transitions" else
             "E||sum_t gamma^t grad log pi sqrt(Var_{s|h} Qtilde)||^2 (episode units: "
             "not the gap; see shpg_minus_hopg_sq and the cross term)")
+        if ("state-sampling-noise", 1) in sinks:
+            row("oracle_noise_term", *_sq_mean_ci(sinks[("state-sampling-noise", 1)], mc),
+                "the Monte-Carlo noise of the oracle values, E[||gamma^t grad log pi||^2 "
+                "sum_s b(1-b) se_s^2], expected in both oracle_variance_gap and "
+                "state_sampling_term: subtract it for exact-critic values")
         if mc.unit == "episodes":
             d = rows[1]["value"]
             row("cross_term", gap["mean"] - d, math.nan, math.nan,

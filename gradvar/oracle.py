@@ -91,8 +91,12 @@ class OracleValues:
     - ``v_state``  Vtilde(s_t, h_t);  ``v_hist`` = sum_s b_t(s) Vtilde(s, h_t);
     - ``q_var_state`` = sum_s b_t(s) (Qtilde(s, h_t, a_t) - Q(h_t, a_t))^2, the state-sampling
       variance SHPG adds over HOPG per sample (with MC values; see ``q_var_state_noise``);
+    - ``a_var_state`` = sum_s b_t(s) (Atilde(s, h_t, a_t) - A(h_t, a_t))^2 with Atilde = Qtilde -
+      Vtilde and A = Q - V: the same for advantage weights (``psi`` form ``advantage``);
     - ``*_se``: Monte-Carlo standard errors; ``q_var_state_noise``: the expected upward bias of
-      ``q_var_state`` from MC noise, sum_s b(1 - b) se_s^2.
+      ``q_var_state`` from MC noise, sum_s b(1 - b) se_s^2 (``a_var_state_noise`` likewise, with
+      the Q and V rollouts' errors added); 0 where b(1 - b) = 0, NaN where the error is unknown
+      (one rollout) and the belief is not a point mass.
     """
 
     q_state: torch.Tensor
@@ -105,6 +109,8 @@ class OracleValues:
     v_state_se: torch.Tensor
     v_hist_se: torch.Tensor
     q_var_state_noise: torch.Tensor
+    a_var_state: torch.Tensor
+    a_var_state_noise: torch.Tensor
     mask: torch.Tensor
     num_rollouts: int
     gamma: float
@@ -314,7 +320,13 @@ def oracle_values(loaded: LoadedAgent, batch: EpisodeBatch, num_rollouts: int, s
     q_var = scatter(w * (q - q_hist[flat]) ** 2)
     q_hist_se = np.sqrt(scatter(w**2 * q_se**2))
     v_hist_se = np.sqrt(scatter(w**2 * v_se**2))
-    noise = scatter(w * (1.0 - w) * q_se**2)
+    a_var = scatter(w * ((q - v) - (q_hist - v_hist)[flat]) ** 2)
+    spread = w * (1.0 - w)
+
+    def noise_of(se_sq: np.ndarray) -> np.ndarray:  # 0 * an unknown error is 0, not NaN
+        return scatter(np.where(spread > 0, spread * se_sq, 0.0))
+
+    noise, a_noise = noise_of(q_se**2), noise_of(q_se**2 + v_se**2)
 
     def table(x: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(x.reshape(B, T))
@@ -329,5 +341,6 @@ def oracle_values(loaded: LoadedAgent, batch: EpisodeBatch, num_rollouts: int, s
         q_state=table(at_true(q)), q_hist=table(q_hist), v_state=table(at_true(v)),
         v_hist=table(v_hist), q_var_state=table(q_var), q_state_se=table(at_true(q_se)),
         q_hist_se=table(q_hist_se), v_state_se=table(at_true(v_se)), v_hist_se=table(v_hist_se),
-        q_var_state_noise=table(noise), mask=batch.mask.double(), num_rollouts=R, gamma=gamma,
+        q_var_state_noise=table(noise), a_var_state=table(a_var),
+        a_var_state_noise=table(a_noise), mask=batch.mask.double(), num_rollouts=R, gamma=gamma,
         points=points, rollout_steps=int(lengths.sum()))

@@ -278,7 +278,8 @@ class Results:
             for c in m.verdict.get("checkpoints", []):
                 row = {"env": m.env, "agent": m.agent, "seed": m.seed,
                        "measurement": self.relative(m.path),
-                       "critics": settings.get("critics"), "setting": setting_label(settings),
+                       "critics": settings.get("critics"),
+                       "setting": setting_label(settings, (m.config.get("runs") or [{}])[0]),
                        "checkpoint_steps": c["checkpoint_steps"],
                        "budget_steps": budget or None,
                        "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
@@ -297,15 +298,22 @@ class Results:
                 # from the sides, not the stored flags: verdicts written before the claim and
                 # the explanation were told apart read with today's rule
                 row["sec33_claim_holds"], row["sec33_explanation_holds"] = sec33(
-                    row["learned_lower_variance"], row["oracle_lower_variance"])
+                    row["learned_lower_variance"], row["oracle_lower_variance"],
+                    unit=settings.get("unit", "episodes"))
                 rows.append(row)
         return pd.DataFrame(rows)
 
 
-def setting_label(measure: dict[str, Any]) -> str:
+def setting_label(measure: dict[str, Any], run: dict[str, Any] | None = None) -> str:
     """The measurement settings that change what a variance ratio estimates (not only its
-    precision), as a label: unit, weight form, Q estimator and oracle rollouts."""
-    q = measure.get("q_estimator") or "of the run"
+    precision), as a label: unit, weight form, Q estimator (resolved with ``run``'s config
+    where the measurement took the run's, with its n or lambda) and oracle rollouts."""
+    run = run or {}
+    q = measure.get("q_estimator") or run.get("q_estimator") or "of the run"
+    if q == "td-lambda":
+        q += f" {measure.get('td_lambda', run.get('td_lambda', '?'))}"
+    elif q == "td-n":
+        q += f" {run.get('td_n', '?')}"
     return (f"{measure.get('unit', 'episodes')}, form {measure.get('form', 'q')}, Q {q}, "
             f"{measure.get('oracle_rollouts', '?')} oracle rollouts")
 

@@ -61,9 +61,13 @@ _SEC33 = {
                      "but its explanation does not: with exact critics SHPG is not "
                      "significantly lower, so the gain comes from how the critics learn "
                      "(compare the critic-error terms), not from sampling (s, h) jointly.",
-    ("shpg", "shpg"): "SHPG is lower with learned and with oracle critics; the oracle result "
-                      "contradicts theory, so check the oracle's Monte-Carlo noise first; "
-                      "whether Sec. 3.3's explanation holds is left open.",
+    ("shpg", "shpg", "episodes"): "Sec. 3.3's claim holds here and so does its explanation: SHPG "
+                                  "is lower with learned and with exact critics (per episode, "
+                                  "through the cross term; check the oracle's Monte-Carlo noise).",
+    ("shpg", "shpg", "transitions"): "SHPG is lower with learned and with oracle critics; per "
+                                     "transition exact critics forbid the latter, so check the "
+                                     "oracle's Monte-Carlo noise first; whether Sec. 3.3's "
+                                     "explanation holds is left open.",
     ("shpg", None): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics; "
                     "the oracle comparison is missing or undetermined, so whether its "
                     "explanation holds is open.",
@@ -92,22 +96,30 @@ def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dic
                 "undetermined": "the variance comparison is undetermined"}[learned["lower_variance"]]
         lines.append(f"With learned critics, {word}: {_fmt(learned)}.")
     if oracle:
-        word = {"shpg": "SHPG has LOWER variance than HOPG, which exact critics forbid: suspect "
-                        "Monte-Carlo noise in the oracle values or too few draws",
-                "hopg": "HOPG has lower variance than SHPG, as Rao-Blackwellisation requires",
+        per_transition = mc.unit == "transitions"
+        word = {"shpg": "SHPG has LOWER variance than HOPG, which exact critics forbid per "
+                        "transition: suspect Monte-Carlo noise in the oracle values or too few "
+                        "draws" if per_transition else
+                        "SHPG has lower variance than HOPG: exact critics forbid it per "
+                        "transition, not per episode, where the cross term 2 Cov(g_H, g_S - "
+                        "g_H) can be negative (see the decomposition); rule out Monte-Carlo "
+                        "noise in the oracle values first",
+                "hopg": "HOPG has lower variance than SHPG, as Rao-Blackwellisation predicts",
                 "tie": "the two do not differ significantly (as when P(s|h) is nearly a point "
                        "mass: the state-sampling term is small)",
                 "undetermined": "the comparison is undetermined"}[oracle["lower_variance"]]
         lines.append(f"With oracle critics, {word}: {_fmt(oracle)}.")
     sides = (learned and learned["lower_variance"], oracle and oracle["lower_variance"])
-    claim, explanation = sec33(*sides)
+    claim, explanation = sec33(*sides, unit=mc.unit)
     if learned:
-        lines.append(_SEC33.get(sides, _SEC33[sides[0], None]))
+        key = sides if sides != ("shpg", "shpg") else ("shpg", "shpg", mc.unit)
+        lines.append(_SEC33.get(key, _SEC33[sides[0], None]))
     return {"learned": learned, "oracle": oracle, "sec33_claim_holds": claim,
             "sec33_explanation_holds": explanation, "statement": " ".join(lines)}
 
 
-def sec33(learned: str | None, oracle: str | None) -> tuple[bool | None, bool | None]:
+def sec33(learned: str | None, oracle: str | None, unit: str = "episodes"
+          ) -> tuple[bool | None, bool | None]:
     """(claim holds, explanation holds) of Sec. 3.3 from the two variance comparisons' sides.
 
     The claim (SHPG has lower variance with the critics an agent learns) holds when the learned
@@ -115,10 +127,15 @@ def sec33(learned: str | None, oracle: str | None) -> tuple[bool | None, bool | 
     undetermined comparison: a non-significant result is not a negative finding. The
     explanation (the gain comes from sampling (s, h) jointly, so it must show with exact critics
     too) is judged only where the claim holds: it fails when the oracle comparison favours HOPG
-    or ties (with exact critics SHPG is not lower), and is open when that comparison is
-    undetermined or favours SHPG, which exact critics forbid (a measurement problem first).
+    or ties (with exact critics SHPG is not lower) and is open when that comparison is
+    undetermined. SHPG lower with exact critics too supports it per episode (where
+    Rao-Blackwellisation is not exact: HOPG conditions on the filtered P(s_t | h_t), not on
+    the whole episode) and is open per transition, where exact critics forbid it (a
+    measurement problem first).
     """
     claim = {"shpg": True, "hopg": False}.get(learned or "")
-    explanation = {"hopg": False, "tie": False}.get(oracle or "") if claim else None
+    shpg_lower = None if unit == "transitions" else True
+    explanation = ({"hopg": False, "tie": False, "shpg": shpg_lower}.get(oracle or "")
+                   if claim else None)
     return claim, explanation
 

@@ -184,12 +184,14 @@ def test_revealing_observations_make_oracle_hopg_equal_shpg(tmp_path):
         assert grads[0].abs().sum() > 0
 
 
-def test_oracle_variance_gap_equals_the_state_sampling_term(noisy):
-    """Per transition, Var[shpg-oracle] - Var[hopg-oracle] = E[|score|^2 Var_{s|h} Qtilde]."""
+@pytest.mark.parametrize("form", ["q", "advantage"])
+def test_oracle_variance_gap_equals_the_state_sampling_term(noisy, form):
+    """Per transition, Var[shpg-oracle] - Var[hopg-oracle] = E[|score|^2 Var_{s|h} psi~]
+    (psi~ = Qtilde, or Qtilde - Vtilde in the advantage form)."""
     loaded, bank, oracle = noisy
     inputs = WeightInputs(bank, GAMMA, {}, oracle)
     names = ("hopg-oracle", "shpg-oracle", "state-sampling")
-    w = weights(names, inputs)
+    w = weights(names, inputs, form)
     # transitions as units: one transition's weight per pseudo-episode
     ep = np.repeat(np.arange(bank.batch_size), bank.lengths.numpy())
     t = np.concatenate([np.arange(n) for n in bank.lengths.numpy()])

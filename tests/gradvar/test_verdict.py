@@ -16,7 +16,7 @@ SIDES = ("shpg", "hopg", "tie", "undetermined", None)
 @pytest.mark.parametrize(("learned", "oracle", "claim", "explanation"), [
     ("shpg", "hopg", True, False),
     ("shpg", "tie", True, False),
-    ("shpg", "shpg", True, None),
+    ("shpg", "shpg", True, True),
     ("shpg", "undetermined", True, None),
     ("shpg", None, True, None),
     ("hopg", "hopg", False, None),
@@ -30,11 +30,20 @@ def test_sec33_rules(learned, oracle, claim, explanation):
     assert sec33(learned, oracle) == (claim, explanation)
 
 
+def test_sec33_per_transition_exact_critics_cannot_favour_shpg():
+    # per transition HOPG is the Rao-Blackwellised SHPG: an oracle "shpg" is a measurement
+    # problem there, while per episode the cross term allows it
+    assert sec33("shpg", "shpg", unit="transitions") == (True, None)
+    assert sec33("shpg", "shpg", unit="episodes") == (True, True)
+
+
+@pytest.mark.parametrize("unit", ["episodes", "transitions"])
 @pytest.mark.parametrize("learned", SIDES[:4])
 @pytest.mark.parametrize("oracle", SIDES)
-def test_every_case_has_a_sentence_that_matches_its_flags(learned, oracle):
-    text = _SEC33.get((learned, oracle), _SEC33[learned, None])
-    claim, explanation = sec33(learned, oracle)
+def test_every_case_has_a_sentence_that_matches_its_flags(learned, oracle, unit):
+    key = (learned, oracle) if (learned, oracle) != ("shpg", "shpg") else ("shpg", "shpg", unit)
+    text = _SEC33.get(key, _SEC33[learned, None])
+    claim, explanation = sec33(learned, oracle, unit=unit)
     if claim is None:
         assert "does not hold" not in text and "holds here" not in text
     if claim is False:
@@ -43,3 +52,5 @@ def test_every_case_has_a_sentence_that_matches_its_flags(learned, oracle):
         assert "explanation does not" in text
     if claim and explanation is None:
         assert "open" in text
+    if explanation:
+        assert "so does its explanation" in text

@@ -184,6 +184,11 @@ def test_setting_label_names_what_changes_the_estimand():
         {"oracle_rollouts": 16})}
     assert len(labels) == 5
     assert gr.setting_label(base | {"draws": 64, "n_boot": 10}) == gr.setting_label(base)
+    # "the run's" estimator is named, with its lambda: runs of other estimators do not pool
+    run = {"q_estimator": "td-lambda", "td_lambda": 0.7}
+    assert "Q td-lambda 0.7" in gr.setting_label(base, run)
+    assert gr.setting_label(base, run) != gr.setting_label(base, run | {"td_lambda": 0.9})
+    assert "Q td0" in gr.setting_label(base | {"q_estimator": "td0"}, run)
 
 
 def test_the_stage_of_an_extended_run_uses_its_largest_budget(tmp_path):
