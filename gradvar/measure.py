@@ -236,7 +236,6 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     bare = _strip_states(bank)
     stream = (per_episode_gradients(agent, bare, w) if mc.unit == "episodes"
               else _transition_stream(agent, bare, w, steps_drawn))
-    units = bank_n
     sinks = {}
     for e in names:
         for m in mc.batch_sizes:
@@ -248,7 +247,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     # the reference's own noise tr Cov(g_ref)
     ref_noise = None
     if mc.unit == "episodes" and (mc.ref_estimator, 1) in sinks:
-        # its estimator's per-episode variance on the (larger) measurement bank, over ref_n
+        # its estimator's per-episode variance on the measurement bank, over ref_n
         ref_noise = sinks[(mc.ref_estimator, 1)].trace_cov / ref_n
     elif mc.unit == "transitions":
         # g_ref = sum of ref_n episode gradients / the bank's steps, so tr Cov(g_ref) =
@@ -283,7 +282,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         "estimates": pd.concat(draw_rows, ignore_index=True),
         "decomposition": decomposition,
         "meta": {"checkpoint_steps": steps, "checkpoint": str(loaded.path),
-                 "bank_episodes": bank_n, "bank_units": units, "ref_episodes": ref_n,
+                 "bank_episodes": bank_n, "bank_units": bank_n, "ref_episodes": ref_n,
                  "ref_split_half_cos": split_half, "ref_bank_too_small": split_half < 0.99,
                  "mean_episode_length": bank.num_steps / bank_n,
                  "bank_return_mean": float(bank.returns().mean()),
