@@ -31,7 +31,7 @@ import pandas as pd
 from gradvar.stats import log_t_interval, t_half_width
 from gradvar.sweep import env_label, load_dataset
 from gradvar.training_log import FILE_NAME as GRADIENTS_FILE
-from gradvar.verdict import sec33
+from gradvar.verdict import conclusions
 
 #: Config fields that do not change what a run learns: never part of a variant label.
 _NOT_VARIANT = {"seed", "threads", "tensorboard", "package_version", "checkpoint_every",
@@ -284,8 +284,7 @@ class Results:
                        "budget_steps": budget or None,
                        "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
                        "policy_return": c.get("bank_return_mean", math.nan),
-                       "ref_split_half_cos": c.get("ref_split_half_cos"),
-                       "statement": c.get("statement", "")}
+                       "ref_split_half_cos": c.get("ref_split_half_cos")}
                 for which in ("learned", "oracle"):
                     v = c.get(which) or {}
                     row[f"{which}_variance_ratio"] = v.get("variance_ratio_shpg_over_hopg",
@@ -295,11 +294,10 @@ class Results:
                     row[f"{which}_lower_variance"] = v.get("lower_variance")
                     row[f"{which}_cos_diff"] = v.get("cos_ref_diff_shpg_minus_hopg", math.nan)
                     row[f"{which}_higher_cosine"] = v.get("higher_cosine")
-                # from the sides, not the stored flags: verdicts written before the claim and
-                # the explanation were told apart read with today's rule
-                row["sec33_claim_holds"], row["sec33_explanation_holds"] = sec33(
-                    row["learned_lower_variance"], row["oracle_lower_variance"],
-                    unit=settings.get("unit", "episodes"))
+                # from the comparisons, not the stored flags and text: verdicts written by
+                # earlier versions read with today's rules
+                row.update(conclusions(c.get("learned"), c.get("oracle"), c,
+                                       settings.get("unit", "episodes")))
                 rows.append(row)
         return pd.DataFrame(rows)
 

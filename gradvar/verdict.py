@@ -84,8 +84,18 @@ def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dic
     """Which estimator wins with learned and with oracle critics, and what that says of Sec. 3.3."""
     learned = _compare(sinks, "hopg", "shpg", mc)
     oracle = _compare(sinks, "hopg-oracle", "shpg-oracle", mc)
+    return {"learned": learned, "oracle": oracle, **conclusions(learned, oracle, meta, mc.unit)}
+
+
+def conclusions(learned: dict[str, Any] | None, oracle: dict[str, Any] | None,
+                meta: dict[str, Any], unit: str) -> dict[str, Any]:
+    """Sec. 3.3's flags (:func:`sec33`) and the plain-language statement of two comparisons.
+
+    A function of what ``verdict.json`` stores, so that results read later are stated with
+    today's rules (``gradvar.results`` re-derives them).
+    """
     lines = []
-    if meta["ref_bank_too_small"]:
+    if meta.get("ref_bank_too_small"):
         lines.append(f"WARNING: the reference bank is too small (split-half cosine "
                      f"{meta['ref_split_half_cos']:.3f} < 0.99); cosines to g_ref are "
                      "unreliable: raise --ref-episodes.")
@@ -96,10 +106,9 @@ def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dic
                 "undetermined": "the variance comparison is undetermined"}[learned["lower_variance"]]
         lines.append(f"With learned critics, {word}: {_fmt(learned)}.")
     if oracle:
-        per_transition = mc.unit == "transitions"
         word = {"shpg": "SHPG has LOWER variance than HOPG, which exact critics forbid per "
                         "transition: suspect Monte-Carlo noise in the oracle values or too few "
-                        "draws" if per_transition else
+                        "draws" if unit == "transitions" else
                         "SHPG has lower variance than HOPG: exact critics forbid it per "
                         "transition, not per episode, where the cross term 2 Cov(g_H, g_S - "
                         "g_H) can be negative (see the decomposition); rule out Monte-Carlo "
@@ -110,12 +119,12 @@ def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dic
                 "undetermined": "the comparison is undetermined"}[oracle["lower_variance"]]
         lines.append(f"With oracle critics, {word}: {_fmt(oracle)}.")
     sides = (learned and learned["lower_variance"], oracle and oracle["lower_variance"])
-    claim, explanation = sec33(*sides, unit=mc.unit)
+    claim, explanation = sec33(*sides, unit=unit)
     if learned:
-        key = sides if sides != ("shpg", "shpg") else ("shpg", "shpg", mc.unit)
+        key = sides if sides != ("shpg", "shpg") else ("shpg", "shpg", unit)
         lines.append(_SEC33.get(key, _SEC33[sides[0], None]))
-    return {"learned": learned, "oracle": oracle, "sec33_claim_holds": claim,
-            "sec33_explanation_holds": explanation, "statement": " ".join(lines)}
+    return {"sec33_claim_holds": claim, "sec33_explanation_holds": explanation,
+            "statement": " ".join(lines)}
 
 
 def sec33(learned: str | None, oracle: str | None, unit: str = "episodes"

@@ -199,3 +199,22 @@ def test_the_stage_of_an_extended_run_uses_its_largest_budget(tmp_path):
     found = gr.Results(tmp_path, [], [gr.Measurement(tmp_path / "m", "heavenhell-3", "asym-ac",
                                                      0, config, verdict)])
     assert found.verdicts()["stage"].tolist() == [0.05, 1.0]
+
+
+def test_stored_verdicts_are_stated_with_todays_rules(tmp_path):
+    # a verdict.json of an earlier version: a tie it called a failed claim
+    tie = {"variance_ratio_shpg_over_hopg": 0.98, "variance_ratio_lo": 0.9,
+           "variance_ratio_hi": 1.07, "lower_variance": "tie"}
+    oracle = tie | {"variance_ratio_shpg_over_hopg": 1.0, "variance_ratio_lo": 1.0,
+                    "variance_ratio_hi": 1.0}
+    old = {"checkpoint_steps": 1000, "learned": tie, "oracle": oracle,
+           "ref_bank_too_small": False, "ref_split_half_cos": 0.995,
+           "sec33_explanation_holds": False,
+           "statement": "Sec. 3.3's claim does not hold here: SHPG does not have lower variance"}
+    config = {"measure": {"critics": "fitted", "unit": "episodes"}, "runs": [{"steps": 1000}]}
+    found = gr.Results(tmp_path, [], [gr.Measurement(tmp_path / "m", "cleaner", "asym-ac", 0,
+                                                     config, {"checkpoints": [old]})])
+    row = found.verdicts().iloc[0]
+    assert row["sec33_claim_holds"] is None and row["sec33_explanation_holds"] is None
+    assert "neither supported nor refuted" in row["statement"]
+    assert "does not hold" not in row["statement"]
