@@ -309,7 +309,7 @@ def setting_label(measure: dict[str, Any], run: dict[str, Any] | None = None) ->
     run = run or {}
     q = measure.get("q_estimator") or run.get("q_estimator") or "of the run"
     if q == "td-lambda":
-        q += f" {measure.get('td_lambda', run.get('td_lambda', '?'))}"
+        q += f" {run.get('td_lambda', '?')}"
     elif q == "td-n":
         q += f" {run.get('td_n', '?')}"
     return (f"{measure.get('unit', 'episodes')}, form {measure.get('form', 'q')}, Q {q}, "
@@ -539,8 +539,7 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
     One row per env, agent, critics, measurement setting (:func:`setting_label`: measurements
     of other units, forms, Q estimators or oracle rollouts are never pooled) and training stage
     (checkpoint env steps over the run's budget, so runs of one budget line up): the number of
-    seeds, their mean policy
-    return, and for learned and for oracle critics the geometric mean over seeds of
+    seeds, their mean policy return, and for learned and for oracle critics the geometric mean over seeds of
     Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the seed; each
     seed's bootstrap CI covers measurement noise only), and how many seeds' own CI favours
     SHPG, HOPG or neither. ``<which>_seeds`` counts the seeds with a ratio (a positive, finite
