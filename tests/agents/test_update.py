@@ -26,19 +26,26 @@ def looped_lambda_returns(rewards, next_vals, lengths, gamma, lam):
     return out
 
 
+def tiny(env_name: str, agent_name: str, num_batches: int, **changes):
+    """(cfg, agent, batches): a small agent (torch seed 0) and batches its policy sampled."""
+    base = dict(episodes_per_update=2, hidden_size=16, embed_size=8, head_sizes=(32,),
+                ais_hidden=16, max_episode_steps=20)
+    cfg = resolve(env_name, agent_name, {**base, **changes})
+    torch.manual_seed(0)
+    agent = agents.build_agent(cfg)
+    n = cfg.episodes_per_update
+    env = agents.make_env(cfg, n, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    batches = [sample_episodes(env, agent.policy_step, agent.initial_hidden(n), gen)
+               for _ in range(num_batches)]
+    return cfg, agent, batches
+
+
 @pytest.mark.parametrize("env_name,agent_name", [("heavenhell-3", "asym-ac"),
                                                  ("cleaner", "asym-ac-ais")])
 def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
-    cfg = resolve(env_name, agent_name, dict(episodes_per_update=3, hidden_size=16,
-                                             embed_size=8, head_sizes=(32,), ais_hidden=16,
-                                             max_episode_steps=30, q_estimator="td-lambda",
-                                             shadow_critic=True))
-    torch.manual_seed(0)
-    agent = agents.build_agent(cfg)
-    env = agents.make_env(cfg, 3, seed=0)
-    gen = torch.Generator().manual_seed(0)
-    batches = [sample_episodes(env, agent.policy_step, agent.initial_hidden(3), gen)
-               for _ in range(8)]
+    cfg, agent, batches = tiny(env_name, agent_name, 8, episodes_per_update=3,
+                               max_episode_steps=30, q_estimator="td-lambda", shadow_critic=True)
 
     def train(a):
         learner = a2c.Learner.build(a, cfg)
@@ -62,13 +69,7 @@ def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
 
 
 def test_max_grad_norm_clips_every_step_and_logs_the_norm_before():
-    cfg = resolve("cleaner", "asym-ac-ais", dict(episodes_per_update=2, hidden_size=16,
-                                                 embed_size=8, head_sizes=(32,), ais_hidden=16,
-                                                 max_episode_steps=20, max_grad_norm=1e-3))
-    torch.manual_seed(0)
-    agent = agents.build_agent(cfg)
-    batch = sample_episodes(agents.make_env(cfg, 2, seed=0), agent.policy_step,
-                            agent.initial_hidden(2), torch.Generator().manual_seed(0))
+    cfg, agent, (batch,) = tiny("cleaner", "asym-ac-ais", 1, max_grad_norm=1e-3)
     learner = a2c.Learner.build(agent, cfg)
     steps = []  # (optimiser, gradient norm it stepped with)
     for name, opt in learner.optimisers().items():
@@ -85,16 +86,8 @@ def test_max_grad_norm_clips_every_step_and_logs_the_norm_before():
         resolve("cleaner", "asym-ac", dict(max_grad_norm=0.0)).validate()
 
 
-def tiny_ais(env: str, **changes):
-    cfg = resolve(env, "asym-ac-ais", dict(episodes_per_update=2, hidden_size=16, embed_size=8,
-                                           head_sizes=(32,), ais_hidden=16, max_episode_steps=20,
-                                           **changes))
-    torch.manual_seed(0)
-    agent = agents.build_agent(cfg)
-    env_ = agents.make_env(cfg, 2, seed=0)
-    gen = torch.Generator().manual_seed(0)
-    batches = [sample_episodes(env_, agent.policy_step, agent.initial_hidden(2), gen)
-               for _ in range(3)]
+def tiny_ais(env: str):
+    cfg, agent, batches = tiny(env, "asym-ac-ais", 3)
     return cfg, agent, a2c.Learner.build(agent, cfg), batches
 
 
