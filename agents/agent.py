@@ -41,7 +41,7 @@ class Agent(nn.Module):
         if cfg.uses_ais:
             state_size = self.critic.state_encoder.size if self.critic.state_encoder else None
             self.ais = AISPredictor(cfg.hidden_size, self.actor_encoder.phi_a.size, state_size,
-                                    cfg.ais_hidden)
+                                    cfg.ais_hidden, state_fixed=self.critic.state_encoder_fixed)
 
     def initial_hidden(self, batch: int) -> torch.Tensor:
         return self.actor_encoder.initial(batch)

@@ -11,15 +11,17 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from agents.networks import output_linear, trunk
+from agents.networks import apply_to_parts, output_linear, trunk
 
 
 class AISPredictor(nn.Module):
     """Predicts r_t and Z_{t+1} from (s_t, Z_t, a_t) and, if asymmetric, phi_s(s_t) from Z_t alone."""
 
-    def __init__(self, z_size: int, action_size: int, state_size: int | None, hidden: int):
+    def __init__(self, z_size: int, action_size: int, state_size: int | None, hidden: int,
+                 state_fixed: bool = False):
         super().__init__()
         self.asymmetric = state_size is not None
+        self.state_fixed = state_fixed  # phi_s has no parameters: no gradient through it
         in_size = z_size + action_size + (state_size or 0)
         self.u = trunk(in_size, (hidden, hidden))
         self.r_hat = output_linear(hidden, 1)
@@ -38,8 +40,10 @@ class AISPredictor(nn.Module):
         """
         T = rewards.shape[1]
         z_t = z[:, :T]
-        inputs = [z_t, phi_a] if phi_s is None or not self.asymmetric else [phi_s[:, :T], z_t, phi_a]
-        u = self.u(torch.cat(inputs, dim=-1))
+        if phi_s is None or not self.asymmetric:
+            u = apply_to_parts(self.u, [z_t, phi_a], [False, False])
+        else:
+            u = apply_to_parts(self.u, [phi_s[:, :T], z_t, phi_a], [self.state_fixed, False, False])
         steps = torch.arange(T)[None, :]
         mask = (steps < lengths[:, None]).float()
         per_ep = lengths.clamp(min=1).float()

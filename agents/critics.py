@@ -6,7 +6,7 @@ import gymnasium as gym
 import torch
 from torch import nn
 
-from agents.networks import HistoryEncoder, mlp, space_encoder
+from agents.networks import HistoryEncoder, apply_to_parts, mlp, space_encoder
 from agents.rollout import EpisodeBatch
 
 #: The critic each agent trains and uses for its actor: h = history, hs = history and state,
@@ -36,16 +36,24 @@ class Critic(nn.Module):
 
     def forward(self, batch: EpisodeBatch, features: torch.Tensor | None = None) -> torch.Tensor:
         """(B, T+1) values; ``features`` are the shared history features when ``history`` is None."""
-        parts = []
+        parts, constant = [], []
         if "h" in self.kind:
             if self.history is not None:
                 features = self.history(batch.prev_actions, batch.obs, batch.prev_rewards)
             if features is None:
                 raise ValueError("this critic shares its encoder: pass the history features")
             parts.append(features)
+            constant.append(False)
         if "s" in self.kind:
             parts.append(self.state_encoder(batch.states))
-        return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
+            constant.append(self.state_encoder_fixed)
+        return apply_to_parts(self.head, parts, constant).squeeze(-1)
+
+    @property
+    def state_encoder_fixed(self) -> bool:
+        """Whether phi_s has no parameters (a Box state passed through)."""
+        return self.state_encoder is not None and not any(True for _ in
+                                                          self.state_encoder.parameters())
 
 
 def history_encoder(cfg, obs_space: gym.Space, num_actions: int) -> HistoryEncoder:

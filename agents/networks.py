@@ -152,6 +152,29 @@ def mlp(in_size: int, hidden: tuple[int, ...], out_size: int) -> nn.Sequential:
     return nn.Sequential(*body, output_linear(hidden[-1] if hidden else in_size, out_size))
 
 
+def apply_to_parts(net: nn.Sequential, parts: list[torch.Tensor],
+                   constant: list[bool]) -> torch.Tensor:
+    """``net(torch.cat(parts, -1))``, with a first layer that leaves the ``constant`` parts out
+    of the backward.
+
+    Autograd forms the input gradient of a concatenation for all its columns, so a wide part
+    that needs none (Cleaner's 845-wide raw state beside a 128-wide history) costs a matmul
+    whose result is thrown away, besides the copy into the concatenation: 10% of an asym-ac
+    update on Cleaner. With a constant part, the first layer runs as one ``F.linear`` per part
+    on its columns of the weight (the same sum, rounded differently); without one, it is the
+    concatenation as before.
+    """
+    if not any(constant):
+        return net(torch.cat(parts, dim=-1))
+    first = net[0]
+    out, start = first.bias, 0
+    for part in parts:
+        width = part.shape[-1]
+        out = out + F.linear(part, first.weight[:, start: start + width])
+        start += width
+    return net[1:](out)
+
+
 class DiscreteEncoder(nn.Module):
     """Index -> learned embedding, or -> one-hot; index ``num`` (one past the last) -> zeros.
 

@@ -5,7 +5,9 @@ import math
 import torch
 from torch import nn
 
-from agents.networks import GRU, mlp
+import agents
+from agents.config import resolve
+from agents.networks import GRU, apply_to_parts, mlp
 
 
 def test_gru_paths_agree_with_each_other():
@@ -64,3 +66,25 @@ def test_gru_sequence_backward_equals_autograd_through_nn_gru():
     # and against finite differences, so that the two cannot share a mistake
     x = torch.randn(2, 4, 5, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda x, *p: gru(x), (x, *params))
+
+
+def test_apply_to_parts_equals_the_concatenation_with_constant_parts_left_out():
+    torch.manual_seed(0)
+    net = mlp(7 + 5, (16, 8), 3)
+    learned = torch.randn(4, 6, 7, requires_grad=True)
+    state = torch.randn(4, 6, 5)
+    want = net(torch.cat([learned, state], dim=-1))
+    want_grads = torch.autograd.grad(want.square().sum(), [learned, *net.parameters()])
+    got = apply_to_parts(net, [learned, state], [False, True])
+    got_grads = torch.autograd.grad(got.square().sum(), [learned, *net.parameters()])
+    torch.testing.assert_close(got, want)
+    for g, w in zip(got_grads, want_grads):
+        torch.testing.assert_close(g, w)
+    assert not state.requires_grad
+
+
+def test_raw_box_states_are_fixed_learned_embeddings_are_not():
+    cleaner = agents.build_agent(resolve("cleaner", "asym-ac-ais"))
+    hh = agents.build_agent(resolve("heavenhell-3", "asym-ac-ais"))
+    assert cleaner.critic.state_encoder_fixed and cleaner.ais.state_fixed
+    assert not hh.critic.state_encoder_fixed and not hh.ais.state_fixed
