@@ -79,6 +79,8 @@ def main() -> None:
     parser.add_argument("--episodes-per-update", default="1,2,16",
                         help="comma-separated episodes per update to measure")
     parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
+    parser.add_argument("--envs", default="heavenhell-3,cleaner", help="comma-separated envs")
+    parser.add_argument("--agents", default="asym-ac,asym-ac-ais", help="comma-separated agents")
     args = parser.parse_args()
     batches = [int(x) for x in args.episodes_per_update.split(",")]
     thread_counts = [int(x) for x in args.threads.split(",")]
@@ -87,8 +89,8 @@ def main() -> None:
           f"{'MFLOP/step':>10s} {'GFLOP/s mm':>10s} {'limit st/s':>10s} {'% limit':>7s}")
     for threads in thread_counts:
         peak = matmul_gflops(threads)
-        for env, agent, episodes in itertools.product(("heavenhell-3", "cleaner"),
-                                                      ("asym-ac", "asym-ac-ais"), batches):
+        for env, agent, episodes in itertools.product(args.envs.split(","),
+                                                      args.agents.split(","), batches):
             cfg = resolve(env, agent, dict(steps=args.steps, threads=threads,
                                            episodes_per_update=episodes,
                                            checkpoint_every=10**6, eval_episodes=4))
