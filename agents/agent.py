@@ -9,7 +9,7 @@ from torch import nn
 from agents.ais import AISPredictor
 from agents.config import TrainConfig
 from agents.critics import CRITIC_OF_AGENT, SHADOW_OF, Critic, build_critic, history_encoder
-from agents.networks import mlp
+from agents.networks import mlp, on_positions
 from agents.rollout import EpisodeBatch, PolicyStep
 
 
@@ -109,12 +109,18 @@ class Agent(nn.Module):
 
     def log_probs(self, batch: EpisodeBatch,
                   features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(log pi(a_t | h_t), entropy of pi(. | h_t)), both (B, T)."""
+        """(log pi(a_t | h_t), entropy of pi(. | h_t)), both (B, T), 0 on padding."""
         features = self.features(batch) if features is None else features
-        logp_all = torch.log_softmax(self.policy(features[:, : batch.horizon]), dim=-1)
-        logp = logp_all.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
-        entropy = -(logp_all.exp() * logp_all).sum(-1)
-        return logp, entropy
+
+        def logp_and_entropy(rows: list[torch.Tensor]) -> torch.Tensor:
+            feats, actions = rows
+            logp_all = torch.log_softmax(self.policy(feats), dim=-1)
+            logp = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+            return torch.stack([logp, -(logp_all.exp() * logp_all).sum(-1)], dim=-1)
+
+        where = batch.mask.bool() if batch.padded else None
+        out = on_positions(logp_and_entropy, [features[:, : batch.horizon], batch.actions], where)
+        return out[..., 0], out[..., 1]
 
     def values(self, batch: EpisodeBatch, which: str = "critic",
                features: torch.Tensor | None = None) -> torch.Tensor:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from agents.networks import apply_to_parts, output_linear, trunk
+from agents.networks import apply_to_parts, on_positions, output_linear, trunk
 
 
 class AISPredictor(nn.Module):
@@ -40,12 +40,14 @@ class AISPredictor(nn.Module):
         """
         T = rewards.shape[1]
         z_t = z[:, :T]
-        if phi_s is None or not self.asymmetric:
-            u = apply_to_parts(self.u, [z_t, phi_a], [False, False])
-        else:
-            u = apply_to_parts(self.u, [phi_s[:, :T], z_t, phi_a], [self.state_fixed, False, False])
         steps = torch.arange(T)[None, :]
         mask = (steps < lengths[:, None]).float()
+        where = mask.bool() if bool((lengths < T).any()) else None
+        if phi_s is None or not self.asymmetric:
+            parts, constant = [z_t, phi_a], [False, False]
+        else:
+            parts, constant = [phi_s[:, :T], z_t, phi_a], [self.state_fixed, False, False]
+        u = on_positions(lambda rows: apply_to_parts(self.u, rows, constant), parts, where)
         per_ep = lengths.clamp(min=1).float()
         loss_r = (((rewards - self.r_hat(u).squeeze(-1)) ** 2) * mask).sum(1) / per_ep
 
@@ -60,7 +62,7 @@ class AISPredictor(nn.Module):
 
         if self.asymmetric and phi_s is not None:
             target = phi_s[:, :T].detach() if detach else phi_s[:, :T]
-            s_pred = self.s_hat(self.v(z_t))
+            s_pred = on_positions(lambda rows: self.s_hat(self.v(rows[0])), [z_t], where)
             mmd_s = 2 * (s_pred ** 2).sum(-1) - 4 * (s_pred * target).sum(-1)
             loss_s = (mmd_s * mask).sum(1) / per_ep
         else:

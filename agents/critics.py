@@ -6,7 +6,7 @@ import gymnasium as gym
 import torch
 from torch import nn
 
-from agents.networks import HistoryEncoder, apply_to_parts, mlp, space_encoder
+from agents.networks import HistoryEncoder, apply_to_parts, mlp, on_positions, space_encoder
 from agents.rollout import EpisodeBatch
 
 #: The critic each agent trains and uses for its actor: h = history, hs = history and state,
@@ -35,7 +35,8 @@ class Critic(nn.Module):
         self.head = mlp(in_size, head_sizes, 1)
 
     def forward(self, batch: EpisodeBatch, features: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, T+1) values; ``features`` are the shared history features when ``history`` is None."""
+        """(B, T+1) values, 0 past each episode's last position; ``features`` are the shared
+        history features when ``history`` is None."""
         parts, constant = [], []
         if "h" in self.kind:
             if self.history is not None:
@@ -47,7 +48,9 @@ class Critic(nn.Module):
         if "s" in self.kind:
             parts.append(self.state_encoder(batch.states))
             constant.append(self.state_encoder_fixed)
-        return apply_to_parts(self.head, parts, constant).squeeze(-1)
+        where = batch.positions if batch.padded else None
+        return on_positions(lambda rows: apply_to_parts(self.head, rows, constant), parts,
+                            where).squeeze(-1)
 
     @property
     def state_encoder_fixed(self) -> bool:

@@ -152,6 +152,22 @@ def mlp(in_size: int, hidden: tuple[int, ...], out_size: int) -> nn.Sequential:
     return nn.Sequential(*body, output_linear(hidden[-1] if hidden else in_size, out_size))
 
 
+def on_positions(fn, parts: list[torch.Tensor], where: torch.Tensor | None) -> torch.Tensor:
+    """``fn(parts)`` on the rows of the (B, T, d) ``parts`` where ``where`` (B, T) is True, zeros
+    elsewhere; ``where=None`` runs every row.
+
+    The heads are most of an update's arithmetic, and a batch of episodes of unequal lengths is
+    mostly padding when a few run long (44% of a 32-episode Heaven-Hell-3 batch at the start),
+    so they run on the real positions only.
+    """
+    if where is None:
+        return fn(parts)
+    rows = fn([p[where] for p in parts])
+    out = rows.new_zeros(*where.shape, *rows.shape[1:])
+    out[where] = rows
+    return out
+
+
 def apply_to_parts(net: nn.Sequential, parts: list[torch.Tensor],
                    constant: list[bool]) -> torch.Tensor:
     """``net(torch.cat(parts, -1))``, with a first layer that leaves the ``constant`` parts out

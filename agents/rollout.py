@@ -54,6 +54,18 @@ class EpisodeBatch:
         return (t[None, :] < self.lengths[:, None]).float()
 
     @property
+    def padded(self) -> bool:
+        """Whether some episode is shorter than the batch (the positions past it are padding)."""
+        return bool((self.lengths < self.horizon).any())
+
+    @property
+    def positions(self) -> torch.Tensor:
+        """(B, T+1) bool: the positions 0..T_b of every episode (its steps and its last
+        observation), the ones at which values are read."""
+        t = torch.arange(self.horizon + 1)
+        return t[None, :] <= self.lengths[:, None]
+
+    @property
     def prev_actions(self) -> torch.Tensor:
         """(B, T+1): a_{t-1}, with ``num_actions`` ("nothing yet") at t = 0."""
         first = torch.full((self.batch_size, 1), self.num_actions, dtype=torch.long)

@@ -1,4 +1,5 @@
-"""The fast update (hand-written GRU backward, fused Adam, matmul returns) equals the plain one."""
+"""The fast update (hand-written GRU backward, fused Adam, matmul returns, heads on the real
+positions only) equals the plain one."""
 
 import copy
 
@@ -7,6 +8,8 @@ import torch
 
 import agents
 import agents.a2c as a2c
+import agents.ais
+import agents.critics
 import agents.networks as networks
 import agents.returns as returns
 from agents.config import resolve
@@ -41,7 +44,20 @@ def tiny(env_name: str, agent_name: str, num_batches: int, **changes):
     return cfg, agent, batches
 
 
+def every_position(fn, parts, where):
+    """``networks.on_positions`` without the selection: the heads on padding too."""
+    out = fn(parts)
+    return out * where.reshape(*where.shape, *(1,) * (out.dim() - where.dim())) \
+        if where is not None else out
+
+
+def concatenated(net, parts, constant):
+    """``networks.apply_to_parts`` as the plain concatenation."""
+    return net(torch.cat(parts, dim=-1))
+
+
 @pytest.mark.parametrize("env_name,agent_name", [("heavenhell-3", "asym-ac"),
+                                                 ("heavenhell-3", "asym-ac-ais"),
                                                  ("cleaner", "asym-ac-ais")])
 def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
     cfg, agent, batches = tiny(env_name, agent_name, 8, episodes_per_update=3,
@@ -58,6 +74,9 @@ def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
     adam = torch.optim.Adam
     monkeypatch.setattr(networks.GRU, "forward", lambda self, x: self.rnn(x)[0])
     monkeypatch.setattr(returns, "lambda_returns", looped_lambda_returns)
+    for module in (agents.agent, agents.critics, agents.ais):
+        monkeypatch.setattr(module, "on_positions", every_position, raising=False)
+        monkeypatch.setattr(module, "apply_to_parts", concatenated, raising=False)
     monkeypatch.setattr(torch.optim, "Adam",
                         lambda params, fused=None, **kw: adam(params, foreach=False, **kw))
     plain = train(copy.deepcopy(agent))
