@@ -55,8 +55,7 @@ class Critic(nn.Module):
     @property
     def state_encoder_fixed(self) -> bool:
         """Whether phi_s has no parameters (a Box state passed through)."""
-        return self.state_encoder is not None and not any(True for _ in
-                                                          self.state_encoder.parameters())
+        return self.state_encoder is not None and not list(self.state_encoder.parameters())
 
 
 def history_encoder(cfg, obs_space: gym.Space, num_actions: int) -> HistoryEncoder:
