@@ -128,13 +128,16 @@ class EpisodeBatch:
         )
 
 
-def as_tensor(x: np.ndarray) -> torch.Tensor:
-    """Env arrays as the policy reads them: ints int64, bools as they are, floats float32."""
+def as_tensor(x: np.ndarray, copy: bool = True) -> torch.Tensor:
+    """Env arrays as the policy reads them: ints int64, bools as they are, floats float32.
+
+    A copy unless ``copy=False``, which shares ``x``'s memory where it has the dtype already.
+    """
     if x.dtype.kind in "iu":
-        return torch.from_numpy(x.astype(np.int64))
+        return torch.from_numpy(x.astype(np.int64, copy=copy))
     if x.dtype == np.bool_:
-        return torch.from_numpy(x)
-    return torch.from_numpy(x.astype(np.float32))
+        return torch.from_numpy(x.copy() if copy else x)
+    return torch.from_numpy(x.astype(np.float32, copy=copy))
 
 
 @torch.no_grad()
@@ -194,8 +197,10 @@ def sample_episodes(env: BatchedEnv, policy_step: PolicyStep, initial_hidden: to
     valid = np.arange(T)[None, :] < lengths[:, None]
 
     def stack(buf: list[np.ndarray], keep: np.ndarray) -> torch.Tensor:
+        # one copy of the buffers (Cleaner's states are 43 MB for 32 episodes), zeroed in place
         arr = np.stack(buf, axis=1)
-        return as_tensor(np.where(_expand(keep, arr), arr, 0))
+        arr[~keep] = 0
+        return as_tensor(arr, copy=False)
 
     return EpisodeBatch(
         obs=stack(obs_buf, valid_next), states=stack(state_buf, valid_next),
