@@ -290,13 +290,16 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     start = time.perf_counter()
     steps_at_start = counters.env_steps
     while counters.env_steps < cfg.steps:
-        if (counters.last_target_sync is None
-                or counters.env_steps - counters.last_target_sync >= cfg.target_update_steps):
-            learner.sync_targets()
-            counters.last_target_sync = counters.env_steps
         batch = sample_episodes(env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs),
                                 gen)
-        weight = entropy_weight(cfg, counters.env_steps)
+        # the spec's order: the batch's steps are counted before the entropy weight and the
+        # target sync read the step count
+        counted = counters.env_steps + batch.num_steps
+        weight = entropy_weight(cfg, counted)
+        if (counters.last_target_sync is None
+                or counted - counters.last_target_sync >= cfg.target_update_steps):
+            learner.sync_targets()
+            counters.last_target_sync = counted
         for hook in hooks:
             hook.before_update(learner, batch, counters.update, counters.env_steps)
         metrics = update(learner, batch, cfg, weight)

@@ -16,7 +16,9 @@ import pytest
 import torch
 
 import agents
+from agents.a2c import Learner
 from agents.config import AGENTS, ConfigError, TrainConfig, resolve
+from agents.train import entropy_weight
 from gradvar.cli import main
 
 TIMING = ["wall_time", "steps_per_second"]
@@ -189,3 +191,22 @@ def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
         agents.load_file(foreign)
     with pytest.raises(agents.CheckpointError, match="no checkpoint at 123 steps"):
         agents.load(run, 123)
+
+
+def test_entropy_weight_and_target_sync_count_the_batch_first(tmp_path, monkeypatch):
+    # spec/agents.md, A2C update: count the batch's steps, then the entropy weight and the sync
+    cfg = tiny(steps=3000, entropy_steps=2000, target_update_steps=500)
+    synced_at = []
+    sync = Learner.sync_targets
+    monkeypatch.setattr(Learner, "sync_targets",
+                        lambda self: (synced_at.append(self), sync(self))[1])
+    run = agents.train(cfg, tmp_path / "run")
+    rows = pd.read_parquet(run / "metrics.parquet").query("kind == 'train'")
+    want = [entropy_weight(cfg, s) for s in rows["env_steps"]]
+    assert rows["entropy_weight"].tolist() == pytest.approx(want)
+    # syncs at the first update and whenever 500 steps, this batch's counted, have passed
+    steps, last, expected = rows["env_steps"].tolist(), None, 0
+    for s in steps:
+        if last is None or s - last >= 500:
+            expected, last = expected + 1, s
+    assert len(synced_at) == expected
