@@ -196,17 +196,34 @@ def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
 def test_entropy_weight_and_target_sync_count_the_batch_first(tmp_path, monkeypatch):
     # spec/agents.md, A2C update: count the batch's steps, then the entropy weight and the sync
     cfg = tiny(steps=3000, entropy_steps=2000, target_update_steps=500)
-    synced_at = []
+    events = []  # "sync", and the step count after each update's batch, in order
+
+    class Counted:
+        def before_update(self, learner, batch, update, env_steps):
+            events.append(env_steps + batch.num_steps)
+
+        def write(self, run_dir, final):
+            pass
+
+        def state(self):
+            return {}
+
+        def restore(self, run_dir, update, data):
+            pass
+
     sync = Learner.sync_targets
-    monkeypatch.setattr(Learner, "sync_targets",
-                        lambda self: (synced_at.append(self), sync(self))[1])
-    run = agents.train(cfg, tmp_path / "run")
+    monkeypatch.setattr(Learner, "sync_targets", lambda self: (events.append("sync"), sync(self)))
+    run = agents.train(cfg, tmp_path / "run", hooks=(Counted(),))
     rows = pd.read_parquet(run / "metrics.parquet").query("kind == 'train'")
     want = [entropy_weight(cfg, s) for s in rows["env_steps"]]
     assert rows["entropy_weight"].tolist() == pytest.approx(want)
-    # syncs at the first update and whenever 500 steps, this batch's counted, have passed
-    steps, last, expected = rows["env_steps"].tolist(), None, 0
-    for s in steps:
-        if last is None or s - last >= 500:
-            expected, last = expected + 1, s
-    assert len(synced_at) == expected
+    # a sync before the first update and before each whose batch brings 500 steps since the last
+    synced, expected, last = [], [], None
+    for i, e in enumerate(events):
+        if e == "sync":
+            synced.append(events[i + 1])
+    for counted in (e for e in events if e != "sync"):
+        if last is None or counted - last >= 500:
+            expected.append(counted)
+            last = counted
+    assert synced == expected and len(synced) >= 3

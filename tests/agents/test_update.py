@@ -13,7 +13,7 @@ import agents.critics
 import agents.networks as networks
 import agents.returns as returns
 from agents.config import resolve
-from agents.rollout import sample_episodes
+from agents.rollout import EpisodeBatch, sample_episodes
 
 
 def looped_lambda_returns(rewards, next_vals, lengths, gamma, lam):
@@ -45,10 +45,8 @@ def tiny(env_name: str, agent_name: str, num_batches: int, **changes):
 
 
 def every_position(fn, parts, where):
-    """``networks.on_positions`` without the selection: the heads on padding too."""
-    out = fn(parts)
-    return out * where.reshape(*where.shape, *(1,) * (out.dim() - where.dim())) \
-        if where is not None else out
+    """``networks.on_positions`` as before it: the heads on every position, padding too."""
+    return fn(parts)
 
 
 def concatenated(net, parts, constant):
@@ -62,6 +60,10 @@ def concatenated(net, parts, constant):
 def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
     cfg, agent, batches = tiny(env_name, agent_name, 8, episodes_per_update=3,
                                max_episode_steps=30, q_estimator="td-lambda", shadow_critic=True)
+    if env_name == "cleaner":  # its episodes all run to the cap: pad them with shorter ones
+        shorter = tiny(env_name, agent_name, 8, episodes_per_update=2, max_episode_steps=17)[2]
+        batches = [EpisodeBatch.concat([b, c]) for b, c in zip(batches, shorter)]
+    assert any(b.padded for b in batches)
 
     def train(a):
         learner = a2c.Learner.build(a, cfg)
