@@ -146,10 +146,10 @@ def _measure(args: argparse.Namespace) -> int:
         ("batch_sizes", args.batch_sizes), ("draws", args.draws),
         ("ref_episodes", args.ref_episodes), ("ref_estimator", args.ref_estimator),
         ("unit", args.unit), ("estimators", args.estimators), ("form", args.form),
-        ("q_estimator", None if args.q_estimator == "run" else args.q_estimator),
-        ("critics", args.critics),
-        ("oracle_rollouts", args.oracle_rollouts), ("seed", args.seed))
-        if v is not None or (k == "q_estimator" and args.q_estimator == "run")}
+        ("q_estimator", args.q_estimator), ("critics", args.critics),
+        ("oracle_rollouts", args.oracle_rollouts), ("seed", args.seed)) if v is not None}
+    if changes.get("q_estimator") == "run":
+        changes["q_estimator"] = None  # MeasureConfig's "the run's own"
     mc = replace(mc, **changes)
     if args.fit_updates is not None:
         mc = replace(mc, fit=replace(mc.fit, updates=args.fit_updates))

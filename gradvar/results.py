@@ -539,8 +539,8 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
     One row per env, agent, critics, measurement setting (:func:`setting_label`: measurements
     of other units, forms, Q estimators or oracle rollouts are never pooled) and training stage
     (checkpoint env steps over the run's budget, so runs of one budget line up): the number of
-    seeds, their mean policy return, and for learned and for oracle critics the geometric mean over seeds of
-    Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the seed; each
+    seeds, their mean policy return, and for learned and for oracle critics the geometric mean
+    over seeds of Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the seed; each
     seed's bootstrap CI covers measurement noise only), and how many seeds' own CI favours
     SHPG, HOPG or neither. ``<which>_seeds`` counts the seeds with a ratio (a positive, finite
     one), which the interval is over. A seed whose checkpoint was measured more than once with
@@ -559,10 +559,12 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
     same = keys + ["seed", "checkpoint_steps"]
     for key, g in verdicts.groupby(same, sort=False, dropna=False):
         if len(g.drop_duplicates(ratios)) > 1:
+            k = dict(zip(same, key))
             where = ", ".join(str(x) for x in g.get("measurement", pd.Series(["?"])).unique())
-            raise ValueError(f"{key[0]} {key[1]} seed {key[5]}: checkpoint {key[6]:,} was "
-                             f"measured more than once with one setting ({key[3]}) and the "
-                             f"results differ: {where}; pool a folder that holds one of them")
+            raise ValueError(f"{k['env']} {k['agent']} seed {k['seed']}: checkpoint "
+                             f"{k['checkpoint_steps']:,} was measured more than once with one "
+                             f"setting ({k['setting']}) and the results differ: {where}; pool a "
+                             "folder that holds one of them")
     # one row per seed and stage: a seed's last checkpoint there, should several round alike
     verdicts = verdicts.sort_values("checkpoint_steps", kind="stable").drop_duplicates(
         keys + ["seed"], keep="last")

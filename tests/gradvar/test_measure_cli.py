@@ -110,3 +110,12 @@ def test_the_readme_main_command(tmp_path, monkeypatch, capsys):
     oracle = verdict["checkpoints"][0]["oracle"]
     # Cleaner's belief is a point mass: with exact critics HOPG and SHPG coincide
     assert oracle["variance_ratio_shpg_over_hopg"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("given,stored", [(None, "td0"), ("run", None), ("mc", "mc")])
+def test_q_estimator_option_records_what_the_measurement_used(run, tmp_path, given, stored):
+    out = tmp_path / "m"
+    extra = [] if given is None else ["--q-estimator", given]
+    assert main(["measure", "--run", str(run), "--checkpoints", "final", "--out", str(out),
+                 *TINY, *extra]) == 0
+    assert json.loads((out / "config.json").read_text())["measure"]["q_estimator"] == stored
