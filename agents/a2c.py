@@ -17,8 +17,7 @@ from agents.agent import Agent
 from agents.config import TrainConfig
 from agents.critics import Critic
 from agents.returns import next_values, q_estimates
-from agents.rollout import EpisodeBatch, seed_means
-from agents.stacked import seed_grad_norms
+from agents.rollout import EpisodeBatch
 
 
 @dataclass
@@ -99,20 +98,16 @@ def _grad_norm(opt: torch.optim.Optimizer) -> float:
     return float(torch.stack(grads).norm()) if grads else 0.0
 
 
-def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float | None,
-          seeds: int = 1) -> list[float]:
-    """One optimiser step on the (seeds,) ``loss``; returns each seed's gradient norm before
-    any clipping (each seed clipped on its own)."""
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float | None) -> float:
+    """One optimiser step on ``loss``; returns the gradient norm before any clipping."""
     opt.zero_grad(set_to_none=True)
-    loss.sum().backward()
-    if seeds > 1:
-        norms = seed_grad_norms(_with_grad(opt), seeds, max_norm).tolist()
-    elif max_norm is None:
-        norms = [_grad_norm(opt)]
+    loss.backward()
+    if max_norm is None:
+        norm = _grad_norm(opt)
     else:
-        norms = [float(nn.utils.clip_grad_norm_(_with_grad(opt), max_norm))]
+        norm = float(nn.utils.clip_grad_norm_(_with_grad(opt), max_norm))
     opt.step()
-    return norms
+    return norm
 
 
 def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -124,14 +119,12 @@ def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.
 
 def critic_loss(values: torch.Tensor, targets: torch.Tensor,
                 batch: EpisodeBatch) -> torch.Tensor:
-    """(seeds,) mean over each seed's episodes of sum_t (V(x_t) - y_t)^2; ``values`` (B, T+1),
-    ``targets`` (B, T)."""
-    per_episode = (((values[:, : batch.horizon] - targets) ** 2) * batch.mask).sum(1)
-    return seed_means(per_episode, batch.seeds)
+    """Mean over episodes of sum_t (V(x_t) - y_t)^2; ``values`` (B, T+1), ``targets`` (B, T)."""
+    return (((values[:, : batch.horizon] - targets) ** 2) * batch.mask).sum(1).mean()
 
 
 def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainConfig,
-                 features: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, list[float]]]:
+                 features: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, float]]:
     """One critic step; returns the values before the step (no grad) and its metrics."""
     agent = learner.agent
     crit = agent.critic_named(which)
@@ -144,8 +137,8 @@ def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainCo
                         if features is not None and which == "critic" else None)
         y = q_hat(batch, target(batch, tgt_features), cfg)
     loss = critic_loss(values, y, batch)
-    norm = _step(opt, loss, cfg.max_grad_norm, batch.seeds)
-    return values.detach(), {f"{which}_loss": loss.detach().tolist(), f"{which}_grad_norm": norm}
+    norm = _step(opt, loss, cfg.max_grad_norm)
+    return values.detach(), {f"{which}_loss": float(loss.detach()), f"{which}_grad_norm": norm}
 
 
 def advantages(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -155,45 +148,31 @@ def advantages(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> t
 
 def actor_objective(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor,
                     features: torch.Tensor | None = None,
-                    entropy_weight: float | torch.Tensor = 0.0,
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(loss, mean entropy), (seeds,) each: the mean over each seed's episodes of
-    sum_t gamma^t psi_t (-log pi) - w H.
+                    entropy_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss, mean entropy): mean over episodes of sum_t gamma^t psi_t (-log pi) - w H.
 
-    ``weights`` is gamma^t psi_t (B, T), already discounted and masked; ``entropy_weight`` w
-    is one number or one per seed.
+    ``weights`` is gamma^t psi_t (B, T), already discounted and masked.
     """
     logp, entropy = agent.log_probs(batch, features)
     mask = batch.mask
-    pg = seed_means((weights * -logp * mask).sum(1), batch.seeds)
-    ent = seed_means((entropy * mask).sum(1), batch.seeds)
+    pg = (weights * -logp * mask).sum(1).mean()
+    ent = (entropy * mask).sum(1).mean()
     return pg - entropy_weight * ent, ent
 
 
 def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
            entropy_weight: float) -> dict[str, float]:
     """One update: AIS step (if any), critic and shadow steps, then the actor step."""
-    if batch.seeds != 1:
-        raise ValueError("a batch of several seeds is updated by update_seeds")
-    return update_seeds(learner, batch, cfg, entropy_weight)[0]
-
-
-def update_seeds(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
-                 entropy_weight: float | torch.Tensor) -> list[dict[str, float]]:
-    """:func:`update` of every seed of a batch (one, or a stacked agent's ``batch.seeds``);
-    returns each seed's metrics. ``entropy_weight`` is one number or (seeds,)."""
     agent = learner.agent
-    seeds = batch.seeds
-    metrics: dict[str, list[float]] = {}
+    metrics: dict[str, float] = {}
     if agent.ais is not None:
         z = agent.features(batch)
         phi_s = agent.critic.state_encoder(batch.states) if agent.ais.asymmetric else None
         losses = agent.ais.losses(z, agent.actor_encoder.phi_a(batch.actions), phi_s,
                                   batch.rewards, batch.lengths, cfg.detach_ais_targets,
-                                  cfg.ais_weight_z, cfg.ais_weight_s, seeds=seeds)
-        metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"], cfg.max_grad_norm,
-                                         seeds)
-        metrics.update({f"ais_loss_{k}": v.detach().tolist() for k, v in losses.items()})
+                                  cfg.ais_weight_z, cfg.ais_weight_s)
+        metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"], cfg.max_grad_norm)
+        metrics.update({f"ais_loss_{k}": float(v.detach()) for k, v in losses.items()})
 
     shared_features = agent.features(batch) if agent.shared and "h" in agent.critic.kind else None
     values, m = _critic_step(learner, "critic", batch, cfg, shared_features)
@@ -207,15 +186,8 @@ def update_seeds(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
         adv = advantages(batch, values, cfg)
     disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
     loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
-    metrics["actor_grad_norm"] = _step(learner.actor_opt, loss, cfg.max_grad_norm, seeds)
-    metrics["actor_loss"] = loss.detach().tolist()
-    if seeds == 1:
-        metrics["entropy"] = [float(ent[0].detach()) * batch.batch_size / batch.num_steps]
-        metrics["advantage_mean"] = [float(adv.sum() / batch.mask.sum())]
-    else:
-        steps = batch.lengths.view(seeds, -1).sum(1).double()
-        per_seed = batch.batch_size // seeds
-        metrics["entropy"] = (ent.detach().double() * per_seed / steps).tolist()
-        metrics["advantage_mean"] = (adv.view(seeds, -1).sum(1)
-                                     / batch.mask.view(seeds, -1).sum(1)).tolist()
-    return [{k: v[i] for k, v in metrics.items()} for i in range(seeds)]
+    metrics["actor_grad_norm"] = _step(learner.actor_opt, loss, cfg.max_grad_norm)
+    metrics.update({"actor_loss": float(loss.detach()),
+                    "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
+                    "advantage_mean": float(adv.sum() / batch.mask.sum())})
+    return metrics

@@ -38,9 +38,6 @@ class EpisodeBatch:
     truncated: torch.Tensor
     num_actions: int
     beliefs: torch.Tensor | None = None
-    seeds: int = 1
-    """How many seeds' episodes the batch holds, in equal blocks, seed-major: a lockstep group
-    of a stacked agent (``agents.stacked``), whose every block meets its own seed's weights."""
 
     @property
     def batch_size(self) -> int:
@@ -60,12 +57,6 @@ class EpisodeBatch:
     def padded(self) -> bool:
         """Whether some episode is shorter than the batch (the positions past it are padding)."""
         return bool((self.lengths < self.horizon).any())
-
-    @property
-    def skip_padding(self) -> bool:
-        """Whether the heads run on the real positions only: in a padded batch of one seed (a
-        stacked agent's rows must stay in equal seed blocks, so it runs them all)."""
-        return self.seeds == 1 and self.padded
 
     @property
     def positions(self) -> torch.Tensor:
@@ -135,13 +126,6 @@ class EpisodeBatch:
             truncated=torch.cat([b.truncated for b in batches]),
             num_actions=first.num_actions, beliefs=beliefs,
         )
-
-
-def seed_means(x: torch.Tensor, seeds: int) -> torch.Tensor:
-    """(B,) per-episode values -> (seeds,) means over each seed's block of episodes."""
-    if seeds == 1:
-        return x.mean().unsqueeze(0)
-    return x.view(seeds, -1).mean(1)
 
 
 def as_tensor(x: np.ndarray, copy: bool = True) -> torch.Tensor:
