@@ -181,6 +181,7 @@ class TrainConfig:
         """This config with every reference quirk switched back on (for replication)."""
         return self.replace(
             bootstrap_truncation=False, detach_ais_targets=False, seed_before_init=False,
+            time_in_state=False,
             episodes_per_update=1, entropy_end=0.1 if self.uses_ais else self.entropy_end,
             advantage_after_critic_step=self.uses_ais,
         )
@@ -225,14 +226,12 @@ def resolve(env: str, agent: str, overrides: dict[str, Any] | None = None,
     """Defaults < per-env JSON < config file < explicit overrides, validated.
 
     ``reference``: the reference implementation as its code runs: its hyper-parameters (the
-    dataclass defaults, which are the reference's, and its 2M env steps) in place of the
-    per-env JSON, of which only the episode cap (a property of the env setup) is kept, and its
-    quirks (:meth:`TrainConfig.reference_quirks`, applied last, over the overrides too).
+    dataclass defaults, which are the reference's: its 1000-step episode cut included, and its
+    2M env steps) in place of the per-env JSON, and its quirks
+    (:meth:`TrainConfig.reference_quirks`, applied last, over the overrides too). The cap of 100
+    that its hyper-parameter search used is ``--set max_episode_steps=100``.
     """
-    shipped = env_defaults(env)
-    if reference:
-        shipped = {"steps": REFERENCE_STEPS,
-                   **{k: v for k, v in shipped.items() if k == "max_episode_steps"}}
+    shipped = {"steps": REFERENCE_STEPS} if reference else env_defaults(env)
     data: dict[str, Any] = {**shipped}
     if config_file is not None:
         data.update(read_config_file(config_file))

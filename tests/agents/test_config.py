@@ -18,8 +18,15 @@ def test_reference_runs_the_reference_hyper_parameters_and_quirks():
         False, False, 1)
     assert resolve("cleaner", "asym-ac", {"episodes_per_update": 4},
                    reference=True).episodes_per_update == 1
-    # of the per-env config only the episode cap is kept; overrides still apply
-    hh = resolve("heavenhell-3", "asym-ac-ais", {"steps": 1000, "actor_lr": 3e-4}, reference=True)
+    assert resolve("cleaner", "asym-ac", {"time_in_state": True},
+                   reference=True).time_in_state is False
+    # nothing of the per-env config is kept: the reference cuts episodes at 1000 steps, not at
+    # the shipped 100 (Heaven-Hell) or 200 (Car-Flag); overrides still apply
+    for env in ("heavenhell-3", "car-flag", "shopping-5"):
+        assert resolve(env, "asym-ac").max_episode_steps in (100, 200)
+        assert resolve(env, "asym-ac", reference=True).max_episode_steps == 1000, env
+    hh = resolve("heavenhell-3", "asym-ac-ais", {"steps": 1000, "actor_lr": 3e-4,
+                                                  "max_episode_steps": 100}, reference=True)
     assert hh.max_episode_steps == 100 and hh.steps == 1000 and hh.actor_lr == 3e-4
     assert hh.entropy_end == 0.1 and hh.detach_ais_targets is False  # the AIS script's
 
