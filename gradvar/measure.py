@@ -141,6 +141,10 @@ class _SharedFeatures(torch.nn.Module):
         return self.agent.values(batch, self.which)
 
 
+#: Tags the transition bank's keep-and-step stream apart from every env's and policy's seed.
+_KEEP_STREAM = 0x6B656570
+
+
 def _transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, belief: bool
                      ) -> tuple[EpisodeBatch, np.ndarray]:
     """``n`` episodes and one step of each: i.i.d. draws of the policy's transitions.
@@ -154,7 +158,9 @@ def _transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, bel
     over draws would be too narrow). A pool with too few kept episodes is replaced by a larger
     one with the next seed.
     """
-    rng = np.random.default_rng(seed)
+    # its own stream: seeded like the pools' envs (default_rng(seed)), the uniform that keeps
+    # an episode would be the one that drew its start state, and keeping would depend on it
+    rng = np.random.default_rng(np.random.SeedSequence([seed, _KEEP_STREAM]))
     for attempt in range(20):
         pool = loaded.sample(pool_size, seed=seed + attempt, belief=belief)
         lengths = pool.lengths.numpy()
@@ -198,6 +204,11 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     for est, kind in (("hopg", "h"), ("shpg", "hs")):
         if est in mc.estimators and "hopg-oracle" in mc.estimators:
             names += (f"{est}-critic-error",)
+    # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
+    # not reported when it is not among the estimators asked for
+    hidden_ref = mc.unit == "episodes" and mc.ref_estimator not in names
+    if hidden_ref:
+        names += (mc.ref_estimator,)
     seeds = np.random.SeedSequence([mc.seed, loaded.env_steps]).generate_state(4)
     fit_seed, ref_seed, bank_seed, roll_seed = (int(s) for s in seeds)
 
@@ -239,16 +250,17 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     sinks = {}
     for e in names:
         for m in mc.batch_sizes:
-            if e in AUXILIARY and m != 1:
+            if (e in AUXILIARY or (hidden_ref and e == mc.ref_estimator)) and m != 1:
                 continue
             sinks[(e, m)] = StreamingEstimates(g_ref, m)
     minibatch_estimates(stream, list(mc.batch_sizes), sinks, estimators=names)
+    ref_sink = sinks.pop((mc.ref_estimator, 1)) if hidden_ref else None
 
     # the reference's own noise tr Cov(g_ref)
     ref_noise = None
-    if mc.unit == "episodes" and (mc.ref_estimator, 1) in sinks:
+    if mc.unit == "episodes":
         # its estimator's per-episode variance on the measurement bank, over ref_n
-        ref_noise = sinks[(mc.ref_estimator, 1)].trace_cov / ref_n
+        ref_noise = (ref_sink or sinks[(mc.ref_estimator, 1)]).trace_cov / ref_n
     elif mc.unit == "transitions":
         # g_ref = sum of ref_n episode gradients / the bank's steps, so tr Cov(g_ref) =
         # ref_n tr Sigma_episode / steps^2; per-transition variances would miss the correlation
@@ -284,8 +296,12 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         "meta": {"checkpoint_steps": steps, "checkpoint": str(loaded.path),
                  "bank_episodes": bank_n, "bank_units": bank_n, "ref_episodes": ref_n,
                  "ref_split_half_cos": split_half, "ref_bank_too_small": split_half < 0.99,
-                 "mean_episode_length": bank.num_steps / bank_n,
-                 "bank_return_mean": float(bank.returns().mean()),
+                 # the transition bank keeps long episodes more often: these are the policy's,
+                 # from i.i.d. episodes
+                 "mean_episode_length": (bank.num_steps / bank_n if mc.unit == "episodes"
+                                         else ref_bank.num_steps / ref_n),
+                 "bank_return_mean": float((bank if mc.unit == "episodes" else ref_bank)
+                                           .returns().mean()),
                  "oracle_rollout_steps": oracle.rollout_steps if oracle is not None else 0},
     }
     result["verdict"] = verdict(sinks, result["meta"], decomposition, mc)

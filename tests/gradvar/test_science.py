@@ -224,3 +224,54 @@ def test_minibatch_variance_scales_as_one_over_m(noisy):
     per_unit = [sinks[("mc", m)].trace_cov * m for m in sizes]
     assert max(per_unit) / min(per_unit) < 1.25, per_unit
     assert sinks[("mc", 8)].trace_cov < 0.2 * sinks[("mc", 1)].trace_cov
+
+
+def test_transition_bank_with_the_real_sampler_keeps_episodes_in_proportion_to_length(noisy):
+    """With the real sampler (whose env stream is seeded like the bank's), kept episodes have
+    lengths distributed as L p(L) / E[L]: the stub-pool test cannot see a shared stream."""
+    from gradvar.measure import _transition_bank
+
+    loaded, bank, _ = noisy
+    lengths = bank.lengths.numpy()
+    p = np.bincount(lengths, minlength=4)[1:] * np.arange(1, 4)
+    want = p / p.sum()
+    kept, _ = _transition_bank(loaded, 6000, 20000, seed=5, belief=False)
+    got = np.bincount(kept.lengths.numpy(), minlength=4)[1:] / 6000
+    assert want.min() > 0.05  # every length is common enough to count
+    assert np.abs(got - want).max() < 0.03, (got, want)
+
+
+def test_reference_noise_is_measured_when_its_estimator_is_not_asked_for(noisy, tmp_path):
+    """tr Cov(g_ref) comes from the reference estimator's per-episode variance, streamed even
+    when that estimator is left out of --estimators (it was 0 then)."""
+    from gradvar.critic_fit import CriticFit
+    from gradvar.measure import MeasureConfig, measure_checkpoint
+
+    loaded, _, _ = noisy
+    covs = {}
+    for ests in (("mc", "hopg"), ("hopg",)):
+        mc = MeasureConfig(batch_sizes=(1, 2), draws=16, ref_episodes=400, estimators=ests,
+                           fit=CriticFit(updates=5), n_boot=50)
+        summary = measure_checkpoint(loaded, mc)["summary"]
+        assert set(summary["estimator"]) == set(ests)
+        covs[ests] = summary[summary["estimator"] == "hopg"]["ref_trace_cov"].iloc[0]
+    assert covs[("hopg",)] > 0
+    assert covs[("hopg",)] == pytest.approx(covs[("mc", "hopg")], rel=1e-9)
+
+
+def test_transition_unit_reports_the_policys_return_and_length(noisy):
+    """The transition bank keeps long episodes more often; the reported policy return and
+    episode length are those of i.i.d. episodes."""
+    from gradvar.critic_fit import CriticFit
+    from gradvar.measure import MeasureConfig, measure_checkpoint
+
+    loaded, bank, _ = noisy
+    mc = MeasureConfig(batch_sizes=(1,), draws=16, ref_episodes=3000, estimators=("mc",),
+                       unit="transitions", fit=CriticFit(updates=5), n_boot=50)
+    meta = measure_checkpoint(loaded, mc)["meta"]
+    returns = bank.returns().numpy()
+    se = returns.std() * np.sqrt(1 / len(returns) + 1 / 3000)
+    assert meta["bank_return_mean"] == pytest.approx(returns.mean(), abs=4 * se)
+    length_se = bank.lengths.double().std().item() * np.sqrt(1 / len(returns) + 1 / 3000)
+    assert meta["mean_episode_length"] == pytest.approx(bank.lengths.double().mean().item(),
+                                                        abs=4 * length_se)
