@@ -280,6 +280,7 @@ class Results:
                        "measurement": self.relative(m.path),
                        "critics": settings.get("critics"),
                        "setting": setting_label(settings, (m.config.get("runs") or [{}])[0]),
+                       "training": "",
                        "checkpoint_steps": c["checkpoint_steps"],
                        "budget_steps": budget or None,
                        "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
@@ -298,8 +299,26 @@ class Results:
                 # earlier versions read with today's rules
                 row.update(conclusions(c.get("learned"), c.get("oracle"), c,
                                        settings.get("unit", "episodes")))
-                rows.append(row)
-        return pd.DataFrame(rows)
+                rows.append((row, (m.config.get("runs") or [{}])[0]))
+        return pd.DataFrame([dict(row, training=label) for (row, _), label
+                             in zip(rows, _training_labels([(r["env"], r["agent"], cfg)
+                                                            for r, cfg in rows]))])
+
+
+def _training_labels(runs: list[tuple[str, str, dict[str, Any]]]) -> list[str]:
+    """For each (env, agent, run config): the training config fields in which it differs from
+    the other runs of its env and agent ("" where none differ), as in :meth:`Results.variants`;
+    the budget is pooled on by itself (``budget_steps``)."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for env, agent, cfg in runs:
+        groups.setdefault((env, agent), []).append(cfg)
+    differ = {}
+    for key, cfgs in groups.items():
+        names = sorted({k for c in cfgs for k in c} - _NOT_VARIANT - {"env", "agent", "steps"})
+        differ[key] = [k for k in names
+                       if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
+    return [", ".join(f"{k}={_short(cfg.get(k))}" for k in differ[(env, agent)])
+            for env, agent, cfg in runs]
 
 
 def setting_label(measure: dict[str, Any], run: dict[str, Any] | None = None) -> str:
@@ -312,8 +331,14 @@ def setting_label(measure: dict[str, Any], run: dict[str, Any] | None = None) ->
         q += f" {run.get('td_lambda', '?')}"
     elif q == "td-n":
         q += f" {run.get('td_n', '?')}"
-    return (f"{measure.get('unit', 'episodes')}, form {measure.get('form', 'q')}, Q {q}, "
-            f"{measure.get('oracle_rollouts', '?')} oracle rollouts")
+    label = (f"{measure.get('unit', 'episodes')}, form {measure.get('form', 'q')}, Q {q}, "
+             f"{measure.get('oracle_rollouts', '?')} oracle rollouts")
+    fit = measure.get("fit")
+    if measure.get("critics") == "fitted" and isinstance(fit, dict):
+        # the critics' fitting budget changes how well they learn, so what the ratio estimates
+        label += (f", critics fitted {fit.get('updates')} x {fit.get('episodes_per_update')} "
+                  f"episodes, lr {fit.get('lr')}")
+    return label
 
 
 def _short(value: Any) -> str:
@@ -547,14 +572,15 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
     one setting, with different results, is refused (ValueError naming the folders): which one
     to pool is the caller's choice.
     """
-    keys = ["env", "agent", "critics", "setting", "stage"]
+    keys = ["env", "agent", "training", "budget_steps", "critics", "setting", "stage"]
     cols = keys + ["seeds", "checkpoint_steps", "policy_return"] + [
         f"{which}_{what}" for which in ("learned", "oracle")
         for what in ("ratio", "ratio_lo", "ratio_hi", "seeds", "shpg_lower", "hopg_lower", "tie")]
     if verdicts.empty:
         return pd.DataFrame(columns=cols)
-    if "setting" not in verdicts:
-        verdicts = verdicts.assign(setting="")
+    for name, missing in (("setting", ""), ("training", ""), ("budget_steps", math.nan)):
+        if name not in verdicts:
+            verdicts = verdicts.assign(**{name: missing})
     ratios = ["learned_variance_ratio", "oracle_variance_ratio"]
     same = keys + ["seed", "checkpoint_steps"]
     for key, g in verdicts.groupby(same, sort=False, dropna=False):
@@ -592,7 +618,8 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
 def across_seeds_table(pooled: pd.DataFrame) -> pd.DataFrame:
     """:func:`across_seeds` as a readable table (ratios with their intervals over seeds)."""
     out = pd.DataFrame({
-        "env": pooled["env"], "agent": pooled["agent"], "critics": pooled["critics"],
+        "env": pooled["env"], "agent": pooled["agent"],
+        "training": [t or "–" for t in pooled["training"]], "critics": pooled["critics"],
         "measurement": pooled["setting"],
         "stage (of budget)": [f"{s:.0%}" if math.isfinite(s) else "–" for s in pooled["stage"]],
         "checkpoint (env steps)": pooled["checkpoint_steps"], "seeds": pooled["seeds"],

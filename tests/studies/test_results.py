@@ -218,3 +218,38 @@ def test_stored_verdicts_are_stated_with_todays_rules(tmp_path):
     assert row["sec33_claim_holds"] is None and row["sec33_explanation_holds"] is None
     assert "neither supported nor refuted" in row["statement"]
     assert "does not hold" not in row["statement"]
+
+
+def test_across_seeds_never_pools_two_training_configs_or_budgets():
+    def row(seed, learned, training="", budget=1000):
+        return {"env": "cleaner", "agent": "asym-ac", "critics": "fitted", "seed": seed,
+                "setting": "episodes", "training": training, "budget_steps": budget,
+                "stage": 0.5, "checkpoint_steps": budget // 2, "policy_return": 0.0,
+                "learned_variance_ratio": learned, "learned_lower_variance": "hopg",
+                "oracle_variance_ratio": 1.0, "oracle_lower_variance": "tie"}
+
+    verdicts = pd.DataFrame([row(1, 2.0), row(2, 2.2), row(3, 0.5, "actor_lr=0.003"),
+                             row(4, 0.4, budget=50_000)])
+    pooled = gr.across_seeds(verdicts)
+    assert sorted(pooled["seeds"]) == [1, 1, 2]
+    same = pooled[(pooled["training"] == "") & (pooled["budget_steps"] == 1000)]
+    assert same["learned_ratio"].iloc[0] == pytest.approx((2.0 * 2.2) ** 0.5)
+    assert "actor_lr=0.003" in gr.across_seeds_table(pooled)["training"].tolist()
+
+
+def test_training_labels_name_the_fields_in_which_runs_differ():
+    base = {"env": "cleaner", "agent": "asym-ac", "seed": 1, "steps": 1000, "actor_lr": 1e-3}
+    runs = [("cleaner", "asym-ac", base), ("cleaner", "asym-ac", base | {"seed": 2}),
+            ("cleaner", "asym-ac", base | {"actor_lr": 3e-3, "steps": 2000}),
+            ("cleaner", "sym-ac", base | {"agent": "sym-ac"})]
+    assert gr._training_labels(runs) == ["actor_lr=0.001", "actor_lr=0.001", "actor_lr=0.003",
+                                         ""]
+
+
+def test_setting_label_tells_critic_fitting_budgets_apart():
+    fitted = {"unit": "episodes", "critics": "fitted",
+              "fit": {"updates": 200, "episodes_per_update": 16, "lr": 1e-3}}
+    longer = fitted | {"fit": fitted["fit"] | {"updates": 800}}
+    assert "fitted 200 x 16 episodes" in gr.setting_label(fitted)
+    assert gr.setting_label(fitted) != gr.setting_label(longer)
+    assert "fitted" not in gr.setting_label(fitted | {"critics": "run"})
