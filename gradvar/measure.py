@@ -260,7 +260,8 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     ref_noise = None
     if mc.unit == "episodes":
         # its estimator's per-episode variance on the measurement bank, over ref_n
-        ref_noise = (ref_sink or sinks[(mc.ref_estimator, 1)]).trace_cov / ref_n
+        sink = ref_sink if ref_sink is not None else sinks[(mc.ref_estimator, 1)]
+        ref_noise = sink.trace_cov / ref_n
     elif mc.unit == "transitions":
         # g_ref = sum of ref_n episode gradients / the bank's steps, so tr Cov(g_ref) =
         # ref_n tr Sigma_episode / steps^2; per-transition variances would miss the correlation
