@@ -161,18 +161,9 @@ class Results:
 
     def variants(self) -> dict[Path, str]:
         """Run path -> variant label (module doc)."""
-        out: dict[Path, str] = {}
-        groups: dict[tuple[str, str], list[Run]] = {}
-        for r in self.runs:
-            groups.setdefault((r.env, r.agent), []).append(r)
-        for (_, agent), runs in groups.items():
-            keys = sorted({k for r in runs for k in r.config} - _NOT_VARIANT - {"env", "agent"})
-            differ = [k for k in keys
-                      if len({json.dumps(r.config.get(k), sort_keys=True) for r in runs}) > 1]
-            for r in runs:
-                extra = ", ".join(f"{k}={_short(r.config.get(k))}" for k in differ)
-                out[r.path] = f"{agent} ({extra})" if extra else agent
-        return out
+        labels = _differing_fields([(r.env, r.agent, r.config) for r in self.runs])
+        return {r.path: f"{r.agent} ({extra})" if extra else r.agent
+                for r, extra in zip(self.runs, labels)}
 
     def _run_columns(self, run: Run, variants: dict[Path, str]) -> dict[str, Any]:
         return {"env": run.env, "agent": run.agent, "seed": run.seed,
@@ -268,19 +259,19 @@ class Results:
 
     def verdicts(self) -> pd.DataFrame:
         """One row per measured checkpoint: the verdict with learned and with oracle critics."""
-        rows = []
+        rows, run_configs = [], []
         for m in self.measurements:
             # the training stage is a checkpoint's env steps over the run's budget: the largest
             # in the measured checkpoints' configs, since a run extended with --resume --steps
             # records the larger budget only in its later checkpoints
             budget = max((r.get("steps") or 0 for r in m.config.get("runs", [])), default=0)
             settings = m.config.get("measure", {})
+            run_config = (m.config.get("runs") or [{}])[0]
             for c in m.verdict.get("checkpoints", []):
                 row = {"env": m.env, "agent": m.agent, "seed": m.seed,
                        "measurement": self.relative(m.path),
                        "critics": settings.get("critics"),
-                       "setting": setting_label(settings, (m.config.get("runs") or [{}])[0]),
-                       "training": "",
+                       "setting": setting_label(settings, run_config),
                        "checkpoint_steps": c["checkpoint_steps"],
                        "budget_steps": budget or None,
                        "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
@@ -299,22 +290,27 @@ class Results:
                 # earlier versions read with today's rules
                 row.update(conclusions(c.get("learned"), c.get("oracle"), c,
                                        settings.get("unit", "episodes")))
-                rows.append((row, (m.config.get("runs") or [{}])[0]))
-        return pd.DataFrame([dict(row, training=label) for (row, _), label
-                             in zip(rows, _training_labels([(r["env"], r["agent"], cfg)
-                                                            for r, cfg in rows]))])
+                rows.append(row)
+                run_configs.append(run_config)
+        frame = pd.DataFrame(rows)
+        if rows:  # the budget is pooled on by itself (budget_steps)
+            frame["training"] = _differing_fields(
+                [(r["env"], r["agent"], cfg) for r, cfg in zip(rows, run_configs)],
+                ignore={"steps"})
+        return frame
 
 
-def _training_labels(runs: list[tuple[str, str, dict[str, Any]]]) -> list[str]:
-    """For each (env, agent, run config): the training config fields in which it differs from
-    the other runs of its env and agent ("" where none differ), as in :meth:`Results.variants`;
-    the budget is pooled on by itself (``budget_steps``)."""
+def _differing_fields(runs: list[tuple[str, str, dict[str, Any]]],
+                      ignore: set[str] | frozenset[str] = frozenset()) -> list[str]:
+    """For each (env, agent, run config): "key=value, ..." of the config fields in which the
+    runs of its env and agent differ ("" where none do), leaving out ``_NOT_VARIANT`` and
+    ``ignore``."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for env, agent, cfg in runs:
         groups.setdefault((env, agent), []).append(cfg)
     differ = {}
     for key, cfgs in groups.items():
-        names = sorted({k for c in cfgs for k in c} - _NOT_VARIANT - {"env", "agent", "steps"})
+        names = sorted({k for c in cfgs for k in c} - _NOT_VARIANT - {"env", "agent"} - ignore)
         differ[key] = [k for k in names
                        if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
     return [", ".join(f"{k}={_short(cfg.get(k))}" for k in differ[(env, agent)])

@@ -242,8 +242,8 @@ def test_training_labels_name_the_fields_in_which_runs_differ():
     runs = [("cleaner", "asym-ac", base), ("cleaner", "asym-ac", base | {"seed": 2}),
             ("cleaner", "asym-ac", base | {"actor_lr": 3e-3, "steps": 2000}),
             ("cleaner", "sym-ac", base | {"agent": "sym-ac"})]
-    assert gr._training_labels(runs) == ["actor_lr=0.001", "actor_lr=0.001", "actor_lr=0.003",
-                                         ""]
+    assert gr._differing_fields(runs, ignore={"steps"}) == [
+        "actor_lr=0.001", "actor_lr=0.001", "actor_lr=0.003", ""]
 
 
 def test_setting_label_tells_critic_fitting_budgets_apart():
