@@ -256,7 +256,7 @@ def test_ids_and_seeds_are_deterministic_distinct_and_stable_as_the_grid_grows(t
     assert not {j.id for j in jobs} & {j.id for j in expand(changed)}
     paper, out, executor = load_spec(ROOT / "sweeps" / "paper.toml")
     grid = expand(paper)
-    assert len(grid) == 240 and len({j.seed for j in grid}) == 240 and not any(j.error for j in grid)
+    assert len(grid) == 360 and len({j.seed for j in grid}) == 360 and not any(j.error for j in grid)
     assert out == Path("runs/paper") and executor == {"kind": "local"}
 
 
