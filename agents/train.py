@@ -193,7 +193,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     _check_out_dir(out, resume, force)
     if cfg.log_gradients and not hooks:
         raise ValueError("log_gradients needs the gradient logger of `gradvar train` "
-                         "(gradvar.training_log.GradientLogger) passed as a hook")
+                         "(gradvar.measure.training_log.GradientLogger) passed as a hook")
     latest = out / "checkpoints" / "latest.pt"
     resuming = resume and latest.exists()
     data = ckpt.load(latest) if resuming else None

@@ -31,7 +31,7 @@ import torch
 from agents.config import resolve
 from agents.rollout import sample_episodes
 from agents.train import build_agent, make_env
-from gradvar.gradients import (
+from gradvar.measure.gradients import (
     default_chunk,
     mean_gradient,
     naive_per_episode_gradients,

@@ -23,8 +23,8 @@ import torch
 from agents.config import resolve
 from agents.rollout import sample_episodes
 from agents.train import build_agent, make_env
-from gradvar.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
-from gradvar.stats import StreamingEstimates
+from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
+from gradvar.measure.stats import StreamingEstimates
 
 SIZES = (1, 2, 4, 8, 16)
 E = 10

@@ -15,8 +15,8 @@ import envs
 from agents.config import AGENTS, ConfigError, parse_override, resolve
 from gradvar.measure import MeasureError
 from gradvar.report import ReportError
-from gradvar.results import ResultsError
-from gradvar.studies import StudyError
+from gradvar.report.results import ResultsError
+from gradvar.report.studies import StudyError
 from gradvar.sweep import SweepError
 
 
@@ -66,7 +66,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg = resolve(args.env, args.agent, overrides, args.config, reference=args.reference)
     if args.log_gradients_every is not None and not cfg.log_gradients:
         raise ConfigError("--log-gradients-every needs --log-gradients")
-    from gradvar.training_log import training_hooks
+    from gradvar.measure.training_log import training_hooks
 
     out = agents.train(cfg, args.out, resume=args.resume, force=args.force,
                        hooks=training_hooks(cfg))
@@ -86,7 +86,7 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def _add_measure(sub: argparse._SubParsersAction) -> None:
-    from gradvar.estimators import ESTIMATORS
+    from gradvar.measure.estimators import ESTIMATORS
 
     p = sub.add_parser("measure", help="measure HOPG vs SHPG gradient estimates",
                        description="Measure every estimator's minibatch gradients on frozen "
@@ -123,7 +123,7 @@ def _measure(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from gradvar.measure import check_out, checkpoint_paths, defaults_for, measure
-    from gradvar.table import print_table
+    from gradvar.report.table import print_table
 
     import torch
 
@@ -197,7 +197,7 @@ def _sweep_shorthand(argv: list[str]) -> list[str]:
 
 
 def _add_sweep(sub: argparse._SubParsersAction) -> None:
-    from gradvar.executors import EXECUTORS, SUBMITIT_CLUSTERS
+    from gradvar.sweep.executors import EXECUTORS, SUBMITIT_CLUSTERS
 
     p = sub.add_parser("sweep", help="run a grid of training (and measurement) jobs",
                        description=_SWEEP_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -261,7 +261,7 @@ def _sweep_run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from gradvar import sweep
-    from gradvar.executors import ExecutorOptions
+    from gradvar.sweep.executors import ExecutorOptions
 
     flags = {"envs": args.envs and list(args.envs), "agents": args.agents and list(args.agents),
              "seeds": args.seeds, "steps": args.steps, "root_seed": args.root_seed,
@@ -367,7 +367,7 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
 
 
 def _study(args: argparse.Namespace) -> int:
-    from gradvar import studies
+    from gradvar.report import studies
 
     if args.action == "list":
         for study in studies.list_studies():

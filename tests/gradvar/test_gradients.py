@@ -1,4 +1,4 @@
-"""Tests for gradvar.gradients: the batched per-episode engine against the naive loop.
+"""Tests for gradvar.measure.gradients: the batched per-episode engine against the naive loop.
 
 Tiny networks (GRU 16, embeddings 8, one head layer of 32); banks mix episode lengths
 (including T = 1) by concatenating batches sampled under different episode caps, so the
@@ -16,7 +16,7 @@ import torch
 from agents.config import resolve
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.train import build_agent, make_env
-from gradvar.gradients import (
+from gradvar.measure.gradients import (
     actor_params,
     default_chunk,
     mean_gradient,
@@ -27,7 +27,7 @@ from gradvar.gradients import (
     per_episode_gradients,
     unflatten,
 )
-from gradvar.stats import StreamingEstimates
+from gradvar.measure.stats import StreamingEstimates
 
 TINY = dict(hidden_size=16, embed_size=8, head_sizes=(32,), ais_hidden=16)
 TOL = 1e-5

@@ -1,4 +1,4 @@
-"""Oracle critics (gradvar.oracle) against exact answers.
+"""Oracle critics (gradvar.measure.oracle) against exact answers.
 
 (a) a tiny tiger-like POMDP with a 3-step cap, where Qtilde(s, h_t, a_t) and Vtilde(s, h_t) of the
     frozen GRU policy are computed exactly by enumerating every future (states, observations,
@@ -20,7 +20,7 @@ import agents
 import envs
 from agents.config import resolve
 from agents.train import build_agent
-from gradvar.oracle import OracleValues, oracle_values
+from gradvar.measure.oracle import OracleValues, oracle_values
 
 TIGER = """\
 discount: 0.9

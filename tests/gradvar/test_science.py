@@ -9,10 +9,10 @@ import torch
 import envs
 from agents import LoadedAgent, build_agent
 from agents.config import resolve
-from gradvar.estimators import WeightInputs, weights
-from gradvar.gradients import actor_params, per_episode_gradients, minibatch_estimates
-from gradvar.oracle import oracle_values
-from gradvar.stats import StreamingEstimates
+from gradvar.measure.estimators import WeightInputs, weights
+from gradvar.measure.gradients import actor_params, per_episode_gradients, minibatch_estimates
+from gradvar.measure.oracle import oracle_values
+from gradvar.measure.stats import StreamingEstimates
 
 H = 3  # episode cap of the enumerated problems
 GAMMA = 0.9
@@ -229,7 +229,7 @@ def test_minibatch_variance_scales_as_one_over_m(noisy):
 def test_transition_bank_with_the_real_sampler_keeps_episodes_in_proportion_to_length(noisy):
     """With the real sampler (whose env stream is seeded like the bank's), kept episodes have
     lengths distributed as L p(L) / E[L]: the stub-pool test cannot see a shared stream."""
-    from gradvar.measure import _transition_bank
+    from gradvar.measure.run import _transition_bank
 
     loaded, bank, _ = noisy
     lengths = bank.lengths.numpy()
@@ -244,7 +244,7 @@ def test_transition_bank_with_the_real_sampler_keeps_episodes_in_proportion_to_l
 def test_reference_noise_is_measured_when_its_estimator_is_not_asked_for(noisy, tmp_path):
     """tr Cov(g_ref) comes from the reference estimator's per-episode variance, streamed even
     when that estimator is left out of --estimators (it was 0 then)."""
-    from gradvar.critic_fit import CriticFit
+    from gradvar.measure.critic_fit import CriticFit
     from gradvar.measure import MeasureConfig, measure_checkpoint
 
     loaded, _, _ = noisy
@@ -262,7 +262,7 @@ def test_reference_noise_is_measured_when_its_estimator_is_not_asked_for(noisy, 
 def test_transition_unit_reports_the_policys_return_and_length(noisy):
     """The transition bank keeps long episodes more often; the reported policy return and
     episode length are those of i.i.d. episodes."""
-    from gradvar.critic_fit import CriticFit
+    from gradvar.measure.critic_fit import CriticFit
     from gradvar.measure import MeasureConfig, measure_checkpoint
 
     loaded, bank, _ = noisy

@@ -1,4 +1,4 @@
-"""Tests for gradvar.stats against closed forms on synthetic gradients.
+"""Tests for gradvar.measure.stats against closed forms on synthetic gradients.
 
 Notation: G is the true gradient, Sigma the per-episode covariance, an M-episode
 minibatch estimate has covariance Sigma / M, B = tr Sigma / |G|^2 (noise scale).
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from gradvar.stats import (
+from gradvar.measure.stats import (
     StreamingEstimates,
     bootstrap_ci,
     cosine,

@@ -1,4 +1,4 @@
-"""`gradvar train --log-gradients`: the per-update HOPG/SHPG log (gradvar.training_log).
+"""`gradvar train --log-gradients`: the per-update HOPG/SHPG log (gradvar.measure.training_log).
 
 Pins: one row per update through the real CLI, the reference columns exactly every K updates,
 the logged norms and cosines against a plain-autograd recomputation from checkpoints, that the
@@ -22,8 +22,8 @@ from agents.config import resolve
 from agents.train import build_agent, make_env
 from agents.rollout import sample_episodes
 from gradvar.cli import main
-from gradvar.stats import cosine
-from gradvar.training_log import COLUMNS, GradientLogger, reference_gradient, update_gradients
+from gradvar.measure.stats import cosine
+from gradvar.measure.training_log import COLUMNS, GradientLogger, reference_gradient, update_gradients
 
 torch.set_num_threads(1)
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from gradvar.measure import _transition_bank
+from gradvar.measure.run import _transition_bank
 
 
 class Pool:

@@ -1,4 +1,4 @@
-"""The Sec. 3.3 rules of the verdict (gradvar.verdict.sec33) and the sentence each case gets.
+"""The Sec. 3.3 rules of the verdict (gradvar.measure.verdict.sec33) and the sentence each case gets.
 
 Pins: a non-significant or undetermined learned comparison leaves the claim open (it is not a
 negative finding); the explanation is judged only where the claim holds, fails when exact
@@ -8,7 +8,7 @@ favours SHPG (which exact critics forbid).
 
 import pytest
 
-from gradvar.verdict import _SEC33, sec33
+from gradvar.measure.verdict import _SEC33, sec33
 
 SIDES = ("shpg", "hopg", "tie", "undetermined", None)
 

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from agents.train import package_version
-from gradvar import studies
+from gradvar.report import studies
 from gradvar.cli import main
 
 CHROMIUM = Path("/usr/bin/chromium")

@@ -1,4 +1,4 @@
-"""gradvar.results: finding runs, measurements and sweep datasets; the derived tables."""
+"""gradvar.report.results: finding runs, measurements and sweep datasets; the derived tables."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 import envs
 from agents.checkpoint import atomic_write_parquet
-from gradvar import results as gr
+from gradvar.report import results as gr
 
 
 def test_discovery_finds_nested_runs_and_measurements(results_dir, layout):

@@ -18,7 +18,7 @@ import papermill as pm
 import pytest
 from papermill.exceptions import PapermillExecutionError
 
-from gradvar import studies
+from gradvar.report import studies
 from gradvar.cli import main
 
 

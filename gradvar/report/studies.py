@@ -21,9 +21,9 @@ from typing import Any, Callable, Iterable
 import pandas as pd
 
 from agents.checkpoint import atomic_write_text
-from gradvar import results as gr
+from gradvar.report import results as gr
 
-STUDIES_DIR = Path(__file__).resolve().parent.parent / "studies"
+STUDIES_DIR = Path(__file__).resolve().parents[2] / "studies"
 KERNEL = "python3"
 #: Parameters :func:`run_study` sets itself.
 RESERVED = ("results_dir", "output_dir")
@@ -180,7 +180,7 @@ def open_study(name: str, results_dir: str | Path, envs: str | Iterable[str] = "
                agents: str | Iterable[str] = "", **params: Any) -> gr.Results:
     """The results a study reads, filtered to ``envs`` and ``agents`` ("": all).
 
-    Raises :class:`gradvar.results.ResultsError` with a message naming what the folder holds
+    Raises :class:`gradvar.report.results.ResultsError` with a message naming what the folder holds
     when it has nothing for this study (or, for gradient_variance, lacks the ``checkpoints`` or
     ``estimators`` asked for): the CLI calls it before starting papermill, and each notebook
     calls it in its first cell. ``params`` are the study's other parameters; only those that

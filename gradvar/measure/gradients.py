@@ -24,7 +24,7 @@ that already hold gamma^t and the estimator's psi_t. They share the score functi
   one ordinary backward per estimator (plus the two half-bank means, for the split-half cosine).
 * :func:`minibatch_estimates` streams the per-episode gradients, in bank order, into disjoint
   episode-mean minibatch draws for every M and hands them to per-(estimator, M) sinks such as
-  :class:`gradvar.stats.StreamingEstimates`, without storing the draws.
+  :class:`gradvar.measure.stats.StreamingEstimates`, without storing the draws.
 * :func:`naive_per_episode_gradients` is the slow reference: a Python loop over episodes and
   estimators with ``torch.autograd.grad`` through ``agent.log_probs`` (packed ``nn.GRU``).
 
@@ -554,7 +554,7 @@ class MeanGradient(NamedTuple):
 
     def split_half_cosines(self) -> list[float]:
         """cos(half1[e], half2[e]) per estimator (``measurement.md`` flags < 0.99)."""
-        from gradvar.stats import split_half_cosine
+        from gradvar.measure.stats import split_half_cosine
 
         return [split_half_cosine(a, b) for a, b in zip(self.half1, self.half2)]
 
@@ -667,7 +667,7 @@ def minibatch_means(grad_chunks: Iterable[torch.Tensor],
 
 
 class Sink(Protocol):
-    """Takes a chunk of draws (k, P), like :class:`gradvar.stats.StreamingEstimates`."""
+    """Takes a chunk of draws (k, P), like :class:`gradvar.measure.stats.StreamingEstimates`."""
 
     def add(self, draws: torch.Tensor) -> None: ...
 
@@ -693,7 +693,7 @@ def minibatch_estimates(grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequen
             ``per_episode_gradients(agent, bank, weights)``.
         batch_sizes: the minibatch sizes M (episodes per draw).
         sinks: ``{(estimator, M): sink}``; a sink has ``add(draws (k, P))`` (like
-            :class:`gradvar.stats.StreamingEstimates`) or is a callable taking the draws. Keys
+            :class:`gradvar.measure.stats.StreamingEstimates`) or is a callable taking the draws. Keys
             may cover any subset of estimators x ``batch_sizes``; draws without a sink are
             not computed at all (an M with no sink costs nothing).
         estimators: names of the E rows (``estimators[e]`` is row e); default: 0 .. E - 1.

@@ -34,13 +34,13 @@ from agents.checkpoint import atomic_write_parquet, atomic_write_text
 from agents.critics import Critic
 from agents.rollout import EpisodeBatch
 from agents.train import package_version
-from gradvar.critic_fit import CriticFit, fit_critics
-from gradvar.estimators import (AUXILIARY, ESTIMATORS, UNBIASED, WeightInputs, needed_critics,
+from gradvar.measure.critic_fit import CriticFit, fit_critics
+from gradvar.measure.estimators import (AUXILIARY, ESTIMATORS, UNBIASED, WeightInputs, needed_critics,
                                 needs_oracle, weights)
-from gradvar.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
-from gradvar.oracle import oracle_values
-from gradvar.stats import StreamingEstimates, bootstrap_ci, paired_difference, ratio_of_means
-from gradvar.verdict import verdict
+from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
+from gradvar.measure.oracle import oracle_values
+from gradvar.measure.stats import StreamingEstimates, bootstrap_ci, paired_difference, ratio_of_means
+from gradvar.measure.verdict import verdict
 
 UNITS = ("episodes", "transitions")
 
@@ -65,7 +65,7 @@ class MeasureConfig:
     """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula; one step from each
     of as many episodes, so that draws stay independent)."""
     estimators: tuple[str, ...] = ESTIMATORS
-    """Estimators to measure (see gradvar.estimators)."""
+    """Estimators to measure (see gradvar.measure.estimators)."""
     form: str = "q"
     """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
     q_estimator: str | None = "td0"

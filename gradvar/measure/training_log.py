@@ -12,11 +12,11 @@
 One of the two critics is the agent's, the other its shadow critic (so ``shadow_critic`` is
 required); both use the agent's own Q estimator and advantage form (:func:`agents.a2c.advantages`
 with the run's config) and the critics' values before their own steps, as the update does. The
-gradients are over the actor's parameters only (``gradvar.gradients.actor_params``: the actor
+gradients are over the actor's parameters only (``gradvar.measure.gradients.actor_params``: the actor
 encoder, shared with the critic under AIS, and the policy head).
 
 Sign: logged vectors are ascent directions, grad_theta of mean_i sum_t w_t log pi, i.e. MINUS the
-loss gradient, the convention of :func:`gradvar.gradients.mean_gradient`, so that the cosines to
+loss gradient, the convention of :func:`gradvar.measure.gradients.mean_gradient`, so that the cosines to
 the Monte-Carlo reference below are positive for an estimate that points uphill. Norms and
 ``cos_hopg_shpg`` do not depend on the sign.
 
@@ -72,9 +72,9 @@ from agents.config import ConfigError, TrainConfig
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
 from agents.train import make_env
-from gradvar.estimators import WeightInputs, weights
-from gradvar.gradients import _actor_requires_grad, _unique_actor_parameters, mean_gradient
-from gradvar.stats import cosine
+from gradvar.measure.estimators import WeightInputs, weights
+from gradvar.measure.gradients import _actor_requires_grad, _unique_actor_parameters, mean_gradient
+from gradvar.measure.stats import cosine
 
 __all__ = ["COLUMNS", "FILE_NAME", "GradientLogger", "reference_gradient", "reference_seed",
            "update_gradients"]
@@ -97,7 +97,7 @@ def update_gradients(agent: Agent, batch: EpisodeBatch, cfg: TrainConfig
     """``{"hopg": g_H, "shpg": g_S}``: flat (P,) ascent directions of the update's actor loss.
 
     g = grad_theta mean_i sum_t gamma^t A_t log pi(a_t | h_t) over the actor parameters
-    (:func:`gradvar.gradients.actor_params` order), with A from the V(h) critic for HOPG and the
+    (:func:`gradvar.measure.gradients.actor_params` order), with A from the V(h) critic for HOPG and the
     V(h, s) critic for SHPG, computed like :func:`agents.a2c.update` computes the agent's (same
     Q estimator, float32, values of the online critics). One forward pass of the actor, one
     backward per estimate through ``torch.autograd.grad``: no ``.grad`` is touched.

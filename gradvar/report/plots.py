@@ -1,4 +1,4 @@
-"""The study figures (matplotlib + seaborn), drawn from the tidy tables of :mod:`gradvar.results`.
+"""The study figures (matplotlib + seaborn), drawn from the tidy tables of :mod:`gradvar.report.results`.
 
 Every function returns one :class:`matplotlib.figure.Figure` with labelled axes and units; the
 style (:func:`setup`) uses a white grid, large fonts and colour-blind-safe colours with line
@@ -322,7 +322,7 @@ def critic_errors(errors: pd.DataFrame) -> Figure:
 
 def critic_losses(curves: pd.DataFrame) -> Figure:
     """The critics' TD losses during training per env and variant, mean over seeds (curves of
-    :func:`gradvar.results.seed_curves` by env, variant, critic and role): the agent's critic
+    :func:`gradvar.report.results.seed_curves` by env, variant, critic and role): the agent's critic
     solid, the shadow critic dashed."""
     groups = sorted(curves.groupby(["env", "variant"]).groups)
     fig, axes = _grid(len(groups), 3)

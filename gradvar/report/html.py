@@ -5,7 +5,7 @@ execution time of each study, the verdict table, a table of contents and, collap
 of every run and measurement used), then each study's text, tables and figures with the code
 hidden. Figures are inline PNG, styles inline, and no script is loaded, so it opens from disk
 with no server and no network. Studies not yet executed (or executed with other parameters,
-with ``force``) are run first through :func:`gradvar.studies.run_study`.
+with ``force``) are run first through :func:`gradvar.report.studies.run_study`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ import pandas as pd
 
 from agents.checkpoint import atomic_write_text
 from agents.train import package_version
-from gradvar import results as gr
-from gradvar import studies as st
+from gradvar.report import results as gr
+from gradvar.report import studies as st
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 TEMPLATE = "gradvar_report"

@@ -28,10 +28,10 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
-from gradvar.stats import log_t_interval, t_half_width
+from gradvar.measure.stats import log_t_interval, t_half_width
 from gradvar.sweep import env_label, load_dataset
-from gradvar.training_log import FILE_NAME as GRADIENTS_FILE
-from gradvar.verdict import conclusions
+from gradvar.measure.training_log import FILE_NAME as GRADIENTS_FILE
+from gradvar.measure.verdict import conclusions
 
 #: Config fields that do not change what a run learns: never part of a variant label.
 _NOT_VARIANT = {"seed", "threads", "tensorboard", "package_version", "checkpoint_every",
@@ -644,7 +644,7 @@ def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
     """The verdicts of :meth:`Results.verdicts` as a readable table: one row per measured
     checkpoint, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and the lower-variance
     side, with learned and with oracle critics, and whether Sec. 3.3's claim and its explanation
-    hold (:func:`gradvar.verdict.sec33`; "–": open)."""
+    hold (:func:`gradvar.measure.verdict.sec33`; "–": open)."""
     cols = ["env", "agent", "seed", "checkpoint (env steps)", "critics",
             "learned: Var[SHPG]/Var[HOPG]", "learned: lower variance",
             "oracle: Var[SHPG]/Var[HOPG]", "oracle: lower variance", "Sec. 3.3 claim holds",

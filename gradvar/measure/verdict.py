@@ -14,7 +14,7 @@ from typing import Any
 
 import pandas as pd
 
-from gradvar.stats import paired_difference, paired_ratio
+from gradvar.measure.stats import paired_difference, paired_ratio
 
 
 def _side(lo: float, hi: float, null: float) -> str:
@@ -92,7 +92,7 @@ def conclusions(learned: dict[str, Any] | None, oracle: dict[str, Any] | None,
     """Sec. 3.3's flags (:func:`sec33`) and the plain-language statement of two comparisons.
 
     A function of what ``verdict.json`` stores, so that results read later are stated with
-    today's rules (``gradvar.results`` re-derives them).
+    today's rules (``gradvar.report.results`` re-derives them).
     """
     lines = []
     if meta.get("ref_bank_too_small"):

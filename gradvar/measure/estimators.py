@@ -44,7 +44,7 @@ class WeightInputs:
     values: dict[str, torch.Tensor]
     """Learned critic values (B, T+1) by kind: h, hs, s."""
     oracle: object | None = None
-    """``gradvar.oracle.OracleValues`` of the bank, for the oracle estimators."""
+    """``gradvar.measure.oracle.OracleValues`` of the bank, for the oracle estimators."""
     q_estimator: str = "td0"
     td_n: int = 5
     td_lambda: float = 0.7
@@ -73,7 +73,7 @@ def _learned(inputs: WeightInputs, kind: str, form: str) -> torch.Tensor:
 def _oracle(inputs: WeightInputs, which: str, form: str) -> torch.Tensor:
     o = inputs.oracle
     if o is None:
-        raise ValueError("oracle estimators need oracle values (gradvar.oracle.oracle_values)")
+        raise ValueError("oracle estimators need oracle values (gradvar.measure.oracle.oracle_values)")
     if which == "state":
         return o.q_state - o.v_state if form == "advantage" else o.q_state
     return o.q_hist - o.v_hist if form == "advantage" else o.q_hist

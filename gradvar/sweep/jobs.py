@@ -1,0 +1,242 @@
+"""One job's folder: the manifest, the job lock, attempt logs, and :func:`run_job`, which every
+executor calls (train, measure, write the dataset rows)."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import socket
+import time
+import traceback
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator
+
+
+from agents.checkpoint import atomic_write_text
+from agents.config import TrainConfig
+from agents.train import package_version
+from gradvar.sweep.dataset import _drop_foreign_parts, _write_parts
+from gradvar.sweep.spec import Job, MeasureSpec, SweepError, SweepSpec, expand
+
+
+MANIFEST = "manifest.json"
+
+
+
+MANIFEST_FORMAT = "gradvar-sweep"
+
+
+
+_ERROR_LINES = 40
+
+
+
+def job_dir(sweep_dir: str | os.PathLike, job_id: str) -> Path:
+    return Path(sweep_dir) / "jobs" / job_id
+
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+
+def read_manifest(sweep_dir: str | os.PathLike) -> dict[str, Any]:
+    """The manifest of a sweep folder (raises :class:`SweepError` where there is none)."""
+    path = Path(sweep_dir) / MANIFEST
+    if not path.is_file():
+        raise SweepError(f"{sweep_dir} holds no sweep ({MANIFEST} not found)")
+    data = json.loads(path.read_text())
+    if data.get("format") != MANIFEST_FORMAT:
+        raise SweepError(f"{path} is not a gradvar sweep manifest")
+    return data
+
+
+
+def manifest_jobs(sweep_dir: str | os.PathLike) -> list[Job]:
+    return [Job.from_dict(j) for j in read_manifest(sweep_dir)["jobs"]]
+
+
+
+def prepare(spec: SweepSpec, sweep_dir: str | os.PathLike, force: bool = False) -> list[Job]:
+    """Expand ``spec`` into ``sweep_dir``: write the manifest and each job's folder.
+
+    A folder whose manifest holds another spec is refused unless ``force``; then the manifest is
+    replaced and dataset files of jobs the new spec lacks are removed (their run folders stay),
+    so the dataset always holds exactly the manifest's jobs.
+    """
+    out = Path(sweep_dir).resolve()
+    path = out / MANIFEST
+    old = read_manifest(out) if path.exists() else None
+    if old is not None and old["spec_digest"] == spec.digest():
+        # the configs as resolved when the sweep began, so that a rerun resumes what it started
+        # even if the shipped per-env defaults have changed since
+        jobs = [Job.from_dict(j) for j in old["jobs"]]
+    else:
+        if old is not None and not force:
+            new = spec.to_dict()
+            differ = sorted(k for k in new if old["spec"].get(k) != new[k])
+            raise SweepError(f"{out} holds a sweep of another spec (differs in: "
+                             f"{', '.join(differ)}); choose another --out, or pass --force to "
+                             "replace its manifest (jobs both specs share are kept)")
+        jobs = expand(spec)
+        if old is not None:
+            _drop_foreign_parts(out, {j.id for j in jobs})
+        atomic_write_text(path, json.dumps({
+            "format": MANIFEST_FORMAT, "version": 1, "spec": spec.to_dict(),
+            "spec_digest": spec.digest(), "package_version": package_version(),
+            "created": _now(), "jobs": [j.to_dict() for j in jobs]}, indent=2))
+    for job in jobs:
+        jdir = job_dir(out, job.id)
+        jdir.mkdir(parents=True, exist_ok=True)
+        if not (jdir / "job.json").exists():
+            atomic_write_text(jdir / "job.json", json.dumps(job.to_dict(), indent=2))
+        if job.error and not (jdir / "error.txt").exists():
+            atomic_write_text(jdir / "error.txt", job.error + "\n")
+    return jobs
+
+
+
+def _try_flock(fd: int, wait_s: float) -> bool:
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+
+
+
+@contextlib.contextmanager
+def job_lock(jdir: Path, wait_s: float = 2.0) -> Iterator[bool]:
+    """Hold the job's exclusive lock inside the block; yields False if another process has it.
+
+    It waits up to ``wait_s`` because :func:`is_running` takes the lock for an instant to probe.
+    """
+    jdir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(jdir / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        yield _try_flock(fd, wait_s)
+    finally:
+        os.close(fd)  # closing the last descriptor releases the flock
+
+
+
+def is_running(jdir: Path) -> bool:
+    """Whether some process holds the job's lock now."""
+    if not (jdir / "lock").exists():
+        return False
+    fd = os.open(jdir / "lock", os.O_RDWR)
+    try:
+        return not _try_flock(fd, 0.0)
+    finally:
+        os.close(fd)
+
+
+
+def _log_attempt(jdir: Path, event: str, **extra: Any) -> None:
+    line = json.dumps({"event": event, "time": _now(), "host": socket.gethostname(),
+                       "pid": os.getpid(), **extra})
+    with open(jdir / "attempts.jsonl", "a") as fh:
+        fh.write(line + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+
+def attempts(jdir: Path) -> list[dict[str, Any]]:
+    """The start and end events of a job's attempts, oldest first."""
+    path = jdir / "attempts.jsonl"
+    if not path.exists():
+        return []
+    # a kill can cut the last line short; such a line says nothing
+    out = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):
+            out.append(json.loads(line))
+    return out
+
+
+
+def error_text(err: BaseException) -> str:
+    """``Type: message``, a blank line, then the traceback's tail."""
+    lines = "".join(traceback.format_exception(type(err), err, err.__traceback__)).splitlines()
+    first = f"{type(err).__name__}: {err}".splitlines()[0] if str(err) else type(err).__name__
+    return first + "\n\n" + "\n".join(lines[-_ERROR_LINES:]) + "\n"
+
+
+
+def record_failure(sweep_dir: str | os.PathLike, job: Job, text: str) -> None:
+    """Mark a job failed from outside it (e.g. its worker process died), unless it finished."""
+    jdir = job_dir(sweep_dir, job.id)
+    if not (jdir / "DONE").exists() and not is_running(jdir):
+        atomic_write_text(jdir / "error.txt", text)
+
+
+
+def _outcome(job: Job, outcome: str, start: float, error: str | None = None) -> dict[str, Any]:
+    return {"id": job.id, "outcome": outcome, "error": error,
+            "seconds": time.perf_counter() - start}
+
+
+
+def run_job(sweep_dir: str | os.PathLike, job: dict[str, Any] | Job) -> dict[str, Any]:
+    """Run one job to completion in this process: train (resuming), measure, write its rows.
+
+    The entry point of every executor. It never raises for a failing job: the error goes to the
+    job's error.txt and the returned outcome (``{"id", "outcome", "error", "seconds"}`` with
+    outcome ``done``, ``skipped`` (already done), ``busy`` (another process runs it) or
+    ``failed``), so that one failure never stops the other jobs.
+    """
+    job = job if isinstance(job, Job) else Job.from_dict(job)
+    start = time.perf_counter()
+    jdir = job_dir(sweep_dir, job.id)
+    with job_lock(jdir) as held:
+        if not held:
+            return _outcome(job, "busy", start)
+        if (jdir / "DONE").exists():
+            return _outcome(job, "skipped", start)
+        if job.config is None:
+            atomic_write_text(jdir / "error.txt", f"{job.error}\n")
+            return _outcome(job, "failed", start, job.error)
+        (jdir / "error.txt").unlink(missing_ok=True)
+        _log_attempt(jdir, "start")
+        try:
+            _train_and_measure(Path(sweep_dir), job, jdir)
+        except Exception as err:  # any failure of this job is its own: report it, go on
+            text = error_text(err)
+            atomic_write_text(jdir / "error.txt", text)
+            _log_attempt(jdir, "failed", error=text.splitlines()[0])
+            return _outcome(job, "failed", start, text.splitlines()[0])
+        atomic_write_text(jdir / "DONE", json.dumps({"finished": _now(), "id": job.id}))
+        _log_attempt(jdir, "finished")
+    return _outcome(job, "done", start)
+
+
+
+def _train_and_measure(out: Path, job: Job, jdir: Path) -> None:
+    import agents
+    from gradvar.measure import checkpoint_paths, measure
+    from gradvar.measure.training_log import training_hooks
+
+    cfg = TrainConfig.from_dict(job.config)
+    run = agents.train(cfg, jdir / "run", resume=True, progress=False,
+                       hooks=training_hooks(cfg))
+    measured = {}
+    if job.measure is not None:
+        spec = MeasureSpec.from_dict(job.measure)
+        mc = spec.config(job.env, job.measure_seed)
+        for token in spec.checkpoints:
+            mdir = jdir / "measure" / token
+            # verdict.json is written last: present means this checkpoint's results are whole
+            if not (mdir / "verdict.json").exists():
+                measure(checkpoint_paths(run, token), mc, mdir, force=True,
+                        extra_config={"sweep_job": job.id})
+            measured[token] = mdir
+    _write_parts(out, job, run, measured)
