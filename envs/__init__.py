@@ -15,6 +15,7 @@ import gymnasium as gym
 from envs.carflag import CarFlagCore
 from envs.cleaner import CleanerCore
 from envs.core import BatchedCore, BatchedEnv, SingleEnv
+from envs.errors import GradvarError
 from envs.generators import heavenhell, shopping
 from envs.pomdp_file import PomdpFormatError, load_pomdp
 from envs.tabular import TabularCore, TabularModel
@@ -22,13 +23,13 @@ from envs.tabular import TabularCore, TabularModel
 __all__ = [
     "make", "make_batched", "names", "load_pomdp", "heavenhell", "shopping", "TabularModel",
     "PomdpFormatError", "SingleEnv", "BatchedEnv", "BatchedCore", "UnknownEnvError",
-    "GYM_IDS", "family", "OPTIMAL_RETURNS", "optimal_return",
+    "GYM_IDS", "family", "OPTIMAL_RETURNS", "optimal_return", "GradvarError",
 ]
 
 _DEFAULT = "default"
 
 
-class UnknownEnvError(ValueError):
+class UnknownEnvError(ValueError, GradvarError):
     """An env name that is neither built in nor a path to a ``.pomdp`` file."""
 
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from envs.errors import GradvarError
 from envs.tabular import ROW_SUM_TOL, RewardTable, TabularModel
 
 _PREAMBLE = ("discount", "values", "states", "actions", "observations")
@@ -49,7 +50,7 @@ _TOKEN = re.compile(r"""
 _INTEGER = re.compile(r"\d+")
 
 
-class PomdpFormatError(ValueError):
+class PomdpFormatError(ValueError, GradvarError):
     """An unreadable ``.pomdp`` file; the message names the file, the line and the problem."""
 
     def __init__(self, source: str, line: int, problem: str):
