@@ -3,7 +3,9 @@
 Public API: :func:`make`, :func:`make_batched`, :func:`names`, :func:`load_pomdp`, and the
 generators :func:`heavenhell` and :func:`shopping`. The facts about each built-in env (gymnasium
 id, cap, optimal return, ...) live in one registry, :data:`REGISTRY` (see :mod:`envs.registry`).
-Importing the package registers every built-in env with gymnasium under ``gradvar/<Name>-v0``.
+Importing the package registers every built-in env with gymnasium under ``gradvar/<Name>-v0``:
+``gymnasium.make`` gives the single env in a ``TimeLimit`` of the env's cap (none for Cleaner,
+whose 200-step end is built in), and ``gymnasium.make_vec(id, num_envs=N)`` the batched env.
 """
 
 from __future__ import annotations
@@ -65,10 +67,35 @@ def make_batched(name: str, num_envs: int, seed: int | None = None, *, belief: b
     return BatchedEnv(core, max_steps=limit, seed=seed)
 
 
+def _gym_env(name: str, max_steps: int | None = None, **kwargs: Any) -> SingleEnv:
+    """The entry point of ``gymnasium.make``: the single env with no step limit of its own.
+
+    gymnasium wraps it in a ``TimeLimit`` of the registered cap (or of ``max_episode_steps``), so
+    an inner cap would cut longer limits short; ``max_steps`` still sets one where asked for.
+    """
+    return make(name, max_steps=max_steps, **kwargs)
+
+
+def _gym_vector_env(name: str, num_envs: int, max_episode_steps: int | None = None,
+                    **kwargs: Any) -> BatchedEnv:
+    """The entry point of ``gymnasium.make_vec``: :class:`BatchedEnv` itself, not a wrapper.
+
+    gymnasium passes the registered cap as ``max_episode_steps`` unless the caller gave one; -1
+    means no limit, as it does for ``gymnasium.make``.
+    """
+    if "max_steps" in kwargs:
+        raise ValueError("gymnasium.make_vec takes the step limit as max_episode_steps "
+                         "(an integer >= 1, None or -1 for no limit), not max_steps")
+    limit = None if max_episode_steps == -1 else max_episode_steps
+    return make_batched(name, num_envs, max_steps=limit, **kwargs)
+
+
 def _register() -> None:
-    for name, gym_id in GYM_IDS.items():
-        if gym_id not in gym.registry:
-            gym.register(id=gym_id, entry_point=make, kwargs={"name": name})
+    for entry in REGISTRY.values():
+        if entry.gym_id not in gym.registry:
+            gym.register(id=entry.gym_id, entry_point=_gym_env,
+                         vector_entry_point=_gym_vector_env,
+                         max_episode_steps=entry.max_episode_steps, kwargs={"name": entry.name})
 
 
 _register()

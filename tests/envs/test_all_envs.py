@@ -1,6 +1,8 @@
 """Checks every env must pass, run over all built-in names plus a loaded ``.pomdp`` file.
 
-- the gymnasium checker (belief off and on) and ``gymnasium.make`` of every registered id;
+- the gymnasium checker (belief off and on) on ``envs.make`` and on ``gymnasium.make`` of every
+  registered id, whose TimeLimit truncates at the registered cap, and ``gymnasium.make_vec``,
+  which gives the batched env;
 - ``info["state"]`` in ``state_space`` and, with ``belief=True``, a proper belief over
   ``belief_support(state)`` that gives the true state positive probability, at reset and every
   step (terminal steps and the batched ``final_*`` entries included);
@@ -182,7 +184,10 @@ def test_gymnasium_make(name):
     assert env.observation_space == direct.observation_space
     assert env.action_space == direct.action_space
     assert env.unwrapped.state_space == direct.state_space
-    assert env.unwrapped.max_steps == direct.max_steps
+    # The cap is gymnasium's TimeLimit, registered from the registry; the env has none inside.
+    assert env.spec.max_episode_steps == direct.max_steps == envs.REGISTRY[name].max_episode_steps
+    assert env.unwrapped.max_steps is None
+    assert isinstance(env, gym.wrappers.TimeLimit) == (direct.max_steps is not None)
     # The same seed and actions give the same steps as envs.make.
     obs, info = env.reset(seed=4)
     obs2, info2 = direct.reset(seed=4)
@@ -204,6 +209,84 @@ def test_gymnasium_make(name):
     assert "belief" in info
     truncated = [limited.step(SAFE_ACTION)[3] for _ in range(3)]
     assert truncated == [False, False, True]
+
+
+@pytest.mark.filterwarnings("ignore:.*is different from the unwrapped version")
+@pytest.mark.parametrize("belief", [False, True], ids=["belief_off", "belief_on"])
+@pytest.mark.parametrize("name", BUILTIN)
+def test_gymnasium_make_passes_the_env_checker(name, belief):
+    # The whole stack gymnasium.make builds (TimeLimit included), not just the unwrapped env.
+    env = gym.make(envs.GYM_IDS[name], belief=belief)
+    check_env(env, skip_render_check=True)
+    assert ("belief" in env.reset(seed=0)[1]) == belief
+
+
+#: An action that keeps each capped env going forever: HH's N stops at the junction, Shopping's
+#: query, Car-Flag's zero force leaves the car at rest.
+IDLE_ACTION = {"heavenhell-3": 0, "heavenhell-4": 0, "shopping-5": 0, "shopping-6": 0,
+               "car-flag": 3}
+
+
+@pytest.mark.parametrize("name", sorted(IDLE_ACTION))
+def test_gymnasium_time_limit_truncates_at_the_registered_cap(name):
+    cap = envs.REGISTRY[name].max_episode_steps
+    assert cap == 1000
+    for limit, kwargs in [(cap, {}), (7, {"max_episode_steps": 7})]:
+        env = gym.make(envs.GYM_IDS[name], **kwargs)
+        env.reset(seed=0)
+        flags = [env.step(IDLE_ACTION[name])[2:4] for _ in range(limit)]
+        assert flags[-1] == (False, True), (name, limit)
+        assert set(flags[:-1]) == {(False, False)}, (name, limit)
+    if name == "heavenhell-3":  # a longer limit is not cut short by a cap inside the env
+        env = gym.make(envs.GYM_IDS[name], max_episode_steps=cap + 5)
+        env.reset(seed=0)
+        assert [env.step(0)[3] for _ in range(cap + 5)] == [False] * (cap + 4) + [True]
+
+
+def test_gymnasium_make_cleaner_has_no_cap_and_ends_at_its_horizon():
+    env = gym.make("gradvar/Cleaner-v0")
+    assert env.spec.max_episode_steps is None
+    assert not any(isinstance(layer, gym.wrappers.TimeLimit)
+                   for layer in (env, env.env, env.env.env))
+    env.reset(seed=0)
+    horizon = envs.REGISTRY["cleaner"].horizon
+    flags = [env.step(0)[2:4] for _ in range(horizon)]
+    assert flags[-1] == (True, False) and set(flags[:-1]) == {(False, False)}
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_gymnasium_make_vec_gives_the_batched_env(name):
+    gym_id = envs.GYM_IDS[name]
+    vec = gym.make_vec(gym_id, num_envs=8)
+    assert type(vec) is envs.BatchedEnv  # the numpy-batched env, not a SyncVectorEnv of copies
+    assert vec.num_envs == vec.core.num_envs == 8
+    assert vec.max_steps == envs.REGISTRY[name].max_episode_steps
+    assert vec.spec.id == gym_id
+    direct = envs.make_batched(name, 8)
+    assert vec.single_observation_space == direct.single_observation_space
+    assert vec.single_action_space == direct.single_action_space
+    # The same seed and actions step it exactly as envs.make_batched does.
+    obs, info = vec.reset(seed=3)
+    obs2, info2 = direct.reset(seed=3)
+    np.testing.assert_array_equal(obs, obs2)
+    np.testing.assert_array_equal(info["state"], info2["state"])
+    assert obs.shape[0] == info["state"].shape[0] == 8
+    assert_same(record(vec, random_actions(vec, 30, seed=0)),
+                record(direct, random_actions(direct, 30, seed=0)))
+
+
+def test_gymnasium_make_vec_passes_limits_and_options():
+    vec = gym.make_vec("gradvar/Shopping-5-v0", num_envs=8, max_episode_steps=5, belief=True)
+    _, info = vec.reset(seed=0)
+    assert info["belief"].shape == (8, 625)
+    truncated = [vec.step(np.zeros(8, dtype=np.int64))[3].all() for _ in range(5)]
+    assert truncated == [False] * 4 + [True]
+    assert gym.make_vec("gradvar/Shopping-5-v0", num_envs=2, max_episode_steps=-1).max_steps is None
+    assert gym.make_vec("gradvar/Cleaner-v0", num_envs=2, time_in_state=True).max_steps is None
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        gym.make_vec("gradvar/Shopping-5-v0", num_envs=2, max_steps=5)
+    with pytest.raises(ValueError, match="bad option.*colour"):
+        gym.make_vec("gradvar/Shopping-5-v0", num_envs=2, colour=3)
 
 
 # --- hidden state and belief ------------------------------------------------------------------
