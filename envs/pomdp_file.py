@@ -16,13 +16,19 @@ comment; a statement runs until the next statement keyword followed by ``:``)::
 An index is an integer, a declared name, or ``*`` (all). Entries apply in file order and later
 ones overwrite earlier ones. ``T: a : s reset`` marks (s, a) as ending the episode and sets the row
 to the start distribution; as in the reference parser the mark stays even if a later entry
-rewrites that row. Rows of T and O must sum to 1 (checked on the final model); a missing ``start``
-means uniform; ``values: cost`` is rejected.
+rewrites that row. A missing ``start`` means uniform; ``values: cost`` is rejected.
+
+The start distribution and the rows of T and O (checked on the final model) must sum to 1. Files of
+the public POMDP collections print probabilities to about six decimals, so their sums are off by up
+to some 1e-5: a sum within :data:`ROUNDING_TOL` (1e-4) of 1 is renormalised to 1, with a
+:class:`PomdpRoundingWarning` naming the line; a sum further off is refused.
 """
 
 from __future__ import annotations
 
 import re
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,6 +54,16 @@ _TOKEN = re.compile(r"""
   | (?P<bad>\S+)
 """, re.VERBOSE)
 _INTEGER = re.compile(r"\d+")
+
+#: How far from 1 the start distribution or a row of T or O in a file may sum and still load,
+#: renormalised: six printed decimals round each entry by up to 5e-7, so a row of up to 200 nonzero
+#: entries stays within it. Sums within ROW_SUM_TOL of 1 (the model's own check) are kept as
+#: written, so every file that loaded before loads to the same numbers.
+ROUNDING_TOL = 1e-4
+
+
+class PomdpRoundingWarning(UserWarning):
+    """Probabilities of a ``.pomdp`` file summed to 1 only within ROUNDING_TOL; renormalised."""
 
 
 class PomdpFormatError(ValueError, GradvarError):
@@ -245,11 +261,38 @@ class _Parser:
         self.start: np.ndarray | None = None
         self.structure_started = False
         self.entries_seen = False
+        #: (line, what was renormalised), warned about once the whole file is known to load.
+        self.renormalised: list[tuple[int, str]] = []
 
     # --- token helpers ----------------------------------------------------------------------
 
     def error(self, line: int, problem: str) -> PomdpFormatError:
         return PomdpFormatError(self.source, line, problem)
+
+    def check_sums(self, sums: np.ndarray, what: str, lines: np.ndarray,
+                   describe: Callable[[tuple[int, ...]], str]) -> np.ndarray:
+        """Which of the probability ``sums`` need renormalising; raises for any beyond tolerance.
+
+        ``lines`` gives each sum's line (0: never written, reported at the last line),
+        ``describe(index)`` names the row, e.g. "row of T for action 'a' state 's'", and ``what``
+        the rows in the plural. Rows to renormalise are noted for the warning: the first of them
+        and how many more there are.
+        """
+        off = np.abs(sums - 1.0)
+        last_line = self.tokens[-2].line if len(self.tokens) > 1 else 1
+        bad = np.argwhere(off > ROUNDING_TOL)
+        if bad.size:
+            index = tuple(bad[0])
+            raise self.error(int(lines[index]) or last_line,
+                             f"{describe(index)} sums to {sums[index]:.9g}, not 1")
+        fix = off > ROW_SUM_TOL
+        found = np.argwhere(fix)
+        if found.size:
+            index = tuple(found[0])
+            more = f", as were {len(found) - 1} more {what}" if len(found) > 1 else ""
+            note = f"{describe(index)} sums to {sums[index]:.9g}; renormalised to 1{more}"
+            self.renormalised.append((int(lines[index]) or last_line, note))
+        return fix
 
     def peek(self, offset: int = 0) -> _Token:
         return self.tokens[min(self.pos + offset, len(self.tokens) - 1)]
@@ -435,8 +478,10 @@ class _Parser:
             self.start[self.index("state", values[0])] = 1.0
         else:
             start = self.numbers(values, S, "the start distribution", key.line, probabilities=True)
-            if abs(start.sum() - 1.0) > ROW_SUM_TOL:
-                raise self.error(key.line, f"start distribution sums to {start.sum():.9g}, not 1")
+            total = start.sum()
+            if self.check_sums(np.array([total]), "", np.array([key.line]),
+                               lambda _: "start distribution")[0]:
+                start /= total
             self.start = start
 
     def structure(self, key: _Token) -> None:
@@ -531,24 +576,25 @@ class _Parser:
 
     def build(self) -> TabularModel:
         S = self.counts["state"]
-        # A row no entry ever wrote is reported at the file's last line with content.
-        last_line = self.tokens[-2].line if len(self.tokens) > 1 else 1
         triplets, T_lines = self.T.finish()
+        # One (A, S) table of row sums, so that one warning covers the rounded rows of all actions.
+        T_sums = np.stack([np.bincount(rows, weights=vals, minlength=S)
+                           for rows, _, vals in triplets])
+        fix = self.check_sums(T_sums, "rows of T", T_lines,
+                              lambda i: f"row of T for action {self.label('action', i[0])} "
+                                        f"state {self.label('state', i[1])}")
         for a, (rows, _, vals) in enumerate(triplets):
-            sums = np.bincount(rows, weights=vals, minlength=S)
-            bad = np.flatnonzero(np.abs(sums - 1.0) > ROW_SUM_TOL)
-            if bad.size:
-                s = bad[0]
-                raise self.error(T_lines[a, s] or last_line,
-                                 f"row of T for action {self.label('action', a)} state "
-                                 f"{self.label('state', s)} sums to {sums[s]:.9g}, not 1")
-        sums = self.O.sum(axis=-1)
-        bad = np.argwhere(np.abs(sums - 1.0) > ROW_SUM_TOL)
-        if bad.size:
-            a, s = bad[0]
-            raise self.error(self.O_lines[a, s] or last_line,
-                             f"row of O for action {self.label('action', a)} next state "
-                             f"{self.label('state', s)} sums to {sums[a, s]:.9g}, not 1")
+            # Rows kept as written are divided by exactly 1.0, which changes no bit.
+            vals /= np.where(fix[a], T_sums[a], 1.0)[rows]
+        O_sums = self.O.sum(axis=-1)
+        fix = self.check_sums(O_sums, "rows of O", self.O_lines,
+                              lambda i: f"row of O for action {self.label('action', i[0])} "
+                                        f"next state {self.label('state', i[1])}")
+        self.O[fix] /= O_sums[fix][:, None]
+        # Only now is the file known to load, so no warning precedes an error.
+        for line, what in self.renormalised:
+            warnings.warn(f"{self.source}, line {line}: {what} (a sum within {ROUNDING_TOL:g} of 1 "
+                          f"is taken for rounded probabilities)", PomdpRoundingWarning)
         T = [sp.csr_matrix((vals, (rows, cols)), shape=(S, S)) for rows, cols, vals in triplets]
         return TabularModel(
             T, self.O, self.R.finish(),

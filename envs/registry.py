@@ -11,9 +11,10 @@ Per-agent training defaults are not env facts; they live in ``agents/configs/<en
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 

@@ -27,7 +27,10 @@ import scipy.sparse as sp
 
 from envs.core import BatchedCore
 
-#: Tolerance on the sums of probability rows (T rows, O rows, start).
+#: Tolerance on the sums of probability rows (T rows, O rows, start). It stays this tight: a model
+#: built in code sums to 1 up to float rounding, so a larger error is a bug. Only the ``.pomdp``
+#: reader accepts the looser sums of probabilities printed to six decimals, and it renormalises
+#: them before they reach the model (``envs.pomdp_file.ROUNDING_TOL``).
 ROW_SUM_TOL = 1e-6
 #: The largest dense reward table ``RewardTable.dense`` agrees to build (entries).
 MAX_DENSE_REWARD_ENTRIES = 2**26

@@ -1,15 +1,20 @@
-"""The ``.pomdp`` reader: the reference files (spec check 1), every grammar form, and its errors."""
+"""The ``.pomdp`` reader: the reference files (spec check 1), every grammar form, its errors, and
+the renormalising of probabilities rounded to six decimals."""
 
 from __future__ import annotations
 
+import warnings
 from functools import cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from envs.pomdp_file import PomdpFormatError, load_pomdp, parse_pomdp
-from envs.tabular import TabularModel
+import envs
+from envs import pomdp_file
+from envs.pomdp_file import (ROUNDING_TOL, PomdpFormatError, PomdpRoundingWarning, load_pomdp,
+                             parse_pomdp)
+from envs.tabular import ROW_SUM_TOL, TabularModel
 
 REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "pomdps"
 
@@ -290,3 +295,133 @@ def test_multiline_matrix_error_points_at_the_bad_value():
     text = HEADER + "O: * uniform\nT: go\n1 0 0\n0 1 0\n0 0 x\n"
     with pytest.raises(PomdpFormatError, match=r"line 11: expected a number, found 'x'"):
         parse_pomdp(text)
+
+
+# --- probabilities rounded to six decimals ------------------------------------------------------
+
+#: Tiger with a third, uninformative observation, written the way the public collections print
+#: probabilities: to six decimals, so the start, a T row and O rows sum to 1 only within ~1e-5.
+ROUNDED_TIGER = """\
+discount: 0.95
+values: reward
+states: tiger-left tiger-right
+actions: listen open-left open-right
+observations: obs-left obs-right obs-none
+start: 0.500005 0.5
+T: listen identity
+T: listen : tiger-left
+0.999993 0.000012
+T: open-left : * reset
+T: open-right : * reset
+O: listen
+0.85 0.15 0.0
+0.15 0.85 0.0
+O: open-left
+0.333333 0.333333 0.333334
+0.333334 0.333334 0.333333
+O: open-right : * : obs-left 0.333334
+O: open-right : * : obs-right 0.333334
+O: open-right : * : obs-none 0.333334
+R: listen : * : * : * -1
+R: open-left : tiger-left : * : * -100
+R: open-left : tiger-right : * : * 10
+R: open-right : tiger-left : * : * 10
+R: open-right : tiger-right : * : * -100
+"""
+#: The lines of ROUNDED_TIGER that the warnings must name.
+START_LINE, T_ROW_LINE, O_ROW_LINE, O_ENTRY_LINE = 6, 8, 15, 20
+
+
+def rounding_warnings(record) -> list[str]:
+    return [str(w.message) for w in record if issubclass(w.category, PomdpRoundingWarning)]
+
+
+def test_rounded_probabilities_are_renormalised_with_a_warning_naming_the_line(tmp_path):
+    path = write(tmp_path, ROUNDED_TIGER, "tiger6.pomdp")
+    with pytest.warns(PomdpRoundingWarning) as record:
+        model = load_pomdp(path)
+    messages = rounding_warnings(record)
+    assert len(messages) == 3  # start, T, O: one warning each
+    start, T_row, O_row = messages
+    assert start.startswith(f"tiger6.pomdp, line {START_LINE}: start distribution sums to "
+                            f"1.000005; renormalised to 1")
+    assert T_row.startswith(f"tiger6.pomdp, line {T_ROW_LINE}: row of T for action 'listen' "
+                            f"state 'tiger-left' sums to 1.000005; renormalised to 1")
+    # Three O rows are off (open-left's second, both of open-right's): the first is named.
+    assert O_row.startswith(f"tiger6.pomdp, line {O_ROW_LINE}: row of O for action 'open-left' "
+                            f"next state 'tiger-right' sums to 1.000001; renormalised to 1, as "
+                            f"were 2 more rows of O")
+    assert all("\n" not in m and "0.0001" in m for m in messages)
+
+    # Renormalised means divided by the row's sum: the ratios are the file's.
+    np.testing.assert_allclose(model.start, np.array([0.500005, 0.5]) / 1.000005, rtol=1e-15)
+    np.testing.assert_allclose(model.transition(0, 0), np.array([0.999993, 0.000012]) / 1.000005,
+                               rtol=1e-15)
+    np.testing.assert_allclose(model.observation(1, 1), np.array([0.333334, 0.333334, 0.333333])
+                               / 1.000001, rtol=1e-15)
+    np.testing.assert_allclose(model.observation(2, 0), np.full(3, 1 / 3), rtol=1e-15)
+    # The reset rows hold the renormalised start, and every row now sums to 1 tightly.
+    np.testing.assert_array_equal(model.transition(0, 1), model.start)
+    assert abs(model.start.sum() - 1.0) < 1e-12
+    for a in range(model.num_actions):
+        np.testing.assert_allclose(model.dense_transitions()[a].sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(model.O.sum(axis=-1), 1.0, atol=1e-12)
+    # Rows already within the model's tolerance are kept exactly as written.
+    np.testing.assert_array_equal(model.observation(0, 0), [0.85, 0.15, 0.0])
+    np.testing.assert_array_equal(model.observation(1, 0), [0.333333, 0.333333, 0.333334])
+
+
+def test_a_rounded_file_runs_as_an_env(tmp_path):
+    path = write(tmp_path, ROUNDED_TIGER, "tiger6.pomdp")
+    with pytest.warns(PomdpRoundingWarning):
+        env = envs.make(str(path), belief=True)
+    _, info = env.reset(seed=0)
+    assert info["belief"].sum() == pytest.approx(1.0, abs=1e-12)
+
+
+def test_files_that_sum_to_one_load_without_a_warning(tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parse_pomdp(ROUNDED_TIGER.replace("0.500005", "0.5").replace("0.999993", "0.999988")
+                    .replace("0.333334\n0.333334 0.333334 0.333333", "0.333334\n"
+                             "0.333334 0.333333 0.333333")
+                    .replace("O: open-right : * : obs-left 0.333334", "O: open-right uniform")
+                    .replace("O: open-right : * : obs-right 0.333334\n", "")
+                    .replace("O: open-right : * : obs-none 0.333334\n", ""))
+        if REFERENCE.is_dir():
+            for name in ("tiger", "4x3", "heavenhell_3"):
+                reference.__wrapped__(name)
+
+
+@pytest.mark.parametrize("old, new, line, problem", [
+    ("start: 0.500005 0.5", "start: 0.5002 0.5", START_LINE,
+     "start distribution sums to 1.0002, not 1"),
+    ("start: 0.500005 0.5", "start: 0.4998 0.5", START_LINE,
+     "start distribution sums to 0.9998, not 1"),
+    ("0.999993 0.000012", "0.999993 0.000212", T_ROW_LINE,
+     "row of T for action 'listen' state 'tiger-left' sums to 1.000205, not 1"),
+    ("0.333334 0.333334 0.333333", "0.333434 0.333334 0.333333", O_ROW_LINE,
+     "row of O for action 'open-left' next state 'tiger-right' sums to 1.000101, not 1"),
+    ("obs-none 0.333334", "obs-none 0.333434", O_ENTRY_LINE,
+     "row of O for action 'open-right' next state 'tiger-left' sums to 1.000102, not 1"),
+])
+def test_sums_beyond_the_tolerance_are_still_refused_without_a_warning(tmp_path, old, new, line,
+                                                                      problem):
+    assert ROUNDED_TIGER.count(old) == 1
+    path = write(tmp_path, ROUNDED_TIGER.replace(old, new), "tiger6.pomdp")
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        with pytest.raises(PomdpFormatError) as caught:
+            load_pomdp(path)
+    assert str(caught.value) == f"tiger6.pomdp, line {line}: {problem}"
+    assert caught.value.line == line
+    # The other rounded rows would load, but a refused file warns about none of them.
+    assert rounding_warnings(record) == []
+
+
+def test_the_tolerance_is_documented_and_looser_than_the_models():
+    assert ROUNDING_TOL == 1e-4 and ROW_SUM_TOL == 1e-6
+    assert "ROUNDING_TOL" in pomdp_file.__doc__ and "1e-4" in pomdp_file.__doc__
+    # The model itself keeps the tight check: it is not handed unnormalised rows.
+    with pytest.raises(ValueError, match="start must be a probability vector"):
+        TabularModel([np.eye(2)], np.ones((1, 2, 1)), np.zeros((1, 2, 2, 1)), [0.500005, 0.5])
