@@ -7,48 +7,21 @@ RNG state travel as JSON strings), so loading never unpickles code.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
-import pandas as pd
 import torch
+
+# atomic_write_text and atomic_write_parquet were defined here before gradvar 0.3
+from envs.errors import GradvarError
+from agents.io import atomic_write, atomic_write_parquet, atomic_write_text  # noqa: F401
 
 FORMAT = "gradvar-checkpoint"
 FORMAT_VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ValueError, GradvarError):
     """A checkpoint that is missing, corrupt, or not a gradvar checkpoint."""
-
-
-def atomic_write(path: Path, write: Any) -> None:
-    """Write through ``write(tmp_path)`` to a temporary file, then rename it over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    def write(tmp: str) -> None:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-    atomic_write(path, write)
-
-
-def atomic_write_parquet(path: Path, frame: pd.DataFrame) -> None:
-    atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
 
 
 def save(path: Path, payload: dict[str, Any]) -> None:

@@ -10,13 +10,19 @@ import dataclasses
 import json
 from dataclasses import dataclass, fields
 from importlib import resources
-from typing import Any
+from typing import Any, Literal, get_args
 
-AGENTS = ("sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais")
-Q_ESTIMATORS = ("td0", "mc", "td-n", "td-lambda")
+from envs.errors import GradvarError
+
+AgentName = Literal["sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais"]
+"""sym-ac: critic V(h); asym-ac: V(h, s); state-ac: V(s); the -ais ones add an AIS predictor."""
+AGENTS: tuple[AgentName, ...] = get_args(AgentName)
+QEstimator = Literal["td0", "mc", "td-n", "td-lambda"]
+"""How Q(h_t, a_t) is estimated from rewards and critic values (see :mod:`agents.returns`)."""
+Q_ESTIMATORS: tuple[QEstimator, ...] = get_args(QEstimator)
 
 
-class ConfigError(ValueError):
+class ConfigError(ValueError, GradvarError):
     """A config value or key that is not valid."""
 
 
@@ -26,7 +32,7 @@ class TrainConfig:
 
     env: str = "heavenhell-3"
     """Env name (see ``envs.names()``) or path to a ``.pomdp`` file."""
-    agent: str = "asym-ac"
+    agent: AgentName = "asym-ac"
     """One of sym-ac (V(h)), asym-ac (V(h,s)), state-ac (V(s)), asym-ac-ais, sym-ac-ais."""
     steps: int = 200_000
     """Training budget in env steps (the run stops at the first update that reaches it)."""
@@ -37,7 +43,7 @@ class TrainConfig:
     """Training discount (logged returns are undiscounted)."""
     episodes_per_update: int = 16
     """Whole on-policy episodes per update, sampled in parallel (the reference used 1)."""
-    q_estimator: str = "td0"
+    q_estimator: QEstimator = "td0"
     """Q estimator for targets and advantages: td0, mc, td-n or td-lambda."""
     td_n: int = 5
     """n of the td-n estimator."""
@@ -241,5 +247,5 @@ def resolve(env: str, agent: str, overrides: dict[str, Any] | None = None,
     return cfg.reference_quirks() if reference else cfg
 
 
-__all__ = ["TrainConfig", "ConfigError", "AGENTS", "Q_ESTIMATORS", "resolve", "env_defaults",
+__all__ = ["TrainConfig", "ConfigError", "AGENTS", "AgentName", "Q_ESTIMATORS", "QEstimator", "resolve", "env_defaults",
            "parse_override"]

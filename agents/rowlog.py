@@ -19,6 +19,7 @@ from typing import Any
 import pandas as pd
 
 from agents import checkpoint as ckpt
+from agents.io import atomic_write_parquet
 
 __all__ = ["WRITE_SECONDS", "RowLog"]
 
@@ -56,7 +57,7 @@ class RowLog:
         if not (force or now >= self._next_write) or not self.tail:
             return
         frame = self.frame()
-        ckpt.atomic_write_parquet(path, frame)
+        atomic_write_parquet(path, frame)
         self.written, self.tail = frame, []
         self._next_write = now + WRITE_SECONDS
 

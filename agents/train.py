@@ -17,7 +17,6 @@ import json
 import sys
 import time
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -25,28 +24,23 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from envs.errors import GradvarError
 import envs
 from agents import checkpoint as ckpt
 from agents.a2c import Learner, update
 from agents.agent import Agent
 from agents.config import TrainConfig
+from agents.io import atomic_write_text, package_version, source_commit
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
 
 
-class RunExistsError(RuntimeError):
+class RunExistsError(RuntimeError, GradvarError):
     """The output directory already holds a run that this call would overwrite."""
 
 
-def package_version() -> str:
-    try:
-        return metadata.version("gradvar")
-    except metadata.PackageNotFoundError:
-        return "0+unknown"
-
-
 class TrainHook(Protocol):
-    """Something that observes every update (e.g. gradvar's gradient logger)."""
+    """Something that observes every update (e.g. a gradient logger)."""
 
     def before_update(self, learner: Learner, batch: EpisodeBatch, update: int,
                       env_steps: int) -> None:
@@ -122,7 +116,7 @@ class Counters:
     milestones_done: list[int] = field(default_factory=list)
 
 
-def _payload(cfg: TrainConfig, learner: Learner, gen: torch.Generator, env, counters: Counters,
+def checkpoint_payload(cfg: TrainConfig, learner: Learner, gen: torch.Generator, env, counters: Counters,
              ) -> dict[str, Any]:
     return {
         "config": json.dumps(cfg.to_dict()),
@@ -192,8 +186,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     out = Path(out_dir)
     _check_out_dir(out, resume, force)
     if cfg.log_gradients and not hooks:
-        raise ValueError("log_gradients needs the gradient logger of `gradvar train` "
-                         "(gradvar.measure.training_log.GradientLogger) passed as a hook")
+        raise ValueError("log_gradients needs a gradient-logging hook passed as hooks= "
+                         "(`gradvar train` passes one)")
     latest = out / "checkpoints" / "latest.pt"
     resuming = resume and latest.exists()
     data = ckpt.load(latest) if resuming else None
@@ -235,8 +229,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
             stale.unlink(missing_ok=True)
 
     def write_config() -> None:
-        ckpt.atomic_write_text(out / "config.json", json.dumps(
-            {**cfg.to_dict(), "package_version": package_version()}, indent=2))
+        atomic_write_text(out / "config.json", json.dumps(
+            {**cfg.to_dict(), "package_version": package_version(),
+             "source_commit": source_commit()}, indent=2))
 
     if not extending:
         write_config()
@@ -256,7 +251,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         for hook in hooks:
             hook.write(out, final)
             states.update(hook.state())
-        ckpt.save(latest, {**_payload(cfg, learner, gen, env, counters), **log.state(), **states})
+        ckpt.save(latest, {**checkpoint_payload(cfg, learner, gen, env, counters), **log.state(), **states})
 
     def keep_milestones(final: bool) -> None:
         for m in milestone_steps:
@@ -264,7 +259,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
             if due and m not in counters.milestones_done:
                 counters.milestones_done.append(m)
                 ckpt.save(out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
-                          _payload(cfg, learner, gen, env, counters))
+                          checkpoint_payload(cfg, learner, gen, env, counters))
 
     def eval_row(scheduled: bool = True) -> dict[str, Any]:
         row = {"kind": "eval", "env_steps": counters.env_steps, "update": counters.update,
@@ -333,7 +328,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     summary = {"env_steps": counters.env_steps, "updates": counters.update,
                "final_eval_return_greedy": final["eval_return_greedy"],
                "final_eval_return_sampled": final["eval_return_sampled"]}
-    ckpt.atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
+    atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
     return out
 
 

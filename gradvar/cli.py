@@ -12,12 +12,10 @@ from pathlib import Path
 
 import agents
 import envs
-from agents.config import AGENTS, ConfigError, parse_override, resolve
-from gradvar.measure import MeasureError
-from gradvar.report import ReportError
-from gradvar.report.results import ResultsError
-from gradvar.report.studies import StudyError
-from gradvar.sweep import SweepError
+from agents.config import AGENTS, Q_ESTIMATORS, ConfigError, parse_override, resolve
+from gradvar.choices import (CHECKPOINT_WORDS, CRITIC_SOURCES, FORMS, UNITS, split_ints,
+                             split_list)
+from envs.errors import GradvarError
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -76,13 +74,9 @@ def _train(args: argparse.Namespace) -> int:
 
 def _ints(text: str) -> tuple[int, ...]:
     try:
-        return tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
-
-
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(x.strip() for x in text.split(",") if x.strip())
+        return split_ints(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _add_measure(sub: argparse._SubParsersAction) -> None:
@@ -97,19 +91,20 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run", type=Path, help="a run directory of `gradvar train`")
     p.add_argument("--checkpoint", type=Path, help="one checkpoint file")
     p.add_argument("--checkpoints", default="final",
-                   help="with --run: start, early, mid, final or env steps, comma-separated")
+                   help=f"with --run: {', '.join(CHECKPOINT_WORDS)} or env steps, "
+                        "comma-separated")
     p.add_argument("--out", type=Path, help="results directory (default results/measure-<env>)")
     p.add_argument("--batch-sizes", type=_ints, help="minibatch sizes, e.g. 1,2,4,8,16")
     p.add_argument("--draws", type=int, help="minibatch draws at the largest size")
     p.add_argument("--ref-episodes", type=int, help="episodes of the reference bank")
     p.add_argument("--ref-estimator", help="unbiased estimator for g_ref (mc, hopg-oracle, ...)")
-    p.add_argument("--unit", choices=("episodes", "transitions"), help="minibatch unit")
-    p.add_argument("--estimators", type=_names, help=f"subset of {', '.join(ESTIMATORS)}")
-    p.add_argument("--form", choices=("q", "advantage"), help="psi: Q (paper) or advantage (A2C)")
-    p.add_argument("--q-estimator", choices=("td0", "mc", "td-n", "td-lambda", "run"),
+    p.add_argument("--unit", choices=UNITS, help="minibatch unit")
+    p.add_argument("--estimators", type=split_list, help=f"subset of {', '.join(ESTIMATORS)}")
+    p.add_argument("--form", choices=FORMS, help="psi: Q (paper) or advantage (A2C)")
+    p.add_argument("--q-estimator", choices=(*Q_ESTIMATORS, "run"),
                    help="Q estimator of the learned critics' weights (default td0, the "
-                        "spec's r + gamma V; run: the run's own)")
-    p.add_argument("--critics", choices=("fitted", "run"),
+                        "one-step target r + gamma V; run: the run's own)")
+    p.add_argument("--critics", choices=CRITIC_SOURCES,
                    help="fresh critics with equal budgets (default) or the run's own")
     p.add_argument("--fit-updates", type=int, help="gradient steps of each fitted critic")
     p.add_argument("--oracle-rollouts", type=int, help="MC rollouts per oracle value")
@@ -207,9 +202,9 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                            formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("spec", nargs="?", type=Path, help="a sweep TOML file (README: Sweeps)")
     what = r.add_argument_group("what to run (each overrides the spec's field)")
-    what.add_argument("--envs", type=_names, help=f"comma-separated: {', '.join(envs.names())}, "
+    what.add_argument("--envs", type=split_list, help=f"comma-separated: {', '.join(envs.names())}, "
                                                   ".pomdp paths")
-    what.add_argument("--agents", type=_names, help=f"comma-separated: {', '.join(AGENTS)}")
+    what.add_argument("--agents", type=split_list, help=f"comma-separated: {', '.join(AGENTS)}")
     what.add_argument("--seeds", type=int, help="seeds per env and agent (default 1)")
     what.add_argument("--steps", type=int, help="env steps per run (default: each env's config)")
     what.add_argument("--root-seed", type=int, help="every job's seeds derive from it (default 0)")
@@ -423,9 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 _COMMANDS = {"train": _train, "measure": _measure, "sweep": _sweep, "study": _study,
              "report": _report}
-_USER_ERRORS = (MeasureError, ConfigError, envs.UnknownEnvError, envs.PomdpFormatError, agents.CheckpointError,
-                agents.RunExistsError, FileNotFoundError, SweepError, ResultsError, StudyError,
-                ReportError)
+#: What a user can fix: every such error of gradvar, agents and envs derives from GradvarError;
+#: a path the user named that does not exist raises the built-in FileNotFoundError.
+_USER_ERRORS = (GradvarError, FileNotFoundError)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,6 +23,7 @@ import torch
 
 from agents.returns import next_values, q_estimates
 from agents.rollout import EpisodeBatch
+from gradvar.choices import FORMS
 
 ESTIMATORS = ("mc", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state")
 AUXILIARY = ("diff-oracle", "state-sampling", "state-sampling-noise", "hopg-critic-error",
@@ -32,7 +33,6 @@ AUXILIARY = ("diff-oracle", "state-sampling", "state-sampling-noise", "hopg-crit
 UNBIASED = ("mc", "hopg-oracle", "shpg-oracle")
 #: The critic kind each learned estimator reads.
 CRITIC_KIND = {"hopg": "h", "shpg": "hs", "state": "s"}
-FORMS = ("q", "advantage")
 
 
 @dataclass

@@ -124,7 +124,7 @@ def _flat_offsets(params: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, in
 
 
 @contextmanager
-def _actor_requires_grad(agent: Agent):
+def actor_requires_grad(agent: Agent):
     """Temporarily make exactly the actor parameters require grad (restored on exit)."""
     actor = {id(p) for m in ACTOR_MODULES for p in getattr(agent, m).parameters()}
     saved = [(p, p.requires_grad) for p in agent.parameters()]
@@ -138,7 +138,7 @@ def _actor_requires_grad(agent: Agent):
             p.requires_grad_(flag)
 
 
-def _unique_actor_parameters(agent: Agent) -> list[nn.Parameter]:
+def unique_actor_parameters(agent: Agent) -> list[nn.Parameter]:
     """The parameter objects in :func:`actor_params` order (one entry per name)."""
     return [p for m in ACTOR_MODULES for _, p in getattr(agent, m).named_parameters()]
 
@@ -216,7 +216,7 @@ class _FusedActor:
         if not isinstance(enc, HistoryEncoder):
             raise NotImplementedError(f"fused engine: unsupported encoder {type(enc).__name__}")
         self.names = {id(p): n for n, p in zip(actor_params(agent),
-                                                _unique_actor_parameters(agent))}
+                                                unique_actor_parameters(agent))}
         self.offsets = _flat_offsets(actor_params(agent))
         self.num_params = sum(b - a for a, b in self.offsets.values())
         if not isinstance(enc.phi_a, DiscreteEncoder):
@@ -575,8 +575,8 @@ def mean_gradient(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor) -> M
         raise ValueError(f"mean_gradient needs at least 2 episodes (two halves), got {B}")
     half = B // 2
     sums = []
-    with _actor_requires_grad(agent):
-        params = _unique_actor_parameters(agent)
+    with actor_requires_grad(agent):
+        params = unique_actor_parameters(agent)
         for sl in (slice(0, half), slice(half, B)):
             sub = batch.select(sl)
             sums.append(_summed_objective_grads(agent, sub, w[:, sl, : sub.horizon], params))
@@ -594,8 +594,8 @@ def naive_per_episode_gradients(agent: Agent, batch: EpisodeBatch,
     w = _masked_weights(batch, weights, dtype)
     E, B, _ = w.shape
     out = torch.empty(E, B, num_params(agent), dtype=dtype)
-    with _actor_requires_grad(agent):
-        params = _unique_actor_parameters(agent)
+    with actor_requires_grad(agent):
+        params = unique_actor_parameters(agent)
         for i in range(B):
             sub = batch.select(slice(i, i + 1))
             logp, _ = agent.log_probs(sub)

@@ -12,7 +12,7 @@ Per checkpoint:
    minibatch draws for every M and into streaming statistics (no N x P matrix is stored).
 The unit is the episode (the i.i.d. unit) or, with ``unit="transitions"``, single transitions
 (the paper's formula; g_ref is then the per-transition mean): i.i.d. draws of the policy's
-transitions, one from each of ``draws`` x the largest M episodes (:func:`_transition_bank`), so
+transitions, one from each of ``draws`` x the largest M episodes (:func:`transition_bank`), so
 that the draws are independent and every interval over them holds.
 """
 
@@ -28,12 +28,15 @@ import numpy as np
 import pandas as pd
 import torch
 
+from envs.errors import GradvarError
 import agents
 from agents import LoadedAgent
-from agents.checkpoint import atomic_write_parquet, atomic_write_text
+from agents.io import atomic_write_parquet, atomic_write_text, package_version, source_commit
 from agents.critics import Critic
 from agents.rollout import EpisodeBatch
-from agents.train import package_version
+from agents.config import QEstimator
+from gradvar.choices import (CHECKPOINT_WORDS, CRITIC_SOURCES, FORMS, UNITS, CriticSource, Form,
+                             Unit, split_list)
 from gradvar.measure.critic_fit import CriticFit, fit_critics
 from gradvar.measure.estimators import (AUXILIARY, ESTIMATORS, UNBIASED, WeightInputs, needed_critics,
                                 needs_oracle, weights)
@@ -42,10 +45,9 @@ from gradvar.measure.oracle import oracle_values
 from gradvar.measure.stats import StreamingEstimates, bootstrap_ci, paired_difference, ratio_of_means
 from gradvar.measure.verdict import verdict
 
-UNITS = ("episodes", "transitions")
 
 
-class MeasureError(ValueError):
+class MeasureError(ValueError, GradvarError):
     """A measurement request that cannot be carried out as asked."""
 
 
@@ -61,17 +63,17 @@ class MeasureConfig:
     """Episodes of the reference bank; default 100 x the largest minibatch (in episodes)."""
     ref_estimator: str = "mc"
     """The unbiased estimator whose bank mean is g_ref."""
-    unit: str = "episodes"
+    unit: Unit = "episodes"
     """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula; one step from each
     of as many episodes, so that draws stay independent)."""
     estimators: tuple[str, ...] = ESTIMATORS
     """Estimators to measure (see gradvar.measure.estimators)."""
-    form: str = "q"
+    form: Form = "q"
     """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
-    q_estimator: str | None = "td0"
-    """Q estimator of the learned critics' weights: td0 (the spec's r_t + gamma V(x_{t+1}), the
-    paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the run's own."""
-    critics: str = "fitted"
+    q_estimator: QEstimator | None = "td0"
+    """Q estimator of the learned critics' weights: td0 (the one-step target r_t + gamma
+    V(x_{t+1}), the paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the run's own."""
+    critics: CriticSource = "fitted"
     """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
     fit: CriticFit = field(default_factory=CriticFit)
     """Budget of the fitted critics."""
@@ -93,10 +95,11 @@ class MeasureConfig:
             raise MeasureError(f"ref_estimator must be unbiased: one of {', '.join(UNBIASED)}")
         if self.unit not in UNITS:
             raise MeasureError(f"unknown unit {self.unit!r}; valid: {', '.join(UNITS)}")
-        if self.form not in ("q", "advantage"):
-            raise MeasureError(f"unknown form {self.form!r}; valid: q, advantage")
-        if self.critics not in ("fitted", "run"):
-            raise MeasureError(f"unknown critics {self.critics!r}; valid: fitted, run")
+        if self.form not in FORMS:
+            raise MeasureError(f"unknown form {self.form!r}; valid: {', '.join(FORMS)}")
+        if self.critics not in CRITIC_SOURCES:
+            raise MeasureError(f"unknown critics {self.critics!r}; valid: "
+                               f"{', '.join(CRITIC_SOURCES)}")
         sizes = list(self.batch_sizes)
         if not sizes or any(int(m) < 1 for m in sizes) or len(set(sizes)) != len(sizes):
             raise MeasureError(f"batch sizes must be distinct integers >= 1, got {sizes}")
@@ -145,7 +148,7 @@ class _SharedFeatures(torch.nn.Module):
 _KEEP_STREAM = 0x6B656570
 
 
-def _transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, belief: bool
+def transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, belief: bool
                      ) -> tuple[EpisodeBatch, np.ndarray]:
     """``n`` episodes and one step of each: i.i.d. draws of the policy's transitions.
 
@@ -236,10 +239,10 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     bank_n = mc.draws * mc.max_batch
     if mc.unit == "episodes":
         bank = loaded.sample(bank_n, seed=bank_seed, belief=needs_oracle(names))
-    else:  # a pool big enough that about 1.2 bank_n episodes are kept (see _transition_bank)
+    else:  # a pool big enough that about 1.2 bank_n episodes are kept (see transition_bank)
         longest = int(ref_bank.lengths.max())
         pool = int(math.ceil(1.2 * bank_n * longest * ref_n / max(ref_bank.num_steps, 1))) + 8
-        bank, steps_drawn = _transition_bank(loaded, bank_n, pool, bank_seed,
+        bank, steps_drawn = transition_bank(loaded, bank_n, pool, bank_seed,
                                              needs_oracle(names))
     oracle = (oracle_values(loaded, bank, mc.oracle_rollouts, roll_seed)
               if needs_oracle(names) else None)
@@ -376,7 +379,7 @@ def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
     named = {"start": kept[0], "early": kept[min(1, len(kept) - 1)],
              "mid": kept[len(kept) // 2], "final": kept[-1]}
     out = []
-    for token in [t.strip() for t in which.split(",") if t.strip()]:
+    for token in split_list(which):
         if token in named:
             out.append(named[token][1])
         elif token.isdigit():
@@ -386,7 +389,7 @@ def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
                                    f"{', '.join(str(s) for s, _ in kept)}")
             out.append(match[0])
         else:
-            raise MeasureError(f"unknown checkpoint {token!r}; use start, early, mid, final "
+            raise MeasureError(f"unknown checkpoint {token!r}; use {', '.join(CHECKPOINT_WORDS)} "
                                "or env steps")
     return list(dict.fromkeys(out))
 
@@ -426,7 +429,8 @@ def measure(paths: list[Path], mc: MeasureConfig, out: Path, force: bool = False
     atomic_write_text(out / "config.json", json.dumps(
         {"measure": asdict(mc), "checkpoints": [str(p) for p in paths],
          "runs": [run.config.to_dict() for run in loaded],
-         "package_version": package_version(), **(extra_config or {})}, indent=2, default=str))
+         "package_version": package_version(),
+         "source_commit": source_commit(), **(extra_config or {})}, indent=2, default=str))
     for name in ("summary", "estimates", "decomposition"):
         atomic_write_parquet(out / f"{name}.parquet",
                              pd.concat([r[name] for r in results], ignore_index=True))

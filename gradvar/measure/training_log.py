@@ -73,7 +73,7 @@ from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
 from agents.train import make_env
 from gradvar.measure.estimators import WeightInputs, weights
-from gradvar.measure.gradients import _actor_requires_grad, _unique_actor_parameters, mean_gradient
+from gradvar.measure.gradients import actor_requires_grad, unique_actor_parameters, mean_gradient
 from gradvar.measure.stats import cosine
 
 __all__ = ["COLUMNS", "FILE_NAME", "GradientLogger", "reference_gradient", "reference_seed",
@@ -114,8 +114,8 @@ def update_gradients(agent: Agent, batch: EpisodeBatch, cfg: TrainConfig
             w[name] = disc * advantages(batch, values, cfg)
     mask = batch.mask
     out = {}
-    with _actor_requires_grad(agent):
-        params = _unique_actor_parameters(agent)
+    with actor_requires_grad(agent):
+        params = unique_actor_parameters(agent)
         logp, _ = agent.log_probs(batch)
         names = list(w)
         for i, name in enumerate(names):

@@ -52,7 +52,7 @@ def _fmt(c: dict[str, Any]) -> str:
 
 
 #: The Sec. 3.3 sentence of a verdict, by (learned side, oracle side); None: any oracle side.
-_SEC33 = {
+SEC33_SENTENCES = {
     ("shpg", "hopg"): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics, "
                       "but its explanation does not: with exact critics HOPG is lower, so the "
                       "gain comes from how the critics learn (compare the critic-error terms), "
@@ -122,7 +122,7 @@ def conclusions(learned: dict[str, Any] | None, oracle: dict[str, Any] | None,
     claim, explanation = sec33(*sides, unit=unit)
     if learned:
         key = sides if sides != ("shpg", "shpg") else ("shpg", "shpg", unit)
-        lines.append(_SEC33.get(key, _SEC33[sides[0], None]))
+        lines.append(SEC33_SENTENCES.get(key, SEC33_SENTENCES[sides[0], None]))
     return {"sec33_claim_holds": claim, "sec33_explanation_holds": explanation,
             "statement": " ".join(lines)}
 

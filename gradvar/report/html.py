@@ -20,8 +20,8 @@ from typing import Any, Iterable
 import nbformat
 import pandas as pd
 
-from agents.checkpoint import atomic_write_text
-from agents.train import package_version
+from envs.errors import GradvarError
+from agents.io import atomic_write_text, package_version, source_commit
 from gradvar.report import results as gr
 from gradvar.report import studies as st
 
@@ -53,7 +53,7 @@ details > summary { cursor: pointer; }
 """
 
 
-class ReportError(ValueError):
+class ReportError(ValueError, GradvarError):
     """A report request that cannot be carried out as asked (existing output, stale study)."""
 
 
@@ -156,8 +156,9 @@ def _verdict_html(found: gr.Results) -> str:
 def _header(found: gr.Results, used: list[tuple[st.Study, Path]],
             skipped: dict[str, str], toc: list[tuple[int, str, str]]) -> str:
     now = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    meta = pd.DataFrame({"": ["results folder", "generated", "gradvar version"],
-                         "value": [_shown_path(found.root), now, package_version()]})
+    meta = pd.DataFrame({"": ["results folder", "generated", "gradvar version", "source commit"],
+                         "value": [_shown_path(found.root), now, package_version(),
+                                   source_commit() or "unknown"]})
     newest = max([_mtime(r.path / "metrics.parquet") for r in found.runs]
                  + [_mtime(m.path / "summary.parquet") for m in found.measurements], default=0.0)
     rows = []

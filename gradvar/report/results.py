@@ -28,13 +28,17 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
+# notebook parameters give lists as comma-separated strings; "" means no filter
+from envs.errors import GradvarError
+from gradvar.choices import split_list
 from gradvar.measure.stats import log_t_interval, t_half_width
 from gradvar.sweep import env_label, load_dataset
 from gradvar.measure.training_log import FILE_NAME as GRADIENTS_FILE
 from gradvar.measure.verdict import conclusions
 
 #: Config fields that do not change what a run learns: never part of a variant label.
-_NOT_VARIANT = {"seed", "threads", "tensorboard", "package_version", "checkpoint_every",
+_NOT_VARIANT = {"seed", "threads", "tensorboard", "package_version", "source_commit",
+                "checkpoint_every",
                 "milestones", "eval_every", "eval_episodes", "log_gradients",
                 "log_gradients_ref_every", "log_gradients_ref_episodes"}
 #: Folders never searched for results: bulky ones that hold none.
@@ -45,7 +49,7 @@ STUDIES_SUBDIR = "studies"
 _SKIP_AT_ROOT = {_DATASET, STUDIES_SUBDIR}
 
 
-class ResultsError(ValueError):
+class ResultsError(ValueError, GradvarError):
     """A results folder that lacks what was asked for (the message says what it has)."""
 
 
@@ -84,15 +88,6 @@ class Measurement:
     def key(self) -> tuple[str, str, int]:
         """(env, agent, seed): what a sweep dataset partition is named by."""
         return (self.env, self.agent, self.seed)
-
-
-def split_list(value: str | Iterable[str] | None) -> tuple[str, ...]:
-    """Notebook parameters give lists as comma-separated strings; "" means no filter."""
-    if value is None:
-        return ()
-    if isinstance(value, str):
-        value = value.split(",")
-    return tuple(v.strip() for v in value if v and v.strip())
 
 
 @dataclass
@@ -161,7 +156,7 @@ class Results:
 
     def variants(self) -> dict[Path, str]:
         """Run path -> variant label (module doc)."""
-        labels = _differing_fields([(r.env, r.agent, r.config) for r in self.runs])
+        labels = differing_fields([(r.env, r.agent, r.config) for r in self.runs])
         return {r.path: f"{r.agent} ({extra})" if extra else r.agent
                 for r, extra in zip(self.runs, labels)}
 
@@ -294,13 +289,13 @@ class Results:
                 run_configs.append(run_config)
         frame = pd.DataFrame(rows)
         if rows:  # the budget is pooled on by itself (budget_steps)
-            frame["training"] = _differing_fields(
+            frame["training"] = differing_fields(
                 [(r["env"], r["agent"], cfg) for r, cfg in zip(rows, run_configs)],
                 ignore={"steps"})
         return frame
 
 
-def _differing_fields(runs: list[tuple[str, str, dict[str, Any]]],
+def differing_fields(runs: list[tuple[str, str, dict[str, Any]]],
                       ignore: set[str] | frozenset[str] = frozenset()) -> list[str]:
     """For each (env, agent, run config): "key=value, ..." of the config fields in which the
     runs of its env and agent differ ("" where none do), leaving out ``_NOT_VARIANT`` and
@@ -422,7 +417,7 @@ CURVE_SOURCES = {"train": ("train", "return_mean"),
 BANDS = ("sd", "ci95")
 
 
-def _window_mean(x: np.ndarray, y: np.ndarray, width: float) -> np.ndarray:
+def window_mean(x: np.ndarray, y: np.ndarray, width: float) -> np.ndarray:
     """Mean of y over the points with x in (x_i - width, x_i] (x sorted): a trailing smoother."""
     if width <= 0:
         return y
@@ -450,7 +445,7 @@ def seed_curves(rows: pd.DataFrame, value: str, by: list[str], points: int = 200
         width = smooth * max(float(g["env_steps"].iloc[-1]) for g in runs)
         grid = np.linspace(lo, hi, points) if hi > lo else np.array([hi])
         ys = np.stack([np.interp(grid, g["env_steps"].to_numpy(float),
-                                 _window_mean(g["env_steps"].to_numpy(float),
+                                 window_mean(g["env_steps"].to_numpy(float),
                                               g[value].to_numpy(float), width)) for g in runs])
         n = len(runs)
         mean = ys.mean(0)

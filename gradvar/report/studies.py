@@ -14,16 +14,19 @@ import ast
 import json
 import shutil
 import tempfile
+from importlib import resources
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import pandas as pd
 
-from agents.checkpoint import atomic_write_text
+from envs.errors import GradvarError
+from agents.io import atomic_write_text
 from gradvar.report import results as gr
 
-STUDIES_DIR = Path(__file__).resolve().parents[2] / "studies"
+#: The notebooks, shipped as package data of the ``studies`` package.
+STUDIES_DIR = Path(str(resources.files("studies")))
 KERNEL = "python3"
 #: Parameters :func:`run_study` sets itself.
 RESERVED = ("results_dir", "output_dir")
@@ -33,7 +36,7 @@ CHOICES = {"source": tuple(gr.CURVE_SOURCES), "band": gr.BANDS}
 OUTPUT_SUBDIR = gr.STUDIES_SUBDIR
 
 
-class StudyError(ValueError):
+class StudyError(ValueError, GradvarError):
     """A study request that cannot be carried out (unknown study or parameter, failed run)."""
 
 
@@ -88,8 +91,8 @@ def _load(path: Path) -> Study:
 def list_studies() -> list[Study]:
     """Every study notebook, sorted by name."""
     if not STUDIES_DIR.is_dir():
-        raise StudyError(f"no study notebooks at {STUDIES_DIR}: `gradvar study` needs the source "
-                         "tree (install the project with `pip install -e .`)")
+        raise StudyError(f"no study notebooks at {STUDIES_DIR}: the installed package lacks "
+                         "its studies (reinstall gradvar)")
     rank = {name: i for i, name in enumerate(_NEEDS)}  # the order of _NEEDS
     paths = sorted(STUDIES_DIR.glob("*.ipynb"), key=lambda p: (rank.get(p.stem, len(rank)), p.stem))
     return [_load(p) for p in paths]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from agents.checkpoint import atomic_write_parquet
+from agents.io import atomic_write_parquet
 from gradvar.sweep.spec import Job, SweepError, env_label
 
 
@@ -20,7 +20,7 @@ PARTITIONS = ("env", "agent", "seed")
 
 
 
-def _drop_foreign_parts(out: Path, keep: set[str]) -> None:
+def drop_foreign_parts(out: Path, keep: set[str]) -> None:
     for part in (out / "dataset").rglob("part-*.parquet"):
         if part.stem.removeprefix("part-") not in keep:
             part.unlink()
@@ -41,7 +41,7 @@ def _part_frame(frame: pd.DataFrame, job: Job) -> pd.DataFrame:
 
 
 
-def _write_parts(out: Path, job: Job, run: Path, measured: dict[str, Path]) -> None:
+def write_parts(out: Path, job: Job, run: Path, measured: dict[str, Path]) -> None:
     name = f"part-{job.id}.parquet"
     for kind in DATASET_KINDS:  # temporary files of an attempt killed while writing
         for stale in _partition(out, kind, job).glob(f".{name}.*.tmp"):

@@ -15,10 +15,9 @@ from pathlib import Path
 from typing import Any, Iterator
 
 
-from agents.checkpoint import atomic_write_text
 from agents.config import TrainConfig
-from agents.train import package_version
-from gradvar.sweep.dataset import _drop_foreign_parts, _write_parts
+from agents.io import atomic_write_text, package_version, source_commit
+from gradvar.sweep.dataset import drop_foreign_parts, write_parts
 from gradvar.sweep.spec import Job, MeasureSpec, SweepError, SweepSpec, expand
 
 
@@ -84,10 +83,11 @@ def prepare(spec: SweepSpec, sweep_dir: str | os.PathLike, force: bool = False) 
                              "replace its manifest (jobs both specs share are kept)")
         jobs = expand(spec)
         if old is not None:
-            _drop_foreign_parts(out, {j.id for j in jobs})
+            drop_foreign_parts(out, {j.id for j in jobs})
         atomic_write_text(path, json.dumps({
             "format": MANIFEST_FORMAT, "version": 1, "spec": spec.to_dict(),
             "spec_digest": spec.digest(), "package_version": package_version(),
+            "source_commit": source_commit(),
             "created": _now(), "jobs": [j.to_dict() for j in jobs]}, indent=2))
     for job in jobs:
         jdir = job_dir(out, job.id)
@@ -239,4 +239,4 @@ def _train_and_measure(out: Path, job: Job, jdir: Path) -> None:
                 measure(checkpoint_paths(run, token), mc, mdir, force=True,
                         extra_config={"sweep_job": job.id})
             measured[token] = mdir
-    _write_parts(out, job, run, measured)
+    write_parts(out, job, run, measured)

@@ -12,8 +12,10 @@ from typing import Any
 
 import numpy as np
 
+from envs.errors import GradvarError
 import envs
 from agents.config import AGENTS, ConfigError, TrainConfig, read_config_file, resolve
+from gradvar.choices import CHECKPOINT_WORDS, is_checkpoint_token, split_list
 from gradvar.measure.critic_fit import CriticFit
 from gradvar.measure import MeasureConfig, MeasureError, defaults_for
 
@@ -34,7 +36,6 @@ RESERVED = ("env", "agent", "seed")
 
 
 
-CHECKPOINT_WORDS = ("start", "early", "mid", "final")
 
 
 
@@ -43,7 +44,7 @@ MEASURE_KEYS = ("checkpoints",) + tuple(f.name for f in fields(MeasureConfig) if
 
 
 
-class SweepError(ValueError):
+class SweepError(ValueError, GradvarError):
     """A sweep spec or sweep folder that cannot be used as asked."""
 
 
@@ -99,10 +100,8 @@ class MeasureSpec:
             raise SweepError(f"unknown measure key(s) {unknown}; valid: {', '.join(MEASURE_KEYS)}"
                              " (measurement seeds derive from root_seed)")
         checkpoints = data.get("checkpoints", ["final"])
-        if isinstance(checkpoints, str):
-            checkpoints = [t.strip() for t in checkpoints.split(",") if t.strip()]
-        checkpoints = tuple(str(t) for t in checkpoints)
-        bad = [t for t in checkpoints if t not in CHECKPOINT_WORDS and not t.isdigit()]
+        checkpoints = split_list(checkpoints)
+        bad = [t for t in checkpoints if not is_checkpoint_token(t)]
         if not checkpoints or bad:
             raise SweepError(f"measure checkpoints must be {', '.join(CHECKPOINT_WORDS)} or env "
                              f"steps, got {list(checkpoints)}")
@@ -229,7 +228,7 @@ class SweepSpec:
 
 def _names(key: str, value: Any) -> tuple[str, ...]:
     if isinstance(value, str):
-        value = [v.strip() for v in value.split(",") if v.strip()]
+        value = list(split_list(value))
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
         raise SweepError(f"{key} must be a non-empty list of names, got {value!r}")
     if len(set(value)) != len(value):

@@ -41,6 +41,7 @@ def test_every_agent_trains_and_writes_its_outputs(tmp_path, agent):
     run = agents.train(tiny(agent=agent, shadow_critic=True), tmp_path / agent)
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["agent"] == agent and cfg["seed"] == 3 and "package_version" in cfg
+    assert "source_commit" in cfg
     frame = pd.read_parquet(run / "metrics.parquet")
     train_rows = frame[frame.kind == "train"]
     assert train_rows["env_steps"].is_monotonic_increasing

@@ -56,7 +56,7 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
         assert v["oracle"]["variance_ratio_lo"] <= v["oracle"]["variance_ratio_hi"]
     config = json.loads((out / "config.json").read_text())
     assert config["measure"]["draws"] == 8 and config["runs"][0]["agent"] == "asym-ac"
-    assert "package_version" in config
+    assert "package_version" in config and "source_commit" in config
 
 
 def test_refuses_to_overwrite_and_rejects_bad_requests(run, tmp_path, capsys):

@@ -229,13 +229,13 @@ def test_minibatch_variance_scales_as_one_over_m(noisy):
 def test_transition_bank_with_the_real_sampler_keeps_episodes_in_proportion_to_length(noisy):
     """With the real sampler (whose env stream is seeded like the bank's), kept episodes have
     lengths distributed as L p(L) / E[L]: the stub-pool test cannot see a shared stream."""
-    from gradvar.measure.run import _transition_bank
+    from gradvar.measure.run import transition_bank
 
     loaded, bank, _ = noisy
     lengths = bank.lengths.numpy()
     p = np.bincount(lengths, minlength=4)[1:] * np.arange(1, 4)
     want = p / p.sum()
-    kept, _ = _transition_bank(loaded, 6000, 20000, seed=5, belief=False)
+    kept, _ = transition_bank(loaded, 6000, 20000, seed=5, belief=False)
     got = np.bincount(kept.lengths.numpy(), minlength=4)[1:] / 6000
     assert want.min() > 0.05  # every length is common enough to count
     assert np.abs(got - want).max() < 0.03, (got, want)

@@ -1,4 +1,4 @@
-"""The transition unit's bank (gradvar.measure._transition_bank).
+"""The transition unit's bank (gradvar.measure.transition_bank).
 
 Pins: the drawn transitions come one from each of n distinct episodes (so minibatch draws are
 independent, as every interval over them assumes), episodes are kept in proportion to their
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from gradvar.measure.run import _transition_bank
+from gradvar.measure.run import transition_bank
 
 
 class Pool:
-    """Episodes of length 1 or 10, half each: what _transition_bank reads of a batch."""
+    """Episodes of length 1 or 10, half each: what transition_bank reads of a batch."""
 
     def __init__(self, n: int, seed: int):
         rng = np.random.default_rng(seed)
@@ -30,7 +30,7 @@ class Pool:
 def test_transitions_are_drawn_one_per_episode_in_proportion_to_length():
     loaded = SimpleNamespace(sample=lambda n, seed, belief: Pool(n, seed))
     n = 4000
-    bank, steps = _transition_bank(loaded, n, pool_size=1000, seed=3, belief=False)
+    bank, steps = transition_bank(loaded, n, pool_size=1000, seed=3, belief=False)
     lengths = bank.lengths.numpy()
     assert len(lengths) == n and len(set(bank.ids.tolist())) == n  # n distinct episodes
     # P(kept episode has length 10) = 10 / (10 + 1) when kept with probability L / 10

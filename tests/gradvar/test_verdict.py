@@ -8,7 +8,7 @@ favours SHPG (which exact critics forbid).
 
 import pytest
 
-from gradvar.measure.verdict import _SEC33, sec33
+from gradvar.measure.verdict import SEC33_SENTENCES, sec33
 
 SIDES = ("shpg", "hopg", "tie", "undetermined", None)
 
@@ -42,7 +42,7 @@ def test_sec33_per_transition_exact_critics_cannot_favour_shpg():
 @pytest.mark.parametrize("oracle", SIDES)
 def test_every_case_has_a_sentence_that_matches_its_flags(learned, oracle, unit):
     key = (learned, oracle) if (learned, oracle) != ("shpg", "shpg") else ("shpg", "shpg", unit)
-    text = _SEC33.get(key, _SEC33[learned, None])
+    text = SEC33_SENTENCES.get(key, SEC33_SENTENCES[learned, None])
     claim, explanation = sec33(learned, oracle, unit=unit)
     if claim is None:
         assert "does not hold" not in text and "holds here" not in text

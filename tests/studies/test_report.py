@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from agents.train import package_version
+from agents.io import package_version
 from gradvar.report import studies
 from gradvar.cli import main
 

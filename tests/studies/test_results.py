@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 import envs
-from agents.checkpoint import atomic_write_parquet
+from agents.io import atomic_write_parquet
 from gradvar.report import results as gr
 
 
@@ -96,8 +96,8 @@ def test_seed_curves_average_runs_on_their_common_range():
 def test_trailing_window_mean():
     x = np.array([0.0, 1.0, 2.0, 3.0])
     y = np.array([0.0, 2.0, 4.0, 6.0])
-    assert gr._window_mean(x, y, 1.5).tolist() == [0.0, 1.0, 3.0, 5.0]
-    assert gr._window_mean(x, y, 0).tolist() == y.tolist()
+    assert gr.window_mean(x, y, 1.5).tolist() == [0.0, 1.0, 3.0, 5.0]
+    assert gr.window_mean(x, y, 0).tolist() == y.tolist()
 
 
 def test_optimal_returns():
@@ -242,7 +242,7 @@ def test_training_labels_name_the_fields_in_which_runs_differ():
     runs = [("cleaner", "asym-ac", base), ("cleaner", "asym-ac", base | {"seed": 2}),
             ("cleaner", "asym-ac", base | {"actor_lr": 3e-3, "steps": 2000}),
             ("cleaner", "sym-ac", base | {"agent": "sym-ac"})]
-    assert gr._differing_fields(runs, ignore={"steps"}) == [
+    assert gr.differing_fields(runs, ignore={"steps"}) == [
         "actor_lr=0.001", "actor_lr=0.001", "actor_lr=0.003", ""]
 
 

@@ -81,7 +81,7 @@ class ExecutorOptions:
 
 
 
-def _optional(module: str, extra: str):
+def optional_import(module: str, extra: str):
     try:
         return importlib.import_module(module)
     except ImportError:
@@ -90,7 +90,7 @@ def _optional(module: str, extra: str):
 
 
 
-def _crashed(sweep_dir: Path, job: Job, err: BaseException) -> dict[str, Any]:
+def crashed_outcome(sweep_dir: Path, job: Job, err: BaseException) -> dict[str, Any]:
     """The outcome of a job whose worker died or whose task the engine could not run."""
     text = f"no result from the executor (did a worker process die?): {error_text(err)}"
     record_failure(sweep_dir, job, text)
@@ -98,7 +98,7 @@ def _crashed(sweep_dir: Path, job: Job, err: BaseException) -> dict[str, Any]:
 
 
 
-def _init_worker() -> None:
+def init_worker() -> None:
     # one torch thread per worker: N workers on N cores, none oversubscribed
     import torch
 

@@ -14,7 +14,7 @@ from typing import Any
 
 from gradvar.sweep.jobs import run_job
 from gradvar.sweep.spec import Job
-from gradvar.sweep.executors.base import Report, _crashed, _init_worker
+from gradvar.sweep.executors.base import Report, crashed_outcome, init_worker
 
 def _die_with(parent: int) -> None:
     """Linux: have the kernel SIGTERM this worker when the sweep process dies, however it dies.
@@ -35,7 +35,7 @@ def _die_with(parent: int) -> None:
 
 def _init_pool_worker(parent: int) -> None:
     _die_with(parent)
-    _init_worker()
+    init_worker()
 
 
 
@@ -54,7 +54,7 @@ def run_local(sweep_dir: Path, jobs: list[Job], workers: int, report: Report
             try:
                 outcome = future.result()
             except Exception as err:  # the worker died (e.g. the OOM killer): BrokenProcessPool
-                outcome = _crashed(sweep_dir, job, err)
+                outcome = crashed_outcome(sweep_dir, job, err)
             outcomes.append(outcome)
             report(job, outcome)
     finally:

@@ -7,14 +7,14 @@ from typing import Any
 
 from gradvar.sweep.jobs import run_job
 from gradvar.sweep.spec import Job
-from gradvar.sweep.executors.base import ExecutorOptions, Report, _crashed, _optional, cores
+from gradvar.sweep.executors.base import ExecutorOptions, Report, crashed_outcome, optional_import, cores
 
 def run_ray(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
             ) -> list[dict[str, Any]]:
     """One Ray task per job (``num_cpus=cpus_per_task``) on the cluster at ``options.address``,
     or on a Ray instance started here with ``workers`` CPUs. The sweep folder must be on a
     filesystem every node sees, and gradvar installed on every node."""
-    ray = _optional("ray", "ray")
+    ray = optional_import("ray", "ray")
     started = not ray.is_initialized()
     if started:
         if options.address:
@@ -34,7 +34,7 @@ def run_ray(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: 
             try:
                 outcome = ray.get(ready[0])
             except Exception as err:  # RayTaskError, WorkerCrashedError, ...
-                outcome = _crashed(sweep_dir, job, err)
+                outcome = crashed_outcome(sweep_dir, job, err)
             outcomes.append(outcome)
             report(job, outcome)
         return outcomes

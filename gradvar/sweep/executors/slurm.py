@@ -8,7 +8,7 @@ from typing import Any
 
 from gradvar.sweep.jobs import run_job
 from gradvar.sweep.spec import Job, SweepError
-from gradvar.sweep.executors.base import ExecutorOptions, Report, _crashed, _init_worker, _optional
+from gradvar.sweep.executors.base import ExecutorOptions, Report, crashed_outcome, init_worker, optional_import
 
 class SubmititTask:
     """What submitit runs for one job. It has a ``checkpoint`` method, so when SLURM preempts
@@ -19,7 +19,7 @@ class SubmititTask:
         self.sweep_dir = sweep_dir
 
     def __call__(self, job: dict[str, Any]) -> dict[str, Any]:
-        _init_worker()
+        init_worker()
         return run_job(self.sweep_dir, job)
 
     def checkpoint(self, job: dict[str, Any]):
@@ -36,7 +36,7 @@ def run_slurm(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report
     Without ``options.wait`` it returns right after submitting (``gradvar sweep status`` follows
     the jobs); with it, it polls until every task has ended.
     """
-    submitit = _optional("submitit", "slurm")
+    submitit = optional_import("submitit", "slurm")
     try:
         executor = submitit.AutoExecutor(folder=Path(sweep_dir) / "slurm",
                                          cluster=options.cluster)
@@ -66,7 +66,7 @@ def run_slurm(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report
             try:
                 outcome = handle.result()
             except Exception as err:  # the task was killed, cancelled or failed to start
-                outcome = _crashed(sweep_dir, job, err)
+                outcome = crashed_outcome(sweep_dir, job, err)
             outcomes.append(outcome)
             report(job, outcome)
         if pending:
