@@ -10,8 +10,10 @@ with ``force``) are run first through :func:`gradvar.report.studies.run_study`.
 
 from __future__ import annotations
 
+import base64
 import datetime as dt
 import html
+import io
 import json
 import re
 from pathlib import Path
@@ -35,7 +37,8 @@ CSS = """
 .gv-header { max-width: 1200px; margin: 0 auto 1.5em auto; font-size: 14px; }
 .gv-header h1 { font-size: 1.8em; margin: 0.4em 0; }
 .gv-header h2 { font-size: 1.35em; margin: 1em 0 0.4em 0; border-bottom: 1px solid #ccc; }
-table.gv-table { border-collapse: collapse; margin: 0.5em 0; font-size: 13px; }
+table.gv-table { border-collapse: collapse; margin: 0.5em 0; font-size: 13px;
+  display: block; max-width: 100%; overflow-x: auto; }
 table.gv-table th, table.gv-table td { border: 1px solid #bbb !important; padding: 3px 8px;
   text-align: left !important; vertical-align: top; }
 table.gv-verdict td { white-space: nowrap !important; }
@@ -328,6 +331,53 @@ def build_report(results_dir: str | Path, out: str | Path, names: Iterable[str] 
     return out
 
 
+#: Figures wider than this are scaled down to it (the page is at most about 1200 px wide).
+MAX_IMAGE_WIDTH = 900
+_PNG = re.compile(r"data:image/png;base64,([A-Za-z0-9+/=]+)")
+_STYLE = re.compile(r"<style[^>]*>(.*?)</style>", re.S)
+
+
+def compact_png(data: bytes, max_width: int = MAX_IMAGE_WIDTH) -> bytes:
+    """A PNG re-encoded with a 256-colour palette, scaled down to ``max_width`` if wider.
+
+    Plots have few colours, so the palette keeps them sharp at about a third of the bytes;
+    the original is returned where re-encoding would not make it smaller.
+    """
+    from PIL import Image
+
+    image = Image.open(io.BytesIO(data)).convert("RGB")
+    if image.width > max_width:
+        image = image.resize((max_width, round(image.height * max_width / image.width)),
+                             Image.Resampling.LANCZOS)
+    out = io.BytesIO()
+    image.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(out, "PNG", optimize=True)
+    return out.getvalue() if out.tell() < len(data) else data
+
+
+def compact_images(page: str) -> str:
+    """``page`` with every inline PNG passed through :func:`compact_png`."""
+    def shrink(match: re.Match) -> str:
+        png = compact_png(base64.b64decode(match.group(1)))
+        return "data:image/png;base64," + base64.b64encode(png).decode()
+    return _PNG.sub(shrink, page)
+
+
+def refresh_file(path: str | Path) -> Path:
+    """Bring a report already written up to today's presentation, atomically and in place: its
+    inline figures compacted (:func:`compact_images`) and its stylesheet replaced by
+    :data:`CSS`. Its content (text, tables, numbers, figures' pixels up to the palette) stays."""
+    path = Path(path)
+    page = path.read_text()
+    styles = [m for m in _STYLE.finditer(page) if ".gv-header" in m.group(1)]
+    if len(styles) != 1:
+        raise ReportError(f"{path} is not a gradvar report (no single gradvar stylesheet)")
+    start, end = styles[0].span(1)
+    page = page[:start] + "\n" + CSS + page[end:]
+    atomic_write_text(path, compact_images(page))
+    path.chmod(0o644)
+    return path
+
+
 def _export(book: nbformat.NotebookNode, title: str) -> str:
     from nbconvert import HTMLExporter
 
@@ -339,4 +389,4 @@ def _export(book: nbformat.NotebookNode, title: str) -> str:
     found = _FETCH.search(page)
     if found:  # the template must not let anything through that a browser would fetch
         raise RuntimeError(f"the report would fetch {found.group(0)!r}: fix the template")
-    return page
+    return compact_images(page)

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from agents.io import package_version
-from gradvar.report import studies
+from gradvar.report import ReportError, studies
 from gradvar.cli import main
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -92,6 +92,18 @@ def test_report_runs_missing_studies_and_reruns_changed_ones_only_with_force(
     assert "study critic_learning: no critic errors" in capsys.readouterr().err
 
 
+#: Tables that pass the window's right edge without a box of their own that scrolls sideways
+#: (their parent, fitting in the window): a wide table must not widen the page or its section.
+WIDER_THAN_THE_PAGE = """els => {
+  const width = document.documentElement.clientWidth;
+  const scrolls = e => ['auto', 'scroll'].includes(getComputedStyle(e).overflowX);
+  return els.filter(t => t.getBoundingClientRect().right > width + 1 &&
+                         !(scrolls(t.parentElement) &&
+                           t.parentElement.getBoundingClientRect().right <= width + 1))
+            .map(t => t.className || t.parentElement.className).slice(0, 5);
+}"""
+
+
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed "
                                                    "(.ci/run installs it)")
 def test_the_report_in_a_headless_browser(report, tmp_path):
@@ -110,6 +122,9 @@ def test_the_report_in_a_headless_browser(report, tmp_path):
                 "img", "els => els.map(e => e.complete && e.naturalWidth > 0)")
             verdict_rows = page.locator("#verdict-table tbody tr").count()
             heading = page.locator("h1").first.inner_text()
+            page_width = page.evaluate("document.documentElement.clientWidth")
+            too_wide = page.eval_on_selector_all("table", WIDER_THAN_THE_PAGE)
+            scroll_width = page.evaluate("document.documentElement.scrollWidth")
             shot = tmp_path / "report.png"
             page.screenshot(path=str(shot), full_page=True)
         finally:
@@ -119,4 +134,47 @@ def test_the_report_in_a_headless_browser(report, tmp_path):
     assert decoded and all(decoded)
     assert verdict_rows == 2  # the start and final checkpoints
     assert heading.startswith("gradvar report")
+    # nothing runs off the right edge of a 1280-px window: wide tables scroll in their own box
+    assert scroll_width <= page_width and too_wide == [], too_wide
     assert shot.stat().st_size > 50_000
+
+
+def test_compacted_figures_keep_their_pixels_within_the_palette_and_shrink(tmp_path):
+    import base64
+    import io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from PIL import Image
+
+    from gradvar.report.html import MAX_IMAGE_WIDTH, compact_png, refresh_file
+
+    fig, ax = plt.subplots(figsize=(12, 4), dpi=150)  # 1800 px wide: scaled down
+    x = np.linspace(0, 10, 400)
+    for k in range(6):
+        ax.plot(x, np.sin(x + k), label=str(k))
+    ax.legend()
+    raw = io.BytesIO()
+    fig.savefig(raw, format="png")
+    plt.close(fig)
+    small = compact_png(raw.getvalue())
+    before, after = Image.open(raw), Image.open(io.BytesIO(small))
+    assert len(small) < len(raw.getvalue()) / 2
+    assert after.width == MAX_IMAGE_WIDTH
+    assert abs(after.height / after.width - before.height / before.width) < 0.01
+    scaled = np.asarray(before.convert("RGB").resize(after.size), dtype=float)
+    assert np.abs(np.asarray(after.convert("RGB"), dtype=float) - scaled).mean() < 8
+
+    page = ("<html><head><style>.gv-header { old: rule; }</style></head><body><img src="
+            f'"data:image/png;base64,{base64.b64encode(raw.getvalue()).decode()}"></body></html>')
+    path = tmp_path / "old.html"
+    path.write_text(page)
+    refresh_file(path)
+    text = path.read_text()
+    assert "old: rule" not in text and "overflow-x: auto" in text
+    assert len(text) < len(page) / 2
+    path.write_text("<html><body>not a report</body></html>")
+    with pytest.raises(ReportError, match="not a gradvar report"):
+        refresh_file(path)
