@@ -29,7 +29,7 @@ from agents import checkpoint as ckpt
 from agents.a2c import Learner
 from agents.config import resolve
 from agents.rowlog import WRITE_SECONDS, RowLog
-from agents.train import Counters, _payload
+from agents.train import Counters, checkpoint_payload
 
 COLUMNS = ("return_mean", "length_mean", "entropy_weight", "critic_loss", "critic_grad_norm",
            "actor_grad_norm", "actor_loss", "entropy", "advantage_mean", "wall_time",
@@ -61,7 +61,7 @@ def main() -> None:
     cfg = resolve("heavenhell-3", "asym-ac", {})
     learner = Learner.build(agents.build_agent(cfg), cfg)
     env = agents.make_env(cfg, 2, seed=0)
-    payload = _payload(cfg, learner, torch.Generator(), env, Counters())
+    payload = checkpoint_payload(cfg, learner, torch.Generator(), env, Counters())
     between = cfg.checkpoint_every * args.steps_per_update / args.rate  # training s per checkpoint
     window = int(WRITE_SECONDS * args.rate / args.steps_per_update)  # rows per rewrite
     rng = np.random.default_rng(0)
