@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -28,95 +28,26 @@ import numpy as np
 import pandas as pd
 import torch
 
-from envs.errors import GradvarError
 import agents
 from agents import LoadedAgent
 from agents.io import atomic_write_parquet, atomic_write_text, package_version, source_commit
 from agents.critics import Critic
 from agents.rollout import EpisodeBatch
-from agents.config import QEstimator
-from gradvar.choices import (CHECKPOINT_WORDS, CRITIC_SOURCES, FORMS, UNITS, CriticSource, Form,
-                             Unit, split_list)
-from gradvar.measure.critic_fit import CriticFit, fit_critics
-from gradvar.measure.estimators import (AUXILIARY, ESTIMATORS, UNBIASED, WeightInputs, needed_critics,
+from gradvar.choices import (CHECKPOINT_WORDS, split_list)
+from gradvar.measure.critic_fit import fit_critics
+from gradvar.measure.estimators import (AUXILIARY, WeightInputs, needed_critics,
                                 needs_oracle, weights)
 from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
 from gradvar.measure.oracle import oracle_values
 from gradvar.measure.stats import StreamingEstimates, bootstrap_ci, paired_difference, ratio_of_means
 from gradvar.measure.verdict import verdict
-
-
-
-class MeasureError(ValueError, GradvarError):
-    """A measurement request that cannot be carried out as asked."""
-
-
-@dataclass
-class MeasureConfig:
-    """Everything that defines a measurement (written to ``config.json`` beside the results)."""
-
-    batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16)
-    """Minibatch sizes M (units per estimate), a log grid."""
-    draws: int = 32
-    """Minibatch draws at the largest M (the bank holds draws x max M units)."""
-    ref_episodes: int | None = None
-    """Episodes of the reference bank; default 100 x the largest minibatch (in episodes)."""
-    ref_estimator: str = "mc"
-    """The unbiased estimator whose bank mean is g_ref."""
-    unit: Unit = "episodes"
-    """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula; one step from each
-    of as many episodes, so that draws stay independent)."""
-    estimators: tuple[str, ...] = ESTIMATORS
-    """Estimators to measure (see gradvar.measure.estimators)."""
-    form: Form = "q"
-    """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
-    q_estimator: QEstimator | None = "td0"
-    """Q estimator of the learned critics' weights: td0 (the one-step target r_t + gamma
-    V(x_{t+1}), the paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the run's own."""
-    critics: CriticSource = "fitted"
-    """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
-    fit: CriticFit = field(default_factory=CriticFit)
-    """Budget of the fitted critics."""
-    oracle_rollouts: int = 4
-    """Monte-Carlo rollouts per (step, candidate state) for the oracle values."""
-    n_boot: int = 1000
-    """Bootstrap resamples per confidence interval."""
-    confidence: float = 0.95
-    """Level of every confidence interval."""
-    seed: int = 0
-    """Seeds every bank, rollout, fit and bootstrap."""
-
-    def validate(self) -> "MeasureConfig":
-        known = ESTIMATORS
-        bad = [e for e in self.estimators if e not in known]
-        if bad:
-            raise MeasureError(f"unknown estimator(s) {bad}; valid: {', '.join(known)}")
-        if self.ref_estimator not in UNBIASED:
-            raise MeasureError(f"ref_estimator must be unbiased: one of {', '.join(UNBIASED)}")
-        if self.unit not in UNITS:
-            raise MeasureError(f"unknown unit {self.unit!r}; valid: {', '.join(UNITS)}")
-        if self.form not in FORMS:
-            raise MeasureError(f"unknown form {self.form!r}; valid: {', '.join(FORMS)}")
-        if self.critics not in CRITIC_SOURCES:
-            raise MeasureError(f"unknown critics {self.critics!r}; valid: "
-                               f"{', '.join(CRITIC_SOURCES)}")
-        sizes = list(self.batch_sizes)
-        if not sizes or any(int(m) < 1 for m in sizes) or len(set(sizes)) != len(sizes):
-            raise MeasureError(f"batch sizes must be distinct integers >= 1, got {sizes}")
-        if self.draws < 4:
-            raise MeasureError(f"draws must be >= 4 (pairs for the CIs), got {self.draws}")
-        if self.oracle_rollouts < 1:
-            raise MeasureError("oracle_rollouts must be >= 1")
-        return self
-
-    @property
-    def max_batch(self) -> int:
-        return max(self.batch_sizes)
+from gradvar.measure.config import MeasureConfig, MeasureError
 
 
 def _critic_values(critics: dict[str, Critic], batch: EpisodeBatch) -> dict[str, torch.Tensor]:
     with torch.no_grad():
         return {k: c(batch).double() for k, c in critics.items()}
+
 
 
 def _run_critics(loaded: LoadedAgent, kinds: tuple[str, ...]) -> dict[str, Critic]:
@@ -133,6 +64,7 @@ def _run_critics(loaded: LoadedAgent, kinds: tuple[str, ...]) -> dict[str, Criti
     return found
 
 
+
 class _SharedFeatures(torch.nn.Module):
     """A run critic that reads the actor's shared encoder, callable on a batch alone."""
 
@@ -144,8 +76,10 @@ class _SharedFeatures(torch.nn.Module):
         return self.agent.values(batch, self.which)
 
 
+
 #: Tags the transition bank's keep-and-step stream apart from every env's and policy's seed.
 _KEEP_STREAM = 0x6B656570
+
 
 
 def transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, belief: bool
@@ -176,6 +110,7 @@ def transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, beli
     raise MeasureError(f"could not draw {n} transitions from pools of up to {pool_size} episodes")
 
 
+
 def _transition_stream(agent, bank: EpisodeBatch, w: torch.Tensor, steps: np.ndarray,
                        block: int = 256) -> Iterator[torch.Tensor]:
     """Per-transition gradients (E, b, P): step ``steps[i]`` of episode i, in bank order."""
@@ -188,9 +123,11 @@ def _transition_stream(agent, bank: EpisodeBatch, w: torch.Tensor, steps: np.nda
         yield from per_episode_gradients(agent, sub, one_hot)
 
 
+
 def _strip_states(batch: EpisodeBatch) -> EpisodeBatch:
     """The bank without states and beliefs (the score function needs neither)."""
     return replace(batch, states=torch.zeros(batch.states.shape[:2]), beliefs=None)
+
 
 
 def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
@@ -312,10 +249,12 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     return result
 
 
+
 def _sq_mean_ci(sink: StreamingEstimates, mc: MeasureConfig) -> tuple[float, float, float]:
     ci = bootstrap_ci(sink.sq_norms, confidence=mc.confidence, seed=mc.seed,
                       n_resamples=mc.n_boot)
     return ci.estimate, ci.lo, ci.hi
+
 
 
 def _decomposition(sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInputs,
@@ -371,6 +310,7 @@ def _decomposition(sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInp
     return pd.DataFrame(rows)
 
 
+
 def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
     """Resolve ``final``, ``early,mid,final``, ``start`` or explicit env steps to files."""
     kept = agents.list_checkpoints(run_dir)
@@ -394,27 +334,13 @@ def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
     return list(dict.fromkeys(out))
 
 
-#: Per-env defaults of `gradvar measure` (MeasureConfig changes, and the env steps of the
-#: short default training run), sized so the default command finishes in minutes on 2 cores.
-_ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
-    "cleaner": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 1,
-                 "fit": CriticFit(updates=40)}, 20_000),
-    "car-flag": ({"batch_sizes": (1, 2, 4, 8), "oracle_rollouts": 2}, 50_000),
-    "shopping-6": ({"batch_sizes": (1, 2, 4, 8)}, 50_000),
-}
-
-
-def defaults_for(env: str) -> tuple[MeasureConfig, int]:
-    """The default measurement config of an env, and its default training budget."""
-    changes, steps = _ENV_DEFAULTS.get(env, ({}, 50_000))
-    return MeasureConfig(**changes), steps
-
 
 def check_out(out: Path, force: bool) -> None:
     """Refuse to overwrite finished results silently."""
     if (Path(out) / "verdict.json").exists() and not force:
         raise MeasureError(f"{out} already holds finished measurement results; choose another "
                            "--out or pass --force")
+
 
 
 def measure(paths: list[Path], mc: MeasureConfig, out: Path, force: bool = False,

@@ -1,0 +1,101 @@
+"""What defines a measurement: :class:`MeasureConfig`, its checks, and the per-env defaults of
+`gradvar measure`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+from envs.errors import GradvarError
+from agents.config import QEstimator
+from gradvar.choices import (CRITIC_SOURCES, FORMS, UNITS, CriticSource, Form,
+                             Unit)
+from gradvar.measure.critic_fit import CriticFit
+from gradvar.measure.estimators import (ESTIMATORS, UNBIASED)
+
+
+class MeasureError(ValueError, GradvarError):
+    """A measurement request that cannot be carried out as asked."""
+
+
+
+@dataclass
+class MeasureConfig:
+    """Everything that defines a measurement (written to ``config.json`` beside the results)."""
+
+    batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16)
+    """Minibatch sizes M (units per estimate), a log grid."""
+    draws: int = 32
+    """Minibatch draws at the largest M (the bank holds draws x max M units)."""
+    ref_episodes: int | None = None
+    """Episodes of the reference bank; default 100 x the largest minibatch (in episodes)."""
+    ref_estimator: str = "mc"
+    """The unbiased estimator whose bank mean is g_ref."""
+    unit: Unit = "episodes"
+    """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula; one step from each
+    of as many episodes, so that draws stay independent)."""
+    estimators: tuple[str, ...] = ESTIMATORS
+    """Estimators to measure (see gradvar.measure.estimators)."""
+    form: Form = "q"
+    """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
+    q_estimator: QEstimator | None = "td0"
+    """Q estimator of the learned critics' weights: td0 (the one-step target r_t + gamma
+    V(x_{t+1}), the paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the run's own."""
+    critics: CriticSource = "fitted"
+    """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
+    fit: CriticFit = field(default_factory=CriticFit)
+    """Budget of the fitted critics."""
+    oracle_rollouts: int = 4
+    """Monte-Carlo rollouts per (step, candidate state) for the oracle values."""
+    n_boot: int = 1000
+    """Bootstrap resamples per confidence interval."""
+    confidence: float = 0.95
+    """Level of every confidence interval."""
+    seed: int = 0
+    """Seeds every bank, rollout, fit and bootstrap."""
+
+    def validate(self) -> "MeasureConfig":
+        known = ESTIMATORS
+        bad = [e for e in self.estimators if e not in known]
+        if bad:
+            raise MeasureError(f"unknown estimator(s) {bad}; valid: {', '.join(known)}")
+        if self.ref_estimator not in UNBIASED:
+            raise MeasureError(f"ref_estimator must be unbiased: one of {', '.join(UNBIASED)}")
+        if self.unit not in UNITS:
+            raise MeasureError(f"unknown unit {self.unit!r}; valid: {', '.join(UNITS)}")
+        if self.form not in FORMS:
+            raise MeasureError(f"unknown form {self.form!r}; valid: {', '.join(FORMS)}")
+        if self.critics not in CRITIC_SOURCES:
+            raise MeasureError(f"unknown critics {self.critics!r}; valid: "
+                               f"{', '.join(CRITIC_SOURCES)}")
+        sizes = list(self.batch_sizes)
+        if not sizes or any(int(m) < 1 for m in sizes) or len(set(sizes)) != len(sizes):
+            raise MeasureError(f"batch sizes must be distinct integers >= 1, got {sizes}")
+        if self.draws < 4:
+            raise MeasureError(f"draws must be >= 4 (pairs for the CIs), got {self.draws}")
+        if self.oracle_rollouts < 1:
+            raise MeasureError("oracle_rollouts must be >= 1")
+        return self
+
+    @property
+    def max_batch(self) -> int:
+        return max(self.batch_sizes)
+
+
+
+#: Per-env defaults of `gradvar measure` (MeasureConfig changes, and the env steps of the
+#: short default training run), sized so the default command finishes in minutes on 2 cores.
+_ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
+    "cleaner": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 1,
+                 "fit": CriticFit(updates=40)}, 20_000),
+    "car-flag": ({"batch_sizes": (1, 2, 4, 8), "oracle_rollouts": 2}, 50_000),
+    "shopping-6": ({"batch_sizes": (1, 2, 4, 8)}, 50_000),
+}
+
+
+
+def defaults_for(env: str) -> tuple[MeasureConfig, int]:
+    """The default measurement config of an env, and its default training budget."""
+    changes, steps = _ENV_DEFAULTS.get(env, ({}, 50_000))
+    return MeasureConfig(**changes), steps
