@@ -20,9 +20,23 @@ from agents.config import AGENTS, ConfigError, TrainConfig, resolve
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.train import RunExistsError, build_agent, make_env, train
 
-__all__ = ["Agent", "TrainConfig", "ConfigError", "CheckpointError", "RunExistsError", "AGENTS",
-           "EpisodeBatch", "LoadedAgent", "load", "load_file", "list_checkpoints", "resolve",
-           "sample_episodes", "train", "make_env"]
+__all__ = [
+    "Agent",
+    "TrainConfig",
+    "ConfigError",
+    "CheckpointError",
+    "RunExistsError",
+    "AGENTS",
+    "EpisodeBatch",
+    "LoadedAgent",
+    "load",
+    "load_file",
+    "list_checkpoints",
+    "resolve",
+    "sample_episodes",
+    "train",
+    "make_env",
+]
 
 
 @dataclass
@@ -34,14 +48,19 @@ class LoadedAgent:
     env_steps: int
     path: Path
 
-    def sample(self, num_episodes: int, seed: int, belief: bool = False,
-               greedy: bool = False) -> EpisodeBatch:
+    def sample(
+        self, num_episodes: int, seed: int, belief: bool = False, greedy: bool = False
+    ) -> EpisodeBatch:
         """``num_episodes`` i.i.d. episodes of the policy, all played at once."""
         env = make_env(self.config, num_episodes, seed=seed, belief=belief)
         gen = torch.Generator().manual_seed(seed)
-        return sample_episodes(env, self.agent.frozen_policy_step(),
-                               self.agent.initial_hidden(num_episodes),
-                               gen, greedy=greedy)
+        return sample_episodes(
+            env,
+            self.agent.frozen_policy_step(),
+            self.agent.initial_hidden(num_episodes),
+            gen,
+            greedy=greedy,
+        )
 
 
 def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
@@ -62,8 +81,9 @@ def load_file(path: str | Path) -> LoadedAgent:
     try:
         agent.load_state_dict(data["agent"])
     except RuntimeError as err:
-        raise CheckpointError(f"{path}: weights do not match the config's networks: "
-                              f"{str(err).splitlines()[0]}") from None
+        raise CheckpointError(
+            f"{path}: weights do not match the config's networks: {str(err).splitlines()[0]}"
+        ) from None
     agent.eval()
     for p in agent.parameters():
         p.requires_grad_(False)
@@ -85,5 +105,7 @@ def load(run_dir: str | Path, checkpoint: str | int = "final") -> LoadedAgent:
     for steps, path in kept:
         if steps == int(checkpoint):
             return load_file(path)
-    raise CheckpointError(f"{run_dir} has no checkpoint at {checkpoint} steps; kept: "
-                          f"{', '.join(str(s) for s, _ in kept)}")
+    raise CheckpointError(
+        f"{run_dir} has no checkpoint at {checkpoint} steps; kept: "
+        f"{', '.join(str(s) for s, _ in kept)}"
+    )

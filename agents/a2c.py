@@ -36,13 +36,16 @@ class Learner:
     reference's target models are); None when the critic has its own."""
 
     @classmethod
-    def build(cls, agent: Agent, cfg: TrainConfig) -> "Learner":
+    def build(cls, agent: Agent, cfg: TrainConfig) -> Learner:
         enc = list(agent.actor_encoder.parameters())
         critic_params = list(agent.critic.parameters()) + (enc if agent.shared else [])
         # the AIS loss reaches a learned phi_s through the predictor's input (and, undetached,
         # its target); the reference's optimisers all cover every parameter, so it moves phi_s
-        phi_s = (list(agent.critic.state_encoder.parameters())
-                 if agent.ais is not None and agent.ais.asymmetric else [])
+        phi_s = (
+            list(agent.critic.state_encoder.parameters())
+            if agent.ais is not None and agent.ais.asymmetric
+            else []
+        )
 
         def adam(params: list[nn.Parameter], lr: float, eps: float) -> torch.optim.Adam:
             # fused: one kernel per step instead of a dozen passes; 5x faster at these sizes
@@ -53,9 +56,11 @@ class Learner:
             actor_opt=adam(enc + list(agent.policy.parameters()), cfg.actor_lr, cfg.actor_eps),
             critic_opt=adam(critic_params, cfg.critic_lr, cfg.critic_eps),
             shadow_opt=adam(list(agent.shadow.parameters()), cfg.critic_lr, cfg.critic_eps)
-            if agent.shadow is not None else None,
+            if agent.shadow is not None
+            else None,
             ais_opt=adam(list(agent.ais.parameters()) + enc + phi_s, cfg.ais_lr, cfg.ais_eps)
-            if agent.ais is not None else None,
+            if agent.ais is not None
+            else None,
             target=_frozen_copy(agent.critic),
             target_shadow=_frozen_copy(agent.shadow) if agent.shadow is not None else None,
             target_encoder=_frozen_copy(agent.actor_encoder) if agent.shared else None,
@@ -70,8 +75,12 @@ class Learner:
             self.target_encoder.load_state_dict(self.agent.actor_encoder.state_dict())
 
     def optimisers(self) -> dict[str, torch.optim.Adam]:
-        named = {"actor": self.actor_opt, "critic": self.critic_opt, "shadow": self.shadow_opt,
-                 "ais": self.ais_opt}
+        named = {
+            "actor": self.actor_opt,
+            "critic": self.critic_opt,
+            "shadow": self.shadow_opt,
+            "ais": self.ais_opt,
+        }
         return {k: v for k, v in named.items() if v is not None}
 
 
@@ -113,18 +122,23 @@ def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float | None
 def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
     """Q_hat(r, V)_t for every step of the batch, bootstrapping with ``values`` (B, T+1)."""
     nxt = next_values(values, batch.lengths, batch.terminated, cfg.bootstrap_truncation)
-    return q_estimates(batch.rewards, nxt, batch.lengths, cfg.gamma, cfg.q_estimator,
-                       n=cfg.td_n, lam=cfg.td_lambda)
+    return q_estimates(
+        batch.rewards, nxt, batch.lengths, cfg.gamma, cfg.q_estimator, n=cfg.td_n, lam=cfg.td_lambda
+    )
 
 
-def critic_loss(values: torch.Tensor, targets: torch.Tensor,
-                batch: EpisodeBatch) -> torch.Tensor:
+def critic_loss(values: torch.Tensor, targets: torch.Tensor, batch: EpisodeBatch) -> torch.Tensor:
     """Mean over episodes of sum_t (V(x_t) - y_t)^2; ``values`` (B, T+1), ``targets`` (B, T)."""
     return (((values[:, : batch.horizon] - targets) ** 2) * batch.mask).sum(1).mean()
 
 
-def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainConfig,
-                 features: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, float]]:
+def _critic_step(
+    learner: Learner,
+    which: str,
+    batch: EpisodeBatch,
+    cfg: TrainConfig,
+    features: torch.Tensor | None,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """One critic step; returns the values before the step (no grad) and its metrics."""
     agent = learner.agent
     crit = agent.critic_named(which)
@@ -133,8 +147,11 @@ def _critic_step(learner: Learner, which: str, batch: EpisodeBatch, cfg: TrainCo
     values = crit(batch, features)
     with torch.no_grad():
         # a shared-encoder critic's target reads the encoder as it was at the last sync
-        tgt_features = (learner.target_encoder(batch.prev_actions, batch.obs, batch.prev_rewards)
-                        if features is not None and which == "critic" else None)
+        tgt_features = (
+            learner.target_encoder(batch.prev_actions, batch.obs, batch.prev_rewards)
+            if features is not None and which == "critic"
+            else None
+        )
         y = q_hat(batch, target(batch, tgt_features), cfg)
     loss = critic_loss(values, y, batch)
     norm = _step(opt, loss, cfg.max_grad_norm)
@@ -146,9 +163,13 @@ def advantages(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> t
     return (q_hat(batch, values, cfg) - values[:, : batch.horizon]) * batch.mask
 
 
-def actor_objective(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor,
-                    features: torch.Tensor | None = None,
-                    entropy_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+def actor_objective(
+    agent: Agent,
+    batch: EpisodeBatch,
+    weights: torch.Tensor,
+    features: torch.Tensor | None = None,
+    entropy_weight: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss, mean entropy): mean over episodes of sum_t gamma^t psi_t (-log pi) - w H.
 
     ``weights`` is gamma^t psi_t (B, T), already discounted and masked.
@@ -160,17 +181,25 @@ def actor_objective(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor,
     return pg - entropy_weight * ent, ent
 
 
-def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
-           entropy_weight: float) -> dict[str, float]:
+def update(
+    learner: Learner, batch: EpisodeBatch, cfg: TrainConfig, entropy_weight: float
+) -> dict[str, float]:
     """One update: AIS step (if any), critic and shadow steps, then the actor step."""
     agent = learner.agent
     metrics: dict[str, float] = {}
     if agent.ais is not None:
         z = agent.features(batch)
         phi_s = agent.critic.state_encoder(batch.states) if agent.ais.asymmetric else None
-        losses = agent.ais.losses(z, agent.actor_encoder.phi_a(batch.actions), phi_s,
-                                  batch.rewards, batch.lengths, cfg.detach_ais_targets,
-                                  cfg.ais_weight_z, cfg.ais_weight_s)
+        losses = agent.ais.losses(
+            z,
+            agent.actor_encoder.phi_a(batch.actions),
+            phi_s,
+            batch.rewards,
+            batch.lengths,
+            cfg.detach_ais_targets,
+            cfg.ais_weight_z,
+            cfg.ais_weight_s,
+        )
         metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"], cfg.max_grad_norm)
         metrics.update({f"ais_loss_{k}": float(v.detach()) for k, v in losses.items()})
 
@@ -187,7 +216,11 @@ def update(learner: Learner, batch: EpisodeBatch, cfg: TrainConfig,
     disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
     loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
     metrics["actor_grad_norm"] = _step(learner.actor_opt, loss, cfg.max_grad_norm)
-    metrics.update({"actor_loss": float(loss.detach()),
-                    "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
-                    "advantage_mean": float(adv.sum() / batch.mask.sum())})
+    metrics.update(
+        {
+            "actor_loss": float(loss.detach()),
+            "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
+            "advantage_mean": float(adv.sum() / batch.mask.sum()),
+        }
+    )
     return metrics

@@ -15,10 +15,17 @@ from agents.networks import apply_to_parts, on_positions, output_linear, trunk
 
 
 class AISPredictor(nn.Module):
-    """Predicts r_t and Z_{t+1} from (s_t, Z_t, a_t) and, if asymmetric, phi_s(s_t) from Z_t alone."""
+    """Predicts r_t and Z_{t+1} from (s_t, Z_t, a_t) and, if asymmetric, phi_s(s_t) from Z_t
+    alone."""
 
-    def __init__(self, z_size: int, action_size: int, state_size: int | None, hidden: int,
-                 state_fixed: bool = False):
+    def __init__(
+        self,
+        z_size: int,
+        action_size: int,
+        state_size: int | None,
+        hidden: int,
+        state_fixed: bool = False,
+    ):
         super().__init__()
         self.asymmetric = state_size is not None
         self.state_fixed = state_fixed  # phi_s has no parameters: no gradient through it
@@ -30,9 +37,17 @@ class AISPredictor(nn.Module):
             self.v = trunk(z_size, (hidden, hidden))
             self.s_hat = output_linear(hidden, state_size)
 
-    def losses(self, z: torch.Tensor, phi_a: torch.Tensor, phi_s: torch.Tensor | None,
-               rewards: torch.Tensor, lengths: torch.Tensor, detach: bool,
-               weight_z: float = 1.0, weight_s: float = 1.0) -> dict[str, torch.Tensor]:
+    def losses(
+        self,
+        z: torch.Tensor,
+        phi_a: torch.Tensor,
+        phi_s: torch.Tensor | None,
+        rewards: torch.Tensor,
+        lengths: torch.Tensor,
+        detach: bool,
+        weight_z: float = 1.0,
+        weight_s: float = 1.0,
+    ) -> dict[str, torch.Tensor]:
         """Per-episode-mean losses, averaged over episodes.
 
         z (B, T+1, H): Z_t; phi_a (B, T, da): phi_a(a_t); phi_s (B, T+1, ds): phi_s(s_t);
@@ -56,17 +71,21 @@ class AISPredictor(nn.Module):
         if detach:
             z_next = z_next.detach()
         z_pred = self.z_hat(u)
-        mmd_z = 2 * (z_pred ** 2).sum(-1) - 4 * (z_pred * z_next).sum(-1)
+        mmd_z = 2 * (z_pred**2).sum(-1) - 4 * (z_pred * z_next).sum(-1)
         mask_z = (steps < (lengths[:, None] - 1)).float()
         loss_z = (mmd_z * mask_z).sum(1) / (lengths - 1).clamp(min=1).float()
 
         if self.asymmetric and phi_s is not None:
             target = phi_s[:, :T].detach() if detach else phi_s[:, :T]
             s_pred = on_positions(lambda rows: self.s_hat(self.v(rows[0])), [z_t], where)
-            mmd_s = 2 * (s_pred ** 2).sum(-1) - 4 * (s_pred * target).sum(-1)
+            mmd_s = 2 * (s_pred**2).sum(-1) - 4 * (s_pred * target).sum(-1)
             loss_s = (mmd_s * mask).sum(1) / per_ep
         else:
             loss_s = torch.zeros_like(loss_r)
         total = loss_r + weight_z * loss_z + weight_s * loss_s
-        return {"reward": loss_r.mean(), "next_z": loss_z.mean(), "state": loss_s.mean(),
-                "total": total.mean()}
+        return {
+            "reward": loss_r.mean(),
+            "next_z": loss_z.mean(),
+            "state": loss_s.mean(),
+            "total": total.mean(),
+        }

@@ -12,9 +12,10 @@ from typing import Any
 
 import torch
 
+from agents.io import atomic_write, atomic_write_parquet, atomic_write_text  # noqa: F401
+
 # atomic_write_text and atomic_write_parquet were defined here before gradvar 0.3
 from envs.errors import GradvarError
-from agents.io import atomic_write, atomic_write_parquet, atomic_write_text  # noqa: F401
 
 FORMAT = "gradvar-checkpoint"
 FORMAT_VERSION = 1
@@ -31,20 +32,25 @@ def save(path: Path, payload: dict[str, Any]) -> None:
 
 
 def load(path: Path | str) -> dict[str, Any]:
-    """Load a checkpoint safely; a missing, corrupt or foreign file raises :class:`CheckpointError`."""
+    """Load a checkpoint safely; a missing, corrupt or foreign file raises
+    :class:`CheckpointError`."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for truncated or foreign files
-        raise CheckpointError(f"{path} is not a readable checkpoint ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0][:200]})") from None
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint ({type(err).__name__}: "
+            f"{str(err).splitlines()[0][:200]})"
+        ) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a gradvar checkpoint (no '{FORMAT}' marker)")
     if data.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint format {data.get('format_version')}, "
-                              f"this gradvar reads format {FORMAT_VERSION}")
+        raise CheckpointError(
+            f"{path} has checkpoint format {data.get('format_version')}, "
+            f"this gradvar reads format {FORMAT_VERSION}"
+        )
     return data
 
 

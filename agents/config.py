@@ -78,7 +78,8 @@ class TrainConfig:
     target_update_steps: int = 10_000
     """Copy the critic into the target critic every this many env steps (first update included)."""
     advantage_after_critic_step: bool = False
-    """Compute advantages with the critic after its step (the AIS fork) instead of before (Baisero)."""
+    """Compute advantages with the critic after its step (the AIS fork) instead of before
+    (Baisero)."""
 
     hidden_size: int = 128
     """GRU hidden size of the history encoders."""
@@ -114,7 +115,8 @@ class TrainConfig:
     threads: int = 1
     """torch intra-op threads."""
     log_gradients: bool = False
-    """Log HOPG and SHPG estimates of every update into gradients.parquet (needs a shadow critic)."""
+    """Log HOPG and SHPG estimates of every update into gradients.parquet (needs a shadow
+    critic)."""
     log_gradients_ref_every: int = 10
     """With ``log_gradients``: every this many updates, also the cosine to a side-bank reference."""
     log_gradients_ref_episodes: int = 256
@@ -130,17 +132,29 @@ class TrainConfig:
     def encoder_shared(self) -> bool:
         return self.uses_ais if self.shared_encoder is None else self.shared_encoder
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         """Raise :class:`ConfigError` naming the first bad field and its valid values."""
         if self.agent not in AGENTS:
             raise ConfigError(f"unknown agent {self.agent!r}; valid: {', '.join(AGENTS)}")
         if self.q_estimator not in Q_ESTIMATORS:
             raise ConfigError(
-                f"unknown q_estimator {self.q_estimator!r}; valid: {', '.join(Q_ESTIMATORS)}")
-        positive = ("steps", "episodes_per_update", "td_n", "hidden_size", "embed_size",
-                    "ais_hidden", "checkpoint_every", "eval_episodes", "threads",
-                    "target_update_steps", "entropy_steps", "log_gradients_ref_every",
-                    "log_gradients_ref_episodes")
+                f"unknown q_estimator {self.q_estimator!r}; valid: {', '.join(Q_ESTIMATORS)}"
+            )
+        positive = (
+            "steps",
+            "episodes_per_update",
+            "td_n",
+            "hidden_size",
+            "embed_size",
+            "ais_hidden",
+            "checkpoint_every",
+            "eval_episodes",
+            "threads",
+            "target_update_steps",
+            "entropy_steps",
+            "log_gradients_ref_every",
+            "log_gradients_ref_episodes",
+        )
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -149,7 +163,9 @@ class TrainConfig:
         if not 0.0 <= self.td_lambda <= 1.0:
             raise ConfigError(f"td_lambda must be in [0, 1], got {self.td_lambda}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
-            raise ConfigError(f"max_episode_steps must be >= 1 or null, got {self.max_episode_steps}")
+            raise ConfigError(
+                f"max_episode_steps must be >= 1 or null, got {self.max_episode_steps}"
+            )
         if any(not 0.0 <= m <= 1.0 for m in self.milestones):
             raise ConfigError(f"milestones must be fractions in [0, 1], got {self.milestones}")
         if self.log_gradients and not self.shadow_critic:
@@ -167,7 +183,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Build from a dict, rejecting unknown keys with the list of valid ones."""
         valid = {f.name: f for f in fields(cls)}
         unknown = sorted(set(data) - set(valid))
@@ -180,15 +196,18 @@ class TrainConfig:
             values[key] = value
         return cls(**values).validate()
 
-    def replace(self, **changes: Any) -> "TrainConfig":
+    def replace(self, **changes: Any) -> TrainConfig:
         return TrainConfig.from_dict({**self.to_dict(), **changes})
 
-    def reference_quirks(self) -> "TrainConfig":
+    def reference_quirks(self) -> TrainConfig:
         """This config with every reference quirk switched back on (for replication)."""
         return self.replace(
-            bootstrap_truncation=False, detach_ais_targets=False, seed_before_init=False,
+            bootstrap_truncation=False,
+            detach_ais_targets=False,
+            seed_before_init=False,
             time_in_state=False,
-            episodes_per_update=1, entropy_end=0.1 if self.uses_ais else self.entropy_end,
+            episodes_per_update=1,
+            entropy_end=0.1 if self.uses_ais else self.entropy_end,
             advantage_after_critic_step=self.uses_ais,
         )
 
@@ -227,8 +246,13 @@ def read_config_file(path: str) -> dict[str, Any]:
 REFERENCE_STEPS = 2_000_000
 
 
-def resolve(env: str, agent: str, overrides: dict[str, Any] | None = None,
-            config_file: str | None = None, reference: bool = False) -> TrainConfig:
+def resolve(
+    env: str,
+    agent: str,
+    overrides: dict[str, Any] | None = None,
+    config_file: str | None = None,
+    reference: bool = False,
+) -> TrainConfig:
     """Defaults < per-env JSON < config file < explicit overrides, validated.
 
     ``reference``: the reference implementation as its code runs: its hyper-parameters (the
@@ -247,5 +271,14 @@ def resolve(env: str, agent: str, overrides: dict[str, Any] | None = None,
     return cfg.reference_quirks() if reference else cfg
 
 
-__all__ = ["TrainConfig", "ConfigError", "AGENTS", "AgentName", "Q_ESTIMATORS", "QEstimator", "resolve", "env_defaults",
-           "parse_override"]
+__all__ = [
+    "TrainConfig",
+    "ConfigError",
+    "AGENTS",
+    "AgentName",
+    "Q_ESTIMATORS",
+    "QEstimator",
+    "resolve",
+    "env_defaults",
+    "parse_override",
+]

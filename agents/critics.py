@@ -11,8 +11,13 @@ from agents.rollout import EpisodeBatch
 
 #: The critic each agent trains and uses for its actor: h = history, hs = history and state,
 #: s = state only.
-CRITIC_OF_AGENT = {"sym-ac": "h", "asym-ac": "hs", "state-ac": "s", "asym-ac-ais": "hs",
-                   "sym-ac-ais": "h"}
+CRITIC_OF_AGENT = {
+    "sym-ac": "h",
+    "asym-ac": "hs",
+    "state-ac": "s",
+    "asym-ac-ais": "hs",
+    "sym-ac-ais": "h",
+}
 #: The shadow critic beside each critic kind: the one the agent does not use.
 SHADOW_OF = {"h": "hs", "hs": "h", "s": "h"}
 
@@ -23,8 +28,14 @@ class Critic(nn.Module):
     With ``history=None`` the history features come from outside (a shared encoder).
     """
 
-    def __init__(self, kind: str, history: HistoryEncoder | None, state_encoder: nn.Module | None,
-                 hidden_size: int, head_sizes: tuple[int, ...]):
+    def __init__(
+        self,
+        kind: str,
+        history: HistoryEncoder | None,
+        state_encoder: nn.Module | None,
+        hidden_size: int,
+        head_sizes: tuple[int, ...],
+    ):
         super().__init__()
         if kind not in ("h", "hs", "s"):
             raise ValueError(f"unknown critic kind {kind!r}; valid: h, hs, s")
@@ -49,8 +60,9 @@ class Critic(nn.Module):
             parts.append(self.state_encoder(batch.states))
             constant.append(self.state_encoder_fixed)
         where = batch.positions if batch.padded else None
-        return on_positions(lambda rows: apply_to_parts(self.head, rows, constant), parts,
-                            where).squeeze(-1)
+        return on_positions(
+            lambda rows: apply_to_parts(self.head, rows, constant), parts, where
+        ).squeeze(-1)
 
     @property
     def state_encoder_fixed(self) -> bool:
@@ -60,12 +72,19 @@ class Critic(nn.Module):
 
 def history_encoder(cfg, obs_space: gym.Space, num_actions: int) -> HistoryEncoder:
     """The GRU history encoder a config asks for (with r_{t-1} in the input under AIS)."""
-    return HistoryEncoder(obs_space, num_actions, cfg.embed_size, cfg.hidden_size,
-                          with_reward=cfg.uses_ais)
+    return HistoryEncoder(
+        obs_space, num_actions, cfg.embed_size, cfg.hidden_size, with_reward=cfg.uses_ais
+    )
 
 
-def build_critic(kind: str, cfg, obs_space: gym.Space, num_actions: int,
-                 state_space: gym.Space, own_encoder: bool = True) -> Critic:
+def build_critic(
+    kind: str,
+    cfg,
+    obs_space: gym.Space,
+    num_actions: int,
+    state_space: gym.Space,
+    own_encoder: bool = True,
+) -> Critic:
     """A fresh critic of ``kind`` sized by ``cfg`` (a TrainConfig); ``own_encoder=False`` makes
     it read shared history features."""
     history = history_encoder(cfg, obs_space, num_actions) if "h" in kind and own_encoder else None

@@ -10,14 +10,20 @@ import functools
 import os
 import subprocess
 import tempfile
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pandas as pd
 
-__all__ = ["atomic_write", "atomic_write_text", "atomic_write_parquet", "package_version",
-           "source_commit"]
+__all__ = [
+    "atomic_write",
+    "atomic_write_text",
+    "atomic_write_parquet",
+    "package_version",
+    "source_commit",
+]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], Any]) -> None:
@@ -37,11 +43,13 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], Any]) -> None:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically (flushed to disk before the rename)."""
+
     def write(tmp: str) -> None:
         with open(tmp, "w") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+
     atomic_write(path, write)
 
 
@@ -64,9 +72,11 @@ def source_commit() -> str | None:
     uncommitted changes; None outside a git checkout (e.g. an installed wheel)."""
     here = Path(__file__).resolve().parent
     try:
+
         def git(*args: str) -> str:
-            return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True,
-                                  check=True, timeout=10).stdout.strip()
+            return subprocess.run(
+                ["git", *args], cwd=here, capture_output=True, text=True, check=True, timeout=10
+            ).stdout.strip()
 
         commit = git("rev-parse", "HEAD")
         dirty = git("status", "--porcelain", "--untracked-files=no")

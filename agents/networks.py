@@ -42,8 +42,8 @@ class _GRUSequence(torch.autograd.Function):
         gh = F.linear(h_prev, w_hh, b_hh)
         rz = torch.sigmoid(gi[..., : 2 * H] + gh[..., : 2 * H])
         r, z = rz[..., :H], rz[..., H:]
-        h_n = gh[..., 2 * H:]
-        n = torch.tanh(gi[..., 2 * H:] + r * h_n)
+        h_n = gh[..., 2 * H :]
+        n = torch.tanh(gi[..., 2 * H :] + r * h_n)
         # h_t = n + z (h_prev - n): derivatives of the gate pre-activations w.r.t. h_t
         c_n = (1 - n * n) * (1 - z)
         coef = torch.cat([c_n * h_n * r * (1 - r), (h_prev - n) * z * (1 - z), c_n * r], dim=-1)
@@ -51,18 +51,29 @@ class _GRUSequence(torch.autograd.Function):
         d_h = torch.empty_like(out)  # d loss / d h_t, all steps
         carry = x.new_zeros(B, H)
         # per-step views made once (unbind), not by indexing inside the loop
-        steps = zip(d_out.unbind(1), d_h.unbind(1), d_gh.view(B, T, 3, H).unbind(1),
-                    coef.view(B, T, 3, H).unbind(1), z.unbind(1))
+        steps = zip(
+            d_out.unbind(1),
+            d_h.unbind(1),
+            d_gh.view(B, T, 3, H).unbind(1),
+            coef.view(B, T, 3, H).unbind(1),
+            z.unbind(1),
+        )
         for d_out_t, d_h_t, d_gh_t, coef_t, z_t in reversed(list(steps)):
             dh = torch.add(d_out_t, carry, out=d_h_t)
             g = torch.mul(coef_t, dh.unsqueeze(1), out=d_gh_t)
             carry = torch.addmm(dh * z_t, g.view(B, 3 * H), w_hh)
         d_gi = d_gh.clone()
-        d_gi[..., 2 * H:] = d_h * c_n
+        d_gi[..., 2 * H :] = d_h * c_n
         d_gi, d_gh = d_gi.view(B * T, 3 * H), d_gh.view(B * T, 3 * H)
         d_x = (d_gi @ w_ih).view(B, T, -1) if ctx.needs_input_grad[0] else None
-        return (d_x, None, d_gi.t() @ x.reshape(B * T, -1), d_gh.t() @ h_prev.reshape(B * T, H),
-                d_gi.sum(0), d_gh.sum(0))
+        return (
+            d_x,
+            None,
+            d_gi.t() @ x.reshape(B * T, -1),
+            d_gh.t() @ h_prev.reshape(B * T, H),
+            d_gi.sum(0),
+            d_gh.sum(0),
+        )
 
 
 class GRU(nn.Module):
@@ -94,8 +105,9 @@ class GRU(nn.Module):
         which matters at the small batches of sampling.
         """
         rnn = self.rnn
-        return torch.gru_cell(x, h, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0,
-                              rnn.bias_hh_l0)
+        return torch.gru_cell(
+            x, h, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0
+        )
 
     def unrolled(self, x: torch.Tensor) -> torch.Tensor:
         """(..., T, input) -> (..., T, hidden) from a zero state, step by step (vmappable)."""
@@ -116,8 +128,9 @@ class GRU(nn.Module):
         """
         rnn = self.rnn
         if torch.is_grad_enabled() and (x.requires_grad or rnn.weight_hh_l0.requires_grad):
-            return _GRUSequence.apply(x, rnn, rnn.weight_ih_l0, rnn.weight_hh_l0,
-                                      rnn.bias_ih_l0, rnn.bias_hh_l0)
+            return _GRUSequence.apply(
+                x, rnn, rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0
+            )
         return rnn(x)[0]
 
 
@@ -168,8 +181,9 @@ def on_positions(fn, parts: list[torch.Tensor], where: torch.Tensor | None) -> t
     return out
 
 
-def apply_to_parts(net: nn.Sequential, parts: list[torch.Tensor],
-                   constant: list[bool]) -> torch.Tensor:
+def apply_to_parts(
+    net: nn.Sequential, parts: list[torch.Tensor], constant: list[bool]
+) -> torch.Tensor:
     """``net(torch.cat(parts, -1))``, with a first layer that leaves the ``constant`` parts out
     of the backward.
 
@@ -186,7 +200,7 @@ def apply_to_parts(net: nn.Sequential, parts: list[torch.Tensor],
     out, start = first.bias, 0
     for part in parts:
         width = part.shape[-1]
-        out = out + F.linear(part, first.weight[:, start: start + width])
+        out = out + F.linear(part, first.weight[:, start : start + width])
         start += width
     return net[1:](out)
 
@@ -238,8 +252,14 @@ def space_encoder(space: gym.Space, embed_size: int) -> nn.Module:
 class HistoryEncoder(nn.Module):
     """GRU over x_t = [phi_a(a_{t-1}), phi_o(o_t)(, r_{t-1})], initial state 0, a_{-1} = nothing."""
 
-    def __init__(self, obs_space: gym.Space, num_actions: int, embed_size: int, hidden_size: int,
-                 with_reward: bool = False):
+    def __init__(
+        self,
+        obs_space: gym.Space,
+        num_actions: int,
+        embed_size: int,
+        hidden_size: int,
+        with_reward: bool = False,
+    ):
         super().__init__()
         tabular = isinstance(obs_space, gym.spaces.Discrete)
         self.phi_a = DiscreteEncoder(num_actions, embed_size if tabular else None)
@@ -249,25 +269,33 @@ class HistoryEncoder(nn.Module):
         self.gru = GRU(in_size, hidden_size)
         self.hidden_size = hidden_size
 
-    def inputs(self, prev_actions: torch.Tensor, obs: torch.Tensor,
-               prev_rewards: torch.Tensor) -> torch.Tensor:
+    def inputs(
+        self, prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor
+    ) -> torch.Tensor:
         parts = [self.phi_a(prev_actions), self.phi_o(obs)]
         if self.with_reward:
             parts.append(prev_rewards.unsqueeze(-1).float())
         return torch.cat(parts, dim=-1)
 
-    def forward(self, prev_actions: torch.Tensor, obs: torch.Tensor,
-                prev_rewards: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor
+    ) -> torch.Tensor:
         """Sequences (B, T[, d]) -> history features (B, T, hidden); padding is computed too."""
         return self.gru(self.inputs(prev_actions, obs, prev_rewards))
 
-    def unrolled(self, prev_actions: torch.Tensor, obs: torch.Tensor,
-                 prev_rewards: torch.Tensor) -> torch.Tensor:
+    def unrolled(
+        self, prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor
+    ) -> torch.Tensor:
         """As ``forward`` without packing, in a form ``torch.func.vmap`` can batch."""
         return self.gru.unrolled(self.inputs(prev_actions, obs, prev_rewards))
 
-    def step(self, prev_actions: torch.Tensor, obs: torch.Tensor, prev_rewards: torch.Tensor,
-             h: torch.Tensor) -> torch.Tensor:
+    def step(
+        self,
+        prev_actions: torch.Tensor,
+        obs: torch.Tensor,
+        prev_rewards: torch.Tensor,
+        h: torch.Tensor,
+    ) -> torch.Tensor:
         """One step for a batch of running episodes."""
         return self.gru.step(self.inputs(prev_actions, obs, prev_rewards), h)
 

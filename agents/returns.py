@@ -12,8 +12,12 @@ import functools
 import torch
 
 
-def next_values(values: torch.Tensor, lengths: torch.Tensor, terminated: torch.Tensor,
-                bootstrap_truncation: bool) -> torch.Tensor:
+def next_values(
+    values: torch.Tensor,
+    lengths: torch.Tensor,
+    terminated: torch.Tensor,
+    bootstrap_truncation: bool,
+) -> torch.Tensor:
     """(B, T+1) values V(x_0..x_T) -> (B, T) values of the next step, 0 where nothing follows."""
     nxt = values[:, 1:]
     T = nxt.shape[1]
@@ -24,8 +28,9 @@ def next_values(values: torch.Tensor, lengths: torch.Tensor, terminated: torch.T
     return torch.where(keep, nxt, torch.zeros_like(nxt))
 
 
-def lambda_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,
-                   gamma: float, lam: float) -> torch.Tensor:
+def lambda_returns(
+    rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor, gamma: float, lam: float
+) -> torch.Tensor:
     """G_t = r_t + gamma [(1 - lam) V_{t+1} + lam G_{t+1}], with G_{T} = V_T (the bootstrap).
 
     lam = 0 is td0, lam = 1 is the Monte-Carlo return (plus the bootstrap at a cut).
@@ -55,8 +60,9 @@ def _discounts(T: int, factor: float) -> torch.Tensor:
     return torch.where(lag >= 0, factor ** lag.clamp(min=0), 0.0)
 
 
-def n_step_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,
-                   gamma: float, n: int) -> torch.Tensor:
+def n_step_returns(
+    rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor, gamma: float, n: int
+) -> torch.Tensor:
     """sum_{k<m} gamma^k r_{t+k} + gamma^m V_{t+m}, m = min(n, T - t)."""
     B, T = rewards.shape
     t = torch.arange(T)[None, :]
@@ -67,15 +73,22 @@ def n_step_returns(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torc
         shifted = torch.zeros_like(rewards)
         if k < T:
             shifted[:, : T - k] = rewards[:, k:]
-        out = out + torch.where(k < m, gamma ** k * shifted, torch.zeros_like(shifted))
+        out = out + torch.where(k < m, gamma**k * shifted, torch.zeros_like(shifted))
     boot_idx = (t + m - 1).clamp(min=0, max=T - 1).expand(B, T)
     boot = next_vals.gather(1, boot_idx)
     out = out + torch.where(m > 0, gamma ** m.to(rewards.dtype) * boot, torch.zeros_like(boot))
     return out
 
 
-def q_estimates(rewards: torch.Tensor, next_vals: torch.Tensor, lengths: torch.Tensor,
-                gamma: float, estimator: str, n: int = 5, lam: float = 0.7) -> torch.Tensor:
+def q_estimates(
+    rewards: torch.Tensor,
+    next_vals: torch.Tensor,
+    lengths: torch.Tensor,
+    gamma: float,
+    estimator: str,
+    n: int = 5,
+    lam: float = 0.7,
+) -> torch.Tensor:
     """Q_hat(h_t, a_t) for every step by the named estimator (td0, mc, td-n, td-lambda)."""
     if estimator == "td0":
         return lambda_returns(rewards, next_vals, lengths, gamma, 0.0)

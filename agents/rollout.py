@@ -7,8 +7,8 @@ from a pool of copies would over-represent short episodes).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
-from typing import Callable
 
 import numpy as np
 import torch
@@ -16,8 +16,9 @@ import torch
 from envs.core import BatchedEnv
 
 #: (prev_actions (B,), obs (B,...), prev_rewards (B,), hidden) -> (logits (B, A), next hidden)
-PolicyStep = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
-                      tuple[torch.Tensor, torch.Tensor]]
+PolicyStep = Callable[
+    [torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]
+]
 
 
 @dataclass
@@ -85,7 +86,7 @@ class EpisodeBatch:
         disc = gamma ** torch.arange(self.horizon, dtype=torch.float64)
         return (self.rewards.double() * self.mask.double() * disc).sum(1)
 
-    def select(self, idx: torch.Tensor | np.ndarray | slice) -> "EpisodeBatch":
+    def select(self, idx: torch.Tensor | np.ndarray | slice) -> EpisodeBatch:
         """A sub-batch of episodes, trimmed to its own longest episode."""
         lengths = self.lengths[idx]
         T = int(lengths.max()) if len(lengths) else 0
@@ -95,14 +96,17 @@ class EpisodeBatch:
             if isinstance(value, torch.Tensor) and f.name != "lengths":
                 value = value[idx]
                 if value.dim() >= 2 and f.name not in ("terminated", "truncated"):
-                    value = value[:, : T + 1] if f.name in ("obs", "states", "beliefs") \
+                    value = (
+                        value[:, : T + 1]
+                        if f.name in ("obs", "states", "beliefs")
                         else value[:, :T]
+                    )
             out[f.name] = value
         out["lengths"] = lengths
         return replace(self, **out)
 
     @staticmethod
-    def concat(batches: list["EpisodeBatch"]) -> "EpisodeBatch":
+    def concat(batches: list[EpisodeBatch]) -> EpisodeBatch:
         """Episodes of several batches in one (padded to the longest)."""
         T = max(b.horizon for b in batches)
 
@@ -124,7 +128,8 @@ class EpisodeBatch:
             lengths=torch.cat([b.lengths for b in batches]),
             terminated=torch.cat([b.terminated for b in batches]),
             truncated=torch.cat([b.truncated for b in batches]),
-            num_actions=first.num_actions, beliefs=beliefs,
+            num_actions=first.num_actions,
+            beliefs=beliefs,
         )
 
 
@@ -141,8 +146,13 @@ def as_tensor(x: np.ndarray, copy: bool = True) -> torch.Tensor:
 
 
 @torch.no_grad()
-def sample_episodes(env: BatchedEnv, policy_step: PolicyStep, initial_hidden: torch.Tensor,
-                    generator: torch.Generator, greedy: bool = False) -> EpisodeBatch:
+def sample_episodes(
+    env: BatchedEnv,
+    policy_step: PolicyStep,
+    initial_hidden: torch.Tensor,
+    generator: torch.Generator,
+    greedy: bool = False,
+) -> EpisodeBatch:
     """Play the first episode of every copy of ``env`` (after a reset) with the policy.
 
     All copies step together; a copy that has finished keeps stepping (auto-reset) but its data
@@ -203,10 +213,14 @@ def sample_episodes(env: BatchedEnv, policy_step: PolicyStep, initial_hidden: to
         return as_tensor(arr, copy=False)
 
     return EpisodeBatch(
-        obs=stack(obs_buf, valid_next), states=stack(state_buf, valid_next),
-        actions=stack(act_buf, valid), rewards=stack(rew_buf, valid),
-        lengths=torch.from_numpy(lengths), terminated=torch.from_numpy(terminated),
-        truncated=torch.from_numpy(truncated), num_actions=num_actions,
+        obs=stack(obs_buf, valid_next),
+        states=stack(state_buf, valid_next),
+        actions=stack(act_buf, valid),
+        rewards=stack(rew_buf, valid),
+        lengths=torch.from_numpy(lengths),
+        terminated=torch.from_numpy(terminated),
+        truncated=torch.from_numpy(truncated),
+        num_actions=num_actions,
         beliefs=stack(belief_buf, valid_next) if track_belief else None,
     )
 

@@ -65,8 +65,12 @@ class RowLog:
         """What a checkpoint needs to restore the rows up to it."""
         return {f"{self.name}_rows": len(self.written), f"{self.name}_tail": list(self.tail)}
 
-    def restore(self, path: Path, data: dict[str, Any] | None,
-                legacy: Callable[[pd.DataFrame], pd.DataFrame]) -> None:
+    def restore(
+        self,
+        path: Path,
+        data: dict[str, Any] | None,
+        legacy: Callable[[pd.DataFrame], pd.DataFrame],
+    ) -> None:
         """Take the rows up to checkpoint ``data``: a prefix of ``path`` and the tail it carries.
 
         A checkpoint without this log's entries (``None``, or one written before the tail
@@ -80,8 +84,10 @@ class RowLog:
         else:
             n = data[key]
             if len(frame) < n:
-                raise ckpt.CheckpointError(f"{path} has {len(frame)} rows, fewer than the "
-                                           f"{n} its latest checkpoint was written after")
+                raise ckpt.CheckpointError(
+                    f"{path} has {len(frame)} rows, fewer than the "
+                    f"{n} its latest checkpoint was written after"
+                )
             kept, tail = (frame.iloc[:n] if n else self.empty), list(data[f"{self.name}_tail"])
         self.written, self.tail = kept.reset_index(drop=True), tail
         self._next_write = 0.0

@@ -24,7 +24,6 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from envs.errors import GradvarError
 import envs
 from agents import checkpoint as ckpt
 from agents.a2c import Learner, update
@@ -33,6 +32,7 @@ from agents.config import TrainConfig
 from agents.io import atomic_write_text, package_version, source_commit
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
+from envs.errors import GradvarError
 
 
 class RunExistsError(RuntimeError, GradvarError):
@@ -42,8 +42,9 @@ class RunExistsError(RuntimeError, GradvarError):
 class TrainHook(Protocol):
     """Something that observes every update (e.g. a gradient logger)."""
 
-    def before_update(self, learner: Learner, batch: EpisodeBatch, update: int,
-                      env_steps: int) -> None:
+    def before_update(
+        self, learner: Learner, batch: EpisodeBatch, update: int, env_steps: int
+    ) -> None:
         """See the batch and the agent just before the update that uses them."""
 
     def write(self, run_dir: Path, final: bool) -> None:
@@ -66,8 +67,14 @@ def env_options(cfg: TrainConfig) -> dict[str, Any]:
 
 def make_env(cfg: TrainConfig, num_envs: int, seed: int | None, belief: bool = False):
     """The batched env of a config (its episode cap and options)."""
-    return envs.make_batched(cfg.env, num_envs, seed=seed, belief=belief,
-                             max_steps=cfg.max_episode_steps, **env_options(cfg))
+    return envs.make_batched(
+        cfg.env,
+        num_envs,
+        seed=seed,
+        belief=belief,
+        max_steps=cfg.max_episode_steps,
+        **env_options(cfg),
+    )
 
 
 def build_agent(cfg: TrainConfig) -> Agent:
@@ -83,8 +90,10 @@ def entropy_weight(cfg: TrainConfig, env_steps: int) -> float:
 
 def _seeds(seed: int) -> tuple[int, int, int]:
     env_ss, act_ss, eval_ss = np.random.SeedSequence(seed).spawn(3)
-    return tuple(int(s.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
-                 for s in (env_ss, act_ss, eval_ss))  # type: ignore[return-value]
+    return tuple(
+        int(s.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+        for s in (env_ss, act_ss, eval_ss)
+    )  # type: ignore[return-value]
 
 
 @torch.no_grad()
@@ -99,8 +108,9 @@ def evaluate(agent: Agent, cfg: TrainConfig, index: int) -> dict[str, float]:
     for mode in ("greedy", "sampled"):
         env = make_env(cfg, cfg.eval_episodes, seed=eval_seed)
         gen = torch.Generator().manual_seed(eval_seed)
-        batch = sample_episodes(env, policy, agent.initial_hidden(cfg.eval_episodes), gen,
-                                greedy=(mode == "greedy"))
+        batch = sample_episodes(
+            env, policy, agent.initial_hidden(cfg.eval_episodes), gen, greedy=(mode == "greedy")
+        )
         out[f"eval_return_{mode}"] = float(batch.returns().mean())
         out[f"eval_length_{mode}"] = float(batch.lengths.float().mean())
     return out
@@ -116,16 +126,22 @@ class Counters:
     milestones_done: list[int] = field(default_factory=list)
 
 
-def checkpoint_payload(cfg: TrainConfig, learner: Learner, gen: torch.Generator, env, counters: Counters,
-             ) -> dict[str, Any]:
+def checkpoint_payload(
+    cfg: TrainConfig,
+    learner: Learner,
+    gen: torch.Generator,
+    env,
+    counters: Counters,
+) -> dict[str, Any]:
     return {
         "config": json.dumps(cfg.to_dict()),
         "package_version": package_version(),
         "agent": learner.agent.state_dict(),
         "target": learner.target.state_dict(),
         "target_shadow": learner.target_shadow.state_dict() if learner.target_shadow else None,
-        "target_encoder": (learner.target_encoder.state_dict()
-                           if learner.target_encoder is not None else None),
+        "target_encoder": (
+            learner.target_encoder.state_dict() if learner.target_encoder is not None else None
+        ),
         "optimisers": {k: v.state_dict() for k, v in learner.optimisers().items()},
         "action_rng": gen.get_state(),
         "env_rng": json.dumps(env.rng.bit_generator.state),
@@ -140,8 +156,9 @@ def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) 
         learner.target_shadow.load_state_dict(data["target_shadow"])
     if learner.target_encoder is not None:
         # checkpoints from before the target had its own encoder: the encoder at the checkpoint
-        learner.target_encoder.load_state_dict(data.get("target_encoder")
-                                               or learner.agent.actor_encoder.state_dict())
+        learner.target_encoder.load_state_dict(
+            data.get("target_encoder") or learner.agent.actor_encoder.state_dict()
+        )
     for name, opt in learner.optimisers().items():
         opt.load_state_dict(data["optimisers"][name])
     gen.set_state(data["action_rng"])
@@ -156,8 +173,9 @@ def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
     if done.exists():
         raise RunExistsError(f"{out} holds a finished run; choose another --out or pass --force")
     if latest.exists():
-        raise RunExistsError(f"{out} holds an unfinished run; pass --resume to continue it "
-                             "or --force to start over")
+        raise RunExistsError(
+            f"{out} holds an unfinished run; pass --resume to continue it or --force to start over"
+        )
 
 
 def _stored_config(out: Path) -> dict[str, Any]:
@@ -171,23 +189,36 @@ def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: in
     wanted = json.loads(json.dumps(cfg.to_dict()))
     diff = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
     if set(diff) - {"steps"}:
-        raise RunExistsError(f"--resume with a different config than the run's in {out} "
-                             f"(stored, given): { {k: d for k, d in diff.items() if k != 'steps'} }; "
-                             "only --steps may change")
+        raise RunExistsError(
+            f"--resume with a different config than the run's in {out} "
+            f"(stored, given): { {k: d for k, d in diff.items() if k != 'steps'} }; "
+            "only --steps may change"
+        )
     if "steps" in diff and cfg.steps <= taken:
-        raise RunExistsError(f"--resume --steps {cfg.steps}: the run in {out} has already taken "
-                             f"{taken} env steps; give a larger budget")
+        raise RunExistsError(
+            f"--resume --steps {cfg.steps}: the run in {out} has already taken "
+            f"{taken} env steps; give a larger budget"
+        )
 
 
-def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force: bool = False,
-          hooks: tuple[TrainHook, ...] = (), progress: bool | None = None) -> Path:
+def train(
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    hooks: tuple[TrainHook, ...] = (),
+    progress: bool | None = None,
+) -> Path:
     """Train ``cfg`` into ``out_dir``; returns the run directory."""
     cfg.validate()
     out = Path(out_dir)
     _check_out_dir(out, resume, force)
     if cfg.log_gradients and not hooks:
-        raise ValueError("log_gradients needs a gradient-logging hook passed as hooks= "
-                         "(`gradvar train` passes one)")
+        raise ValueError(
+            "log_gradients needs a gradient-logging hook passed as hooks= "
+            "(`gradvar train` passes one)"
+        )
     latest = out / "checkpoints" / "latest.pt"
     resuming = resume and latest.exists()
     data = ckpt.load(latest) if resuming else None
@@ -200,8 +231,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         if (stored if stored is not None else _stored_config(out)).get("steps") == cfg.steps:
             return out
         if data is None:
-            raise RunExistsError(f"{out} holds a finished run without checkpoints/latest.pt: "
-                                 "there is nothing to continue to a larger --steps from")
+            raise RunExistsError(
+                f"{out} holds a finished run without checkpoints/latest.pt: "
+                "there is nothing to continue to a larger --steps from"
+            )
         # DONE goes (and config.json changes) only with the first checkpoint at the new budget:
         # until then the finished run stays as it was
         extending = True
@@ -219,8 +252,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     counters = Counters()
     if data is not None:
         counters = _restore(data, learner, gen, env)
-        log.restore(out / "metrics.parquet", data,
-                    legacy=lambda frame: frame[frame["update"] <= counters.update])
+        log.restore(
+            out / "metrics.parquet",
+            data,
+            legacy=lambda frame: frame[frame["update"] <= counters.update],
+        )
         for hook in hooks:
             hook.restore(out, counters.update, data)
     else:
@@ -229,9 +265,17 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
             stale.unlink(missing_ok=True)
 
     def write_config() -> None:
-        atomic_write_text(out / "config.json", json.dumps(
-            {**cfg.to_dict(), "package_version": package_version(),
-             "source_commit": source_commit()}, indent=2))
+        atomic_write_text(
+            out / "config.json",
+            json.dumps(
+                {
+                    **cfg.to_dict(),
+                    "package_version": package_version(),
+                    "source_commit": source_commit(),
+                },
+                indent=2,
+            ),
+        )
 
     if not extending:
         write_config()
@@ -251,19 +295,29 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         for hook in hooks:
             hook.write(out, final)
             states.update(hook.state())
-        ckpt.save(latest, {**checkpoint_payload(cfg, learner, gen, env, counters), **log.state(), **states})
+        ckpt.save(
+            latest,
+            {**checkpoint_payload(cfg, learner, gen, env, counters), **log.state(), **states},
+        )
 
     def keep_milestones(final: bool) -> None:
         for m in milestone_steps:
             due = counters.env_steps >= m or (final and m >= cfg.steps)
             if due and m not in counters.milestones_done:
                 counters.milestones_done.append(m)
-                ckpt.save(out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
-                          checkpoint_payload(cfg, learner, gen, env, counters))
+                ckpt.save(
+                    out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
+                    checkpoint_payload(cfg, learner, gen, env, counters),
+                )
 
     def eval_row(scheduled: bool = True) -> dict[str, Any]:
-        row = {"kind": "eval", "env_steps": counters.env_steps, "update": counters.update,
-               "episodes": counters.episodes, **evaluate(agent, cfg, counters.evals_done)}
+        row = {
+            "kind": "eval",
+            "env_steps": counters.env_steps,
+            "update": counters.update,
+            "episodes": counters.episodes,
+            **evaluate(agent, cfg, counters.evals_done),
+        }
         # the final evaluation is not on the schedule: a run continued to a larger budget
         # then evaluates when, and with the seeds that, a run started with it does
         counters.evals_done += scheduled
@@ -273,26 +327,39 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     if not resuming:
         keep_milestones(final=False)
     else:  # a raised budget moves the milestones; those already behind the run are not kept
-        missed = [m for m in milestone_steps
-                  if m <= counters.env_steps and m not in counters.milestones_done]
+        missed = [
+            m
+            for m in milestone_steps
+            if m <= counters.env_steps and m not in counters.milestones_done
+        ]
         if missed:
-            print(f"{out}: the milestones at {missed} env steps of the new budget are behind "
-                  "the run; no checkpoint is kept for them", file=sys.stderr)
+            print(
+                f"{out}: the milestones at {missed} env steps of the new budget are behind "
+                "the run; no checkpoint is kept for them",
+                file=sys.stderr,
+            )
         counters.milestones_done += missed
-    bar = tqdm(total=cfg.steps, initial=min(counters.env_steps, cfg.steps), unit="step",
-               disable=not (sys.stderr.isatty() if progress is None else progress),
-               desc=f"{cfg.agent} {cfg.env}")
+    bar = tqdm(
+        total=cfg.steps,
+        initial=min(counters.env_steps, cfg.steps),
+        unit="step",
+        disable=not (sys.stderr.isatty() if progress is None else progress),
+        desc=f"{cfg.agent} {cfg.env}",
+    )
     start = time.perf_counter()
     steps_at_start = counters.env_steps
     while counters.env_steps < cfg.steps:
-        batch = sample_episodes(env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs),
-                                gen)
-        # the spec's order: the batch's steps are counted before the entropy weight and the
-        # target sync read the step count
+        batch = sample_episodes(
+            env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs), gen
+        )
+        # the A2C update's order (docs/training.md): the batch's steps are counted before the
+        # entropy weight and the target sync read the step count
         counted = counters.env_steps + batch.num_steps
         weight = entropy_weight(cfg, counted)
-        if (counters.last_target_sync is None
-                or counted - counters.last_target_sync >= cfg.target_update_steps):
+        if (
+            counters.last_target_sync is None
+            or counted - counters.last_target_sync >= cfg.target_update_steps
+        ):
             learner.sync_targets()
             counters.last_target_sync = counted
         for hook in hooks:
@@ -302,11 +369,18 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
         counters.update += 1
         counters.episodes += batch.batch_size
         elapsed = time.perf_counter() - start
-        row = {"kind": "train", "env_steps": counters.env_steps, "update": counters.update,
-               "episodes": counters.episodes, "return_mean": float(batch.returns().mean()),
-               "length_mean": float(batch.lengths.float().mean()), "entropy_weight": weight,
-               **metrics, "wall_time": elapsed,
-               "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9)}
+        row = {
+            "kind": "train",
+            "env_steps": counters.env_steps,
+            "update": counters.update,
+            "episodes": counters.episodes,
+            "return_mean": float(batch.returns().mean()),
+            "length_mean": float(batch.lengths.float().mean()),
+            "entropy_weight": weight,
+            **metrics,
+            "wall_time": elapsed,
+            "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9),
+        }
         log.append(row)
         if writer is not None:
             for k, v in row.items():
@@ -325,9 +399,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = False, force:
     save_checkpoint(final=True)
     if writer is not None:
         writer.close()
-    summary = {"env_steps": counters.env_steps, "updates": counters.update,
-               "final_eval_return_greedy": final["eval_return_greedy"],
-               "final_eval_return_sampled": final["eval_return_sampled"]}
+    summary = {
+        "env_steps": counters.env_steps,
+        "updates": counters.update,
+        "final_eval_return_greedy": final["eval_return_greedy"],
+        "final_eval_return_sampled": final["eval_return_sampled"],
+    }
     atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
     return out
 

@@ -1,7 +1,7 @@
 """What a checkpoint costs as a run's metrics table grows, written whole or as a tail.
 
 Run: python benchmarks/checkpoint.py [--rows 10000,50000,200000]. With a real Heaven-Hell-3
-asym-ac learner (the spec's sizes) and metrics rows of the training loop's columns, prints per
+asym-ac learner (the default sizes) and metrics rows of the training loop's columns, prints per
 table size:
 - "whole": one checkpoint that rewrites metrics.parquet with every row (gradvar before the tail:
   O(rows) per checkpoint);
@@ -31,15 +31,33 @@ from agents.config import resolve
 from agents.rowlog import WRITE_SECONDS, RowLog
 from agents.train import Counters, checkpoint_payload
 
-COLUMNS = ("return_mean", "length_mean", "entropy_weight", "critic_loss", "critic_grad_norm",
-           "actor_grad_norm", "actor_loss", "entropy", "advantage_mean", "wall_time",
-           "steps_per_second")
+COLUMNS = (
+    "return_mean",
+    "length_mean",
+    "entropy_weight",
+    "critic_loss",
+    "critic_grad_norm",
+    "actor_grad_norm",
+    "actor_loss",
+    "entropy",
+    "advantage_mean",
+    "wall_time",
+    "steps_per_second",
+)
 
 
 def rows(n: int, rng: np.random.Generator) -> list[dict]:
     values = rng.standard_normal((n, len(COLUMNS))).tolist()
-    return [{"kind": "train", "env_steps": 30 * i, "update": i, "episodes": 2 * i,
-             **dict(zip(COLUMNS, v))} for i, v in enumerate(values)]
+    return [
+        {
+            "kind": "train",
+            "env_steps": 30 * i,
+            "update": i,
+            "episodes": 2 * i,
+            **dict(zip(COLUMNS, v)),
+        }
+        for i, v in enumerate(values)
+    ]
 
 
 def timed(fn, repeats: int = 3) -> float:
@@ -65,10 +83,14 @@ def main() -> None:
     between = cfg.checkpoint_every * args.steps_per_update / args.rate  # training s per checkpoint
     window = int(WRITE_SECONDS * args.rate / args.steps_per_update)  # rows per rewrite
     rng = np.random.default_rng(0)
-    print(f"one checkpoint every {between:.2f} s of training; metrics.parquet rewritten every "
-          f"{WRITE_SECONDS:.0f} s ({window} rows)")
-    print(f"{'rows':>8s} {'whole ms':>9s} {'% train':>8s} {'tail ms':>8s} {'% train':>8s} "
-          f"{'ratio':>6s}")
+    print(
+        f"one checkpoint every {between:.2f} s of training; metrics.parquet rewritten every "
+        f"{WRITE_SECONDS:.0f} s ({window} rows)"
+    )
+    print(
+        f"{'rows':>8s} {'whole ms':>9s} {'% train':>8s} {'tail ms':>8s} {'% train':>8s} "
+        f"{'ratio':>6s}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         path, latest = Path(tmp) / "metrics.parquet", Path(tmp) / "latest.pt"
         for n in (int(x) for x in args.rows.split(",")):
@@ -85,16 +107,19 @@ def main() -> None:
                 return log
 
             def tail() -> None:  # a checkpoint halfway through a window: half a window of rows
-                ckpt.save(latest, {**payload, **log_of(table[-window: -window // 2]).state()})
+                ckpt.save(latest, {**payload, **log_of(table[-window : -window // 2]).state()})
 
             def rewrite() -> None:
                 log_of(table[-window:]).write(path, force=True)
 
             t_whole = timed(whole)
             t_tail = timed(tail) + timed(rewrite) * between / WRITE_SECONDS
-            print(f"{n:8d} {1e3 * t_whole:9.0f} {100 * t_whole / between:7.0f}% "
-                  f"{1e3 * t_tail:8.0f} {100 * t_tail / between:7.1f}% "
-                  f"{t_whole / t_tail:5.1f}x", flush=True)
+            print(
+                f"{n:8d} {1e3 * t_whole:9.0f} {100 * t_whole / between:7.0f}% "
+                f"{1e3 * t_tail:8.0f} {100 * t_tail / between:7.1f}% "
+                f"{t_whole / t_tail:5.1f}x",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -46,13 +46,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
     args = parser.parse_args()
-    print(f"{'env':14s} {'single':>10s} {'batch 1':>10s} {'batch 64':>11s} {'batch 1024':>12s}"
-          f" {'x1024/single':>13s}")
+    print(
+        f"{'env':14s} {'single':>10s} {'batch 1':>10s} {'batch 64':>11s} {'batch 1024':>12s}"
+        f" {'x1024/single':>13s}"
+    )
     for name in envs.names():
         single = single_rate(name, args.seconds)
         rates = [batched_rate(name, n, args.seconds) for n in (1, 64, 1024)]
-        print(f"{name:14s} {single:10.0f} {rates[0]:10.0f} {rates[1]:11.0f} {rates[2]:12.0f}"
-              f" {rates[2] / single:12.1f}x")
+        print(
+            f"{name:14s} {single:10.0f} {rates[0]:10.0f} {rates[1]:11.0f} {rates[2]:12.0f}"
+            f" {rates[2] / single:12.1f}x"
+        )
 
 
 if __name__ == "__main__":

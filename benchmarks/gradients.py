@@ -2,7 +2,7 @@
 
 Run: python benchmarks/gradients.py [--episodes 256] [--estimators 6] [--repeats 3]
 
-For an untrained asym-ac policy at the spec's network sizes (the default config: GRU 128, heads
+For an untrained asym-ac policy at the default network sizes (the default config: GRU 128, heads
 512-256) on heavenhell-3 (episodes capped at 100 steps) and cleaner, with a bank of N episodes
 and E estimators (random weights), times
 
@@ -78,13 +78,19 @@ def main() -> None:
         agent = build_agent(cfg)
         for p in agent.parameters():
             p.requires_grad_(False)
-        bank = sample_episodes(make_env(cfg, N, seed=0), agent.frozen_policy_step(),
-                               agent.initial_hidden(N), torch.Generator().manual_seed(0))
+        bank = sample_episodes(
+            make_env(cfg, N, seed=0),
+            agent.frozen_policy_step(),
+            agent.initial_hidden(N),
+            torch.Generator().manual_seed(0),
+        )
         weights = torch.randn(E, N, bank.horizon, generator=torch.Generator().manual_seed(1))
         chunk = args.chunk or default_chunk(agent, bank, E)
-        print(f"{env}: P = {num_params(agent)}, N = {N} episodes, {bank.num_steps} steps "
-              f"(mean length {bank.lengths.float().mean():.1f}, max {bank.horizon}), E = {E}, "
-              f"engine chunk = {chunk} episodes ({E * chunk * num_params(agent) * 4 / 1e6:.0f} MB)")
+        print(
+            f"{env}: P = {num_params(agent)}, N = {N} episodes, {bank.num_steps} steps "
+            f"(mean length {bank.lengths.float().mean():.1f}, max {bank.horizon}), E = {E}, "
+            f"engine chunk = {chunk} episodes ({E * chunk * num_params(agent) * 4 / 1e6:.0f} MB)"
+        )
 
         # correctness first: the engine's bank sum equals the physical limit's
         ref = mean_gradient(agent, bank, weights).mean
@@ -96,44 +102,61 @@ def main() -> None:
 
         def subset(n: int):
             idx = torch.arange(0, N, max(1, N // n))[:n]
-            return bank.select(idx), weights[:, idx][:, :, : int(bank.lengths[idx].max())], \
-                len(idx)
+            return bank.select(idx), weights[:, idx][:, :, : int(bank.lengths[idx].max())], len(idx)
 
         naive_bank, naive_w, n_naive = subset(args.naive_episodes)
         vmap_bank, vmap_w, n_vmap = subset(args.vmap_episodes)
         for threads in args.threads:
             torch.set_num_threads(threads)
             a = timed(lambda: mean_gradient(agent, bank, weights), args.repeats)
-            b = timed(lambda: consume(per_episode_gradients(agent, bank, weights, chunk=chunk)),
-                      args.repeats)
-            br = timed(lambda: consume(per_episode_gradients(agent, bank, weights, chunk=chunk,
-                                                             reuse_buffer=True)), args.repeats)
-            v = timed(lambda: consume(per_episode_gradients(agent, vmap_bank, vmap_w,
-                                                            chunk=min(chunk, 8), method="vmap")),
-                      1)
+            b = timed(
+                lambda: consume(per_episode_gradients(agent, bank, weights, chunk=chunk)),
+                args.repeats,
+            )
+            br = timed(
+                lambda: consume(
+                    per_episode_gradients(agent, bank, weights, chunk=chunk, reuse_buffer=True)
+                ),
+                args.repeats,
+            )
+            v = timed(
+                lambda: consume(
+                    per_episode_gradients(
+                        agent, vmap_bank, vmap_w, chunk=min(chunk, 8), method="vmap"
+                    )
+                ),
+                1,
+            )
             c = timed(lambda: naive_per_episode_gradients(agent, naive_bank, naive_w), 1)
             v = tuple(x * N / n_vmap for x in v)
             c = tuple(x * N / n_naive for x in c)
             rows.append((env, threads, a, b, br, v, c))
 
     print()
-    print(f"N = {N} episodes, E = {E}; seconds as wall / CPU; ~ = extrapolated from a subset "
-          f"({args.vmap_episodes} episodes for vmap, {args.naive_episodes} for naive)")
-    head = (f"{'env':13s} {'thr':>3s} {'(a) limit':>13s} {'(b) engine':>13s} "
-            f"{'(b_) reuse':>13s} {'(v) vmap ~':>13s} {'(c) naive ~':>13s} {'b/a':>11s} "
-            f"{'b_/a':>11s} {'c/b':>11s} {'v/b':>11s}")
+    print(
+        f"N = {N} episodes, E = {E}; seconds as wall / CPU; ~ = extrapolated from a subset "
+        f"({args.vmap_episodes} episodes for vmap, {args.naive_episodes} for naive)"
+    )
+    head = (
+        f"{'env':13s} {'thr':>3s} {'(a) limit':>13s} {'(b) engine':>13s} "
+        f"{'(b_) reuse':>13s} {'(v) vmap ~':>13s} {'(c) naive ~':>13s} {'b/a':>11s} "
+        f"{'b_/a':>11s} {'c/b':>11s} {'v/b':>11s}"
+    )
     print(head)
     print("-" * len(head))
     for env, threads, a, b, br, v, c in rows:
+
         def pair(x):
             return f"{x[0]:6.2f}/{x[1]:6.2f}"
 
         def ratio(x, y):
             return f"{x[0] / y[0]:5.2f}/{x[1] / y[1]:5.2f}"
 
-        print(f"{env:13s} {threads:3d} {pair(a):>13s} {pair(b):>13s} {pair(br):>13s} "
-              f"{pair(v):>13s} {pair(c):>13s} {ratio(b, a):>11s} {ratio(br, a):>11s} "
-              f"{ratio(c, b):>11s} {ratio(v, b):>11s}")
+        print(
+            f"{env:13s} {threads:3d} {pair(a):>13s} {pair(b):>13s} {pair(br):>13s} "
+            f"{pair(v):>13s} {pair(c):>13s} {ratio(b, a):>11s} {ratio(br, a):>11s} "
+            f"{ratio(c, b):>11s} {ratio(v, b):>11s}"
+        )
 
 
 if __name__ == "__main__":

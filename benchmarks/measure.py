@@ -2,7 +2,7 @@
 
 Run: python benchmarks/measure.py [--episodes 256] [--threads 1]
 
-For an untrained asym-ac policy at the spec's sizes on heavenhell-3 (cap 100) and cleaner, with a
+For an untrained asym-ac policy at the default sizes on heavenhell-3 (cap 100) and cleaner, with a
 bank of N episodes, E = 10 weightings (6 estimators + 4 decomposition terms) and minibatch sizes
 1..16, times in one run:
   (m) the measurement: per-episode gradients streamed into minibatch draws and the streaming
@@ -34,8 +34,12 @@ def bank_and_agent(env: str, episodes: int):
     cfg = resolve(env, "asym-ac", {"max_episode_steps": 100})
     torch.manual_seed(0)
     agent = build_agent(cfg).requires_grad_(False)
-    batch = sample_episodes(make_env(cfg, episodes, seed=0), agent.frozen_policy_step(),
-                            agent.initial_hidden(episodes), torch.Generator().manual_seed(0))
+    batch = sample_episodes(
+        make_env(cfg, episodes, seed=0),
+        agent.frozen_policy_step(),
+        agent.initial_hidden(episodes),
+        torch.Generator().manual_seed(0),
+    )
     w = torch.randn(E, batch.batch_size, batch.horizon) * batch.mask
     return agent, batch, w
 
@@ -47,12 +51,17 @@ def timed(fn) -> float:
 
 
 def measurement(agent, batch, w) -> None:
-    g_ref = torch.randn(sum(p.numel() for n, p in agent.named_parameters()
-                            if n.startswith(("actor_encoder.", "policy."))))
+    g_ref = torch.randn(
+        sum(
+            p.numel()
+            for n, p in agent.named_parameters()
+            if n.startswith(("actor_encoder.", "policy."))
+        )
+    )
     sinks = {(e, m): StreamingEstimates(g_ref, m) for e in range(E) for m in SIZES}
     minibatch_estimates(per_episode_gradients(agent, batch, w, reuse_buffer=True), SIZES, sinks)
     for s in sinks.values():
-        s.trace_cov  # the statistics a summary reads, without the bootstrap
+        _ = s.trace_cov  # the statistics a summary reads, without the bootstrap
 
 
 def naive_draw(agent, sub, w_sub) -> None:
@@ -76,7 +85,7 @@ def naive_loop(agent, batch, w, draws_per_size: int = 3) -> float:
         spent = 0.0
         for k in range(tried):
             sub = batch.select(slice(k * m, (k + 1) * m))
-            spent += timed(lambda: naive_draw(agent, sub, w[:, k * m:(k + 1) * m, :sub.horizon]))
+            spent += timed(lambda: naive_draw(agent, sub, w[:, k * m : (k + 1) * m, : sub.horizon]))
         total += spent / tried * n_draws
     return total
 
@@ -87,15 +96,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"{'env':13s} {'N':>5s} {'steps':>7s} {'(m) s':>7s} {'(a) s':>7s} {'~(n) s':>8s}"
-          f" {'m/a':>5s} {'n/m':>6s}")
+    print(
+        f"{'env':13s} {'N':>5s} {'steps':>7s} {'(m) s':>7s} {'(a) s':>7s} {'~(n) s':>8s}"
+        f" {'m/a':>5s} {'n/m':>6s}"
+    )
     for env in ("heavenhell-3", "cleaner"):
         agent, batch, w = bank_and_agent(env, args.episodes)
         t_m = timed(lambda: measurement(agent, batch, w))
         t_a = timed(lambda: mean_gradient(agent, batch, w))
         t_n = naive_loop(agent, batch, w)
-        print(f"{env:13s} {batch.batch_size:5d} {batch.num_steps:7d} {t_m:7.1f} {t_a:7.1f}"
-              f" {t_n:8.1f} {t_m / t_a:5.2f} {t_n / t_m:6.1f}")
+        print(
+            f"{env:13s} {batch.batch_size:5d} {batch.num_steps:7d} {t_m:7.1f} {t_a:7.1f}"
+            f" {t_n:8.1f} {t_m / t_a:5.2f} {t_n / t_m:6.1f}"
+        )
 
 
 if __name__ == "__main__":

@@ -39,13 +39,21 @@ def summarise(sweep_dir: Path, reached: float) -> pd.DataFrame:
         # full windows only: one lucky episode in the first update is not "reached 0.9"
         smooth = train.return_mean.rolling(WINDOW, min_periods=WINDOW).mean()
         hit = train.env_steps[(smooth >= reached).to_numpy()]
-        rows.append({"env": env, "agent": agent, "seed_index": job.seed_index, "seed": int(seed),
-                     "budget": job.budget, "env_steps": int(train.env_steps.max()),
-                     "final_eval_sampled": evals.eval_return_sampled.iloc[-1],
-                     "final_eval_greedy": evals.eval_return_greedy.iloc[-1],
-                     "best_eval_sampled": evals.eval_return_sampled.max(),
-                     "best_train_return": smooth.max(),
-                     f"steps_to_{reached}": int(hit.iloc[0]) if len(hit) else None})
+        rows.append(
+            {
+                "env": env,
+                "agent": agent,
+                "seed_index": job.seed_index,
+                "seed": int(seed),
+                "budget": job.budget,
+                "env_steps": int(train.env_steps.max()),
+                "final_eval_sampled": evals.eval_return_sampled.iloc[-1],
+                "final_eval_greedy": evals.eval_return_greedy.iloc[-1],
+                "best_eval_sampled": evals.eval_return_sampled.max(),
+                "best_train_return": smooth.max(),
+                f"steps_to_{reached}": int(hit.iloc[0]) if len(hit) else None,
+            }
+        )
     table = pd.DataFrame(rows).sort_values(["env", "agent", "seed_index"], kind="stable")
     return table.astype({f"steps_to_{reached}": "Int64"})
 
@@ -57,24 +65,46 @@ def plot_curves(sweep_dir: Path, path: Path) -> None:
     metrics = load_dataset(sweep_dir, "metrics")
     train = metrics[metrics.kind == "train"].sort_values(["env", "agent", "seed", "update"])
     smooth = train.groupby(["env", "agent", "seed"]).return_mean.transform(
-        lambda r: r.rolling(WINDOW, min_periods=1).mean())
-    data = pd.DataFrame({"env": train.env, "agent": train.agent, "seed": train.seed.astype(str),
-                         "env steps": train.env_steps,
-                         f"return (mean of {WINDOW} updates)": smooth}).iloc[::10]
+        lambda r: r.rolling(WINDOW, min_periods=1).mean()
+    )
+    data = pd.DataFrame(
+        {
+            "env": train.env,
+            "agent": train.agent,
+            "seed": train.seed.astype(str),
+            "env steps": train.env_steps,
+            f"return (mean of {WINDOW} updates)": smooth,
+        }
+    ).iloc[::10]
     one_agent = data.agent.nunique() == 1  # then colour the seeds apart
-    grid = sns.relplot(data, x="env steps", y=f"return (mean of {WINDOW} updates)",
-                       hue="seed" if one_agent else "agent", units="seed", estimator=None,
-                       col="env", col_wrap=min(3, data.env.nunique()),
-                       palette="tab10" if one_agent else None, kind="line", linewidth=0.8,
-                       facet_kws={"sharey": False}, height=3.0, aspect=1.3)
+    grid = sns.relplot(
+        data,
+        x="env steps",
+        y=f"return (mean of {WINDOW} updates)",
+        hue="seed" if one_agent else "agent",
+        units="seed",
+        estimator=None,
+        col="env",
+        col_wrap=min(3, data.env.nunique()),
+        palette="tab10" if one_agent else None,
+        kind="line",
+        linewidth=0.8,
+        facet_kws={"sharey": False},
+        height=3.0,
+        aspect=1.3,
+    )
     grid.savefig(path, dpi=110)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sweep_dir", type=Path, help="a folder written by `gradvar sweep`")
-    parser.add_argument("--reached", type=float, default=0.9,
-                        help="training-return threshold whose first crossing is reported")
+    parser.add_argument(
+        "--reached",
+        type=float,
+        default=0.9,
+        help="training-return threshold whose first crossing is reported",
+    )
     args = parser.parse_args()
     table = summarise(args.sweep_dir, args.reached)
     if table.empty:
@@ -84,7 +114,8 @@ def main() -> None:
     with pd.option_context("display.width", 160):
         print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
         hits = table.groupby(["env", "agent"])[f"steps_to_{args.reached}"].agg(
-            reached="count", seeds="size")
+            reached="count", seeds="size"
+        )
         print(f"\nseeds whose training return reached {args.reached}:")
         print(hits.to_string())
 

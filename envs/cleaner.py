@@ -67,7 +67,8 @@ class CleanerCore(BatchedCore):
         self.time_in_state = bool(time_in_state)
         self.observation_space = gym.spaces.Box(0.0, 1.0, (2 * 9 * 3,), dtype=np.float32)
         self.state_space = gym.spaces.Box(
-            0.0, 1.0, (_GRID_DIMS + int(self.time_in_state),), dtype=np.float32)
+            0.0, 1.0, (_GRID_DIMS + int(self.time_in_state),), dtype=np.float32
+        )
         self.action_space = gym.spaces.Discrete(len(MOVES) ** 2)
         n = self.num_envs
         self.dirt = np.zeros((n, HEIGHT, WIDTH), dtype=bool)

@@ -2,9 +2,9 @@
 
 Every env family implements :class:`BatchedCore`: N copies of the POMDP held as numpy arrays and
 stepped together. The single env (:class:`SingleEnv`) is that core with N = 1, and the vector env
-(:class:`BatchedEnv`) is the same core with N copies plus same-step autoreset. Because both faces run
-the same code, the single and batched envs are statistically identical by construction; the tests
-still check it.
+(:class:`BatchedEnv`) is the same core with N copies plus same-step autoreset. Because both
+faces run the same code, the single and batched envs are statistically identical by
+construction; the tests still check it.
 
 Conventions (all envs):
 - ``reset -> (obs, info)``, ``step(a) -> (obs, r, terminated, truncated, info)``.
@@ -56,7 +56,8 @@ class BatchedCore(ABC):
 
     @abstractmethod
     def step(self, actions: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Advance every copy by one step; return ``(rewards float64 (N,), terminated bool (N,))``."""
+        """Advance every copy by one step; return ``(rewards float64 (N,), terminated bool
+        (N,))``."""
 
     @abstractmethod
     def states(self) -> np.ndarray:
@@ -78,7 +79,7 @@ class BatchedCore(ABC):
         if tracked, becomes the point mass on the state.
         """
 
-    def clone(self) -> "BatchedCore":
+    def clone(self) -> BatchedCore:
         return copy.deepcopy(self)
 
 
@@ -154,7 +155,7 @@ class SingleEnv(gym.Env):
         """The candidate states weighted by ``info["belief"]`` (default: for the current state)."""
         return self.core.belief_support(self.state if state is None else np.asarray(state))
 
-    def clone(self) -> "SingleEnv":
+    def clone(self) -> SingleEnv:
         """An independent copy in the same state, with the same random stream."""
         return copy.deepcopy(self)
 
@@ -224,9 +225,11 @@ class BatchedEnv(VectorEnv):
         info.update(self._info())
         return self.core.obs.copy(), rewards, terminated, truncated, info
 
-    def set_state(self, states: np.ndarray, elapsed_steps: np.ndarray | int = 0,
-                  idx: np.ndarray | None = None) -> None:
-        """Put copies ``idx`` (default: all) into hidden ``states`` after ``elapsed_steps`` steps."""
+    def set_state(
+        self, states: np.ndarray, elapsed_steps: np.ndarray | int = 0, idx: np.ndarray | None = None
+    ) -> None:
+        """Put copies ``idx`` (default: all) into hidden ``states`` after ``elapsed_steps``
+        steps."""
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         elapsed = np.broadcast_to(np.asarray(elapsed_steps, dtype=np.int64), idx.shape).copy()
         self.core.set_states(idx, np.asarray(states), elapsed)
@@ -237,6 +240,6 @@ class BatchedEnv(VectorEnv):
         """The candidate states weighted by ``info["belief"]`` for a copy in ``state``."""
         return self.core.belief_support(np.asarray(state))
 
-    def clone(self) -> "BatchedEnv":
+    def clone(self) -> BatchedEnv:
         """An independent copy in the same state, with the same random stream."""
         return copy.deepcopy(self)

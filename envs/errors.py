@@ -1,7 +1,8 @@
 """The base class of the errors a user can fix.
 
 Every error raised for bad input that the user can correct (an unknown env name, an unreadable
-``.pomdp`` file, a bad config, an existing run, a bad measurement or sweep request) derives from :class:`GradvarError`.
+``.pomdp`` file, a bad config, an existing run, a bad measurement or sweep request) derives
+from :class:`GradvarError`.
 The CLI reports such an error as one line naming the problem and exits with status 2; any other
 exception is a bug and keeps its traceback. Each subclass also keeps the built-in base that fits
 it (``ValueError`` for bad values), so ``except ValueError`` goes on catching it.

@@ -50,25 +50,29 @@ def heavenhell(n: int) -> TabularModel:
     moves = {action: c.copy() for action in "NSEW"}
     moves["N"][:n] = c[:n] + 1
     moves["N"][bottom] = 0
-    moves["S"][1:n + 1] = c[1:n + 1] - 1
+    moves["S"][1 : n + 1] = c[1 : n + 1] - 1
     moves["S"][0] = bottom
     # Left arm n+1..2n is walked by W (outwards) and E (back); right arm 2n+1..3n the other way.
     moves["W"][junction] = n + 1
-    moves["W"][n + 1:left_end] = c[n + 1:left_end] + 1
+    moves["W"][n + 1 : left_end] = c[n + 1 : left_end] + 1
     moves["E"][n + 1] = junction
-    moves["E"][n + 2:left_end + 1] = c[n + 2:left_end + 1] - 1
+    moves["E"][n + 2 : left_end + 1] = c[n + 2 : left_end + 1] - 1
     moves["E"][junction] = left_end + 1
-    moves["E"][left_end + 1:right_end] = c[left_end + 1:right_end] + 1
+    moves["E"][left_end + 1 : right_end] = c[left_end + 1 : right_end] + 1
     moves["W"][left_end + 1] = junction
-    moves["W"][left_end + 2:right_end + 1] = c[left_end + 2:right_end + 1] - 1
+    moves["W"][left_end + 2 : right_end + 1] = c[left_end + 2 : right_end + 1] - 1
     moves["E"][bottom:priest] = c[bottom:priest] + 1
-    moves["W"][bottom + 1:priest + 1] = c[bottom + 1:priest + 1] - 1
+    moves["W"][bottom + 1 : priest + 1] = c[bottom + 1 : priest + 1] - 1
 
     start = np.zeros(S)
     start[[0, cells]] = 0.5
     terminals = np.array([left_end, right_end, cells + left_end, cells + right_end])
-    T = [_with_reset_rows(_deterministic(np.concatenate([moves[a], cells + moves[a]])), terminals,
-                          start) for a in "NSEW"]
+    T = [
+        _with_reset_rows(
+            _deterministic(np.concatenate([moves[a], cells + moves[a]])), terminals, start
+        )
+        for a in "NSEW"
+    ]
 
     side, cell = np.divmod(np.arange(S), cells)
     emitted = np.where(cell == priest, priest + side, cell)
@@ -84,10 +88,15 @@ def heavenhell(n: int) -> TabularModel:
     reset = np.zeros((A, S), dtype=bool)
     reset[:, terminals] = True
     return TabularModel(
-        T, observations, RewardTable(base), start, reset,
+        T,
+        observations,
+        RewardTable(base),
+        start,
+        reset,
         action_names=list("NSEW"),
         observation_names=[f"o{i}" for i in range(priest)] + ["left", "right"],
-        discount=REFERENCE_DISCOUNT)
+        discount=REFERENCE_DISCOUNT,
+    )
 
 
 def shopping(n: int) -> TabularModel:
@@ -108,8 +117,14 @@ def shopping(n: int) -> TabularModel:
         return (x * n + y) * cells + item
 
     stay = np.arange(S)
-    destinations = [stay, state(np.maximum(ax - 1, 0), ay), state(np.minimum(ax + 1, n - 1), ay),
-                    state(ax, np.minimum(ay + 1, n - 1)), state(ax, np.maximum(ay - 1, 0)), stay]
+    destinations = [
+        stay,
+        state(np.maximum(ax - 1, 0), ay),
+        state(np.minimum(ax + 1, n - 1), ay),
+        state(ax, np.minimum(ay + 1, n - 1)),
+        state(ax, np.maximum(ay - 1, 0)),
+        stay,
+    ]
     start = np.zeros(S)
     start[:cells] = 1.0 / cells
     on_item = np.flatnonzero((ax == ix) & (ay == iy))
@@ -129,8 +144,13 @@ def shopping(n: int) -> TabularModel:
     reset[5, on_item] = True
     grid = [f"{x}_{y}" for x in range(n) for y in range(n)]
     return TabularModel(
-        T, observations, RewardTable(base), start, reset,
+        T,
+        observations,
+        RewardTable(base),
+        start,
+        reset,
         state_names=[f"agent_{a}_item_{i}" for a in grid for i in grid],
         action_names=["query", "left", "right", "up", "down", "buy"],
         observation_names=[f"agent_{g}" for g in grid] + [f"item_{g}" for g in grid],
-        discount=REFERENCE_DISCOUNT)
+        discount=REFERENCE_DISCOUNT,
+    )

@@ -43,7 +43,8 @@ _STATEMENTS = frozenset(_PREAMBLE + ("start", "T", "O", "R"))
 _RESERVED = _STATEMENTS | {"uniform", "identity", "reset", "include", "exclude"}
 _KIND_OF = {"states": "state", "actions": "action", "observations": "observation"}
 
-_TOKEN = re.compile(r"""
+_TOKEN = re.compile(
+    r"""
     (?P<newline>\n)
   | (?P<space>[^\S\n]+)
   | (?P<comment>\#[^\n]*)
@@ -52,7 +53,9 @@ _TOKEN = re.compile(r"""
   | (?P<colon>:)
   | (?P<star>\*)
   | (?P<bad>\S+)
-""", re.VERBOSE)
+""",
+    re.VERBOSE,
+)
 _INTEGER = re.compile(r"\d+")
 
 #: How far from 1 the start distribution or a row of T or O in a file may sum and still load,
@@ -206,8 +209,11 @@ class _Rewards:
         """The (a, s) blocks with overrides that the index pair covers."""
         if not isinstance(a, slice) and not isinstance(s, slice):
             return [(a, s)] if (a, s) in self.overrides else []
-        return [key for key in self.overrides
-                if (isinstance(a, slice) or key[0] == a) and (isinstance(s, slice) or key[1] == s)]
+        return [
+            key
+            for key in self.overrides
+            if (isinstance(a, slice) or key[0] == a) and (isinstance(s, slice) or key[1] == s)
+        ]
 
     def _pairs(self, a: Index, s: Index) -> list[tuple[int, int]]:
         A, S, _ = self.base.shape
@@ -243,8 +249,9 @@ class _Rewards:
             self.overrides[key] = dict(rows)
 
     def finish(self) -> RewardTable:
-        flat = {(a, s, t): row
-                for (a, s), block in self.overrides.items() for t, row in block.items()}
+        flat = {
+            (a, s, t): row for (a, s), block in self.overrides.items() for t, row in block.items()
+        }
         return RewardTable(self.base, flat)
 
 
@@ -269,8 +276,13 @@ class _Parser:
     def error(self, line: int, problem: str) -> PomdpFormatError:
         return PomdpFormatError(self.source, line, problem)
 
-    def check_sums(self, sums: np.ndarray, what: str, lines: np.ndarray,
-                   describe: Callable[[tuple[int, ...]], str]) -> np.ndarray:
+    def check_sums(
+        self,
+        sums: np.ndarray,
+        what: str,
+        lines: np.ndarray,
+        describe: Callable[[tuple[int, ...]], str],
+    ) -> np.ndarray:
         """Which of the probability ``sums`` need renormalising; raises for any beyond tolerance.
 
         ``lines`` gives each sum's line (0: never written, reported at the last line),
@@ -283,8 +295,10 @@ class _Parser:
         bad = np.argwhere(off > ROUNDING_TOL)
         if bad.size:
             index = tuple(bad[0])
-            raise self.error(int(lines[index]) or last_line,
-                             f"{describe(index)} sums to {sums[index]:.9g}, not 1")
+            raise self.error(
+                int(lines[index]) or last_line,
+                f"{describe(index)} sums to {sums[index]:.9g}, not 1",
+            )
         fix = off > ROW_SUM_TOL
         found = np.argwhere(fix)
         if found.size:
@@ -306,8 +320,9 @@ class _Parser:
         token, after = self.peek(), self.peek(1)
         if token.kind != "name":
             return False
-        return ((token.text in _STATEMENTS and after.kind == "colon")
-                or (token.text == "start" and after.text in ("include", "exclude")))
+        return (token.text in _STATEMENTS and after.kind == "colon") or (
+            token.text == "start" and after.text in ("include", "exclude")
+        )
 
     def rest(self) -> list[_Token]:
         """The value tokens up to the next statement (values may span lines)."""
@@ -332,11 +347,13 @@ class _Parser:
             raise self.error(token.line, f"probability {token.text} is outside [0, 1]")
         return p
 
-    def numbers(self, tokens: list[_Token], count: int, what: str, line: int,
-                probabilities: bool) -> np.ndarray:
+    def numbers(
+        self, tokens: list[_Token], count: int, what: str, line: int, probabilities: bool
+    ) -> np.ndarray:
         if len(tokens) != count:
-            raise self.error(line, f"wrong number of entries for {what}: expected {count}, "
-                                   f"got {len(tokens)}")
+            raise self.error(
+                line, f"wrong number of entries for {what}: expected {count}, got {len(tokens)}"
+            )
         convert = self.probability if probabilities else self.number
         return np.array([convert(t) for t in tokens], dtype=np.float64)
 
@@ -348,8 +365,9 @@ class _Parser:
         if token.kind == "number" and _INTEGER.fullmatch(token.text):
             i = int(token.text)
             if i >= n:
-                raise self.error(token.line,
-                                 f"{kind} index {i} out of range (there are {n} {kind}s)")
+                raise self.error(
+                    token.line, f"{kind} index {i} out of range (there are {n} {kind}s)"
+                )
             return i
         if token.kind == "name":
             if token.text in self.lookup[kind]:
@@ -371,11 +389,16 @@ class _Parser:
             token = self.peek()
             if not self.at_statement():
                 if token.kind == "name" and token.text in _STATEMENTS:
-                    raise self.error(token.line, f"expected ':' after {token.text!r}, "
-                                                 f"found {self.peek(1).text!r}")
-                raise self.error(token.line, f"expected a statement (discount:, values:, states:, "
-                                             f"actions:, observations:, start:, T:, O:, R:), "
-                                             f"found {token.text!r}")
+                    raise self.error(
+                        token.line,
+                        f"expected ':' after {token.text!r}, found {self.peek(1).text!r}",
+                    )
+                raise self.error(
+                    token.line,
+                    f"expected a statement (discount:, values:, states:, "
+                    f"actions:, observations:, start:, T:, O:, R:), "
+                    f"found {token.text!r}",
+                )
             self.take()
             if token.text in _PREAMBLE:
                 self.preamble(token)
@@ -391,13 +414,18 @@ class _Parser:
 
     def preamble(self, key: _Token) -> None:
         if self.structure_started:
-            raise self.error(key.line,
-                             f"{key.text!r} must come before start: and the T/O/R entries")
+            raise self.error(
+                key.line, f"{key.text!r} must come before start: and the T/O/R entries"
+            )
         self.expect_colon(key)
         values = self.rest()
-        declared = (self.discount is not None if key.text == "discount" else
-                    self.values is not None if key.text == "values" else
-                    _KIND_OF[key.text] in self.counts)
+        declared = (
+            self.discount is not None
+            if key.text == "discount"
+            else self.values is not None
+            if key.text == "values"
+            else _KIND_OF[key.text] in self.counts
+        )
         if declared:
             raise self.error(key.line, f"{key.text!r} is declared twice")
         if key.text == "discount":
@@ -419,8 +447,11 @@ class _Parser:
     def declare(self, kind: str, key: _Token, values: list[_Token]) -> None:
         if len(values) == 1 and values[0].kind == "number":
             if not _INTEGER.fullmatch(values[0].text) or int(values[0].text) < 1:
-                raise self.error(key.line, f"{key.text}: needs a positive count or a list of "
-                                           f"names, found {values[0].text!r}")
+                raise self.error(
+                    key.line,
+                    f"{key.text}: needs a positive count or a list of "
+                    f"names, found {values[0].text!r}",
+                )
             self.counts[kind], self.names[kind], self.lookup[kind] = int(values[0].text), None, {}
             return
         if not values:
@@ -479,16 +510,20 @@ class _Parser:
         else:
             start = self.numbers(values, S, "the start distribution", key.line, probabilities=True)
             total = start.sum()
-            if self.check_sums(np.array([total]), "", np.array([key.line]),
-                               lambda _: "start distribution")[0]:
+            if self.check_sums(
+                np.array([total]), "", np.array([key.line]), lambda _: "start distribution"
+            )[0]:
                 start /= total
             self.start = start
 
     def structure(self, key: _Token) -> None:
         self.entries_seen = True
         self.expect_colon(key)
-        kinds = {"T": ("action", "state", "state"), "O": ("action", "state", "observation"),
-                 "R": ("action", "state", "state", "observation")}[key.text]
+        kinds = {
+            "T": ("action", "state", "state"),
+            "O": ("action", "state", "observation"),
+            "R": ("action", "state", "state", "observation"),
+        }[key.text]
         indices = [self.index(kinds[0], self.take())]
         while self.peek().kind == "colon" and len(indices) < len(kinds):
             self.take()
@@ -540,18 +575,25 @@ class _Parser:
         if word in ("identity", "reset"):
             raise self.error(line, f"{word} is not a valid O entry")
         if len(idx) == 1:
-            value = (1.0 / O if word == "uniform" else
-                     self.numbers(values, S * O, f"a {S} x {O} O matrix", line, True).reshape(S, O))
+            value = (
+                1.0 / O
+                if word == "uniform"
+                else self.numbers(values, S * O, f"a {S} x {O} O matrix", line, True).reshape(S, O)
+            )
             self.O[idx[0]] = value
             self.O_lines[idx[0]] = line
         elif len(idx) == 2:
-            value = (1.0 / O if word == "uniform" else
-                     self.numbers(values, O, f"a row of O ({O} observations)", line, True))
+            value = (
+                1.0 / O
+                if word == "uniform"
+                else self.numbers(values, O, f"a row of O ({O} observations)", line, True)
+            )
             self.O[idx[0], idx[1]] = value
             self.O_lines[idx[0], idx[1]] = line
         else:
             self.O[idx[0], idx[1], idx[2]] = self.numbers(
-                values, 1, "O: a : s' : o (one probability)", line, True)[0]
+                values, 1, "O: a : s' : o (one probability)", line, True
+            )[0]
             self.O_lines[idx[0], idx[1]] = line
 
     def entry_R(self, line: int, idx: list[Index], values: list[_Token]) -> None:
@@ -563,8 +605,9 @@ class _Parser:
             self.R.set_matrix(idx[0], idx[1], matrix.reshape(S, O))
             return
         if len(idx) == 3:
-            value: np.ndarray | float = self.numbers(values, O, f"a row of R ({O} observations)",
-                                                     line, False)
+            value: np.ndarray | float = self.numbers(
+                values, O, f"a row of R ({O} observations)", line, False
+            )
             o: Index = ALL
         else:
             value = self.numbers(values, 1, "R: a : s : s' : o (one value)", line, False)[0]
@@ -578,29 +621,52 @@ class _Parser:
         S = self.counts["state"]
         triplets, T_lines = self.T.finish()
         # One (A, S) table of row sums, so that one warning covers the rounded rows of all actions.
-        T_sums = np.stack([np.bincount(rows, weights=vals, minlength=S)
-                           for rows, _, vals in triplets])
-        fix = self.check_sums(T_sums, "rows of T", T_lines,
-                              lambda i: f"row of T for action {self.label('action', i[0])} "
-                                        f"state {self.label('state', i[1])}")
+        T_sums = np.stack(
+            [np.bincount(rows, weights=vals, minlength=S) for rows, _, vals in triplets]
+        )
+        fix = self.check_sums(
+            T_sums,
+            "rows of T",
+            T_lines,
+            lambda i: (
+                f"row of T for action {self.label('action', i[0])} "
+                f"state {self.label('state', i[1])}"
+            ),
+        )
         for a, (rows, _, vals) in enumerate(triplets):
             # Rows kept as written are divided by exactly 1.0, which changes no bit.
             vals /= np.where(fix[a], T_sums[a], 1.0)[rows]
         O_sums = self.O.sum(axis=-1)
-        fix = self.check_sums(O_sums, "rows of O", self.O_lines,
-                              lambda i: f"row of O for action {self.label('action', i[0])} "
-                                        f"next state {self.label('state', i[1])}")
+        fix = self.check_sums(
+            O_sums,
+            "rows of O",
+            self.O_lines,
+            lambda i: (
+                f"row of O for action {self.label('action', i[0])} "
+                f"next state {self.label('state', i[1])}"
+            ),
+        )
         self.O[fix] /= O_sums[fix][:, None]
         # Only now is the file known to load, so no warning precedes an error.
         for line, what in self.renormalised:
-            warnings.warn(f"{self.source}, line {line}: {what} (a sum within {ROUNDING_TOL:g} of 1 "
-                          f"is taken for rounded probabilities)", PomdpRoundingWarning)
+            warnings.warn(
+                f"{self.source}, line {line}: {what} (a sum within {ROUNDING_TOL:g} of 1 "
+                f"is taken for rounded probabilities)",
+                PomdpRoundingWarning,
+                stacklevel=2,
+            )
         T = [sp.csr_matrix((vals, (rows, cols)), shape=(S, S)) for rows, cols, vals in triplets]
         return TabularModel(
-            T, self.O, self.R.finish(),
-            self.start if self.start is not None else np.full(S, 1.0 / S), self.reset,
-            state_names=self.names["state"], action_names=self.names["action"],
-            observation_names=self.names["observation"], discount=self.discount)
+            T,
+            self.O,
+            self.R.finish(),
+            self.start if self.start is not None else np.full(S, 1.0 / S),
+            self.reset,
+            state_names=self.names["state"],
+            action_names=self.names["action"],
+            observation_names=self.names["observation"],
+            discount=self.discount,
+        )
 
 
 def parse_pomdp(text: str, source: str = "<text>") -> TabularModel:

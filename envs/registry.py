@@ -71,26 +71,35 @@ def _tabular(model_fn: Callable[[], TabularModel]) -> CoreBuilder:
 
 def _heavenhell(n: int) -> EnvEntry:
     return EnvEntry(
-        name=f"heavenhell-{n}", family="tabular", build=_tabular(lambda: heavenhell(n)),
+        name=f"heavenhell-{n}",
+        family="tabular",
+        build=_tabular(lambda: heavenhell(n)),
         description=f"Heaven-Hell-{n}: up a {n}-cell corridor, then left or right to heaven "
-                    f"(+1) or hell (-1); a priest down a side path tells which is which",
-        max_episode_steps=TabularCore.default_max_steps, gym_id=f"gradvar/HeavenHell-{n}-v0",
+        f"(+1) or hell (-1); a priest down a side path tells which is which",
+        max_episode_steps=TabularCore.default_max_steps,
+        gym_id=f"gradvar/HeavenHell-{n}-v0",
         optimal_return=1.0,
-        optimal_return_reason="+1 at heaven: visit the priest, then walk to heaven's end")
+        optimal_return_reason="+1 at heaven: visit the priest, then walk to heaven's end",
+    )
 
 
 def _shopping(n: int) -> EnvEntry:
     return EnvEntry(
-        name=f"shopping-{n}", family="tabular", build=_tabular(lambda: shopping(n)),
+        name=f"shopping-{n}",
+        family="tabular",
+        build=_tabular(lambda: shopping(n)),
         description=f"Shopping-{n}: find an unseen item on a {n}x{n} grid (query -2, move -1) "
-                    f"and buy it (+10; a wrong buy -5)",
-        max_episode_steps=TabularCore.default_max_steps, gym_id=f"gradvar/Shopping-{n}-v0",
+        f"and buy it (+10; a wrong buy -5)",
+        max_episode_steps=TabularCore.default_max_steps,
+        gym_id=f"gradvar/Shopping-{n}-v0",
         # E|d| = 2 * mean(0, .., n - 1) = n - 1.
         optimal_return=float(-2 - (n - 1) + 10),
         optimal_return_reason=(
             f"query once (-2), walk to the item (-E|d|, the expected Manhattan distance from "
             f"(0, 0): {n - 1} on {n}x{n}), buy (+10); no policy does better, since any wrong buy "
-            f"costs -5"))
+            f"costs -5"
+        ),
+    )
 
 
 _ENTRIES = [
@@ -99,24 +108,32 @@ _ENTRIES = [
     _shopping(5),
     _shopping(6),
     EnvEntry(
-        name="car-flag", family="car-flag",
+        name="car-flag",
+        family="car-flag",
         build=lambda num_envs, belief, **o: CarFlagCore(num_envs, belief=belief, **o),
         description="Car-Flag: drive a 1-D car to the end of the road that a priest's band "
-                    "shows is heaven (+1) rather than hell (-1)",
-        max_episode_steps=CarFlagCore.default_max_steps, gym_id="gradvar/CarFlag-v0",
-        optimal_return=1.0, optimal_return_reason="+1 at heaven"),
+        "shows is heaven (+1) rather than hell (-1)",
+        max_episode_steps=CarFlagCore.default_max_steps,
+        gym_id="gradvar/CarFlag-v0",
+        optimal_return=1.0,
+        optimal_return_reason="+1 at heaven",
+    ),
     EnvEntry(
-        name="cleaner", family="cleaner",
+        name="cleaner",
+        family="cleaner",
         build=lambda num_envs, belief, **o: CleanerCore(num_envs, belief=belief, **o),
         description=f"Cleaner: two robots that see 3x3 windows clean a {WALLS.shape[0]}x"
-                    f"{WALLS.shape[1]} maze in {HORIZON} steps, +1 per cell cleaned",
-        max_episode_steps=CleanerCore.default_max_steps, horizon=HORIZON,
-        options=("time_in_state",), gym_id="gradvar/Cleaner-v0",
+        f"{WALLS.shape[1]} maze in {HORIZON} steps, +1 per cell cleaned",
+        max_episode_steps=CleanerCore.default_max_steps,
+        horizon=HORIZON,
+        options=("time_in_state",),
+        gym_id="gradvar/Cleaner-v0",
         # Every free cell starts dirty, the start cell included.
         optimal_return=float(np.count_nonzero(~WALLS)),
         optimal_return_reason=f"all {np.count_nonzero(~WALLS)} dirty cells cleaned, an upper "
-                              f"bound (whether two robots reach it in {HORIZON} steps is not "
-                              f"known)"),
+        f"bound (whether two robots reach it in {HORIZON} steps is not "
+        f"known)",
+    ),
 ]
 
 #: The built-in envs by name, in the order :func:`names` lists them (read-only).
@@ -127,8 +144,7 @@ GYM_IDS: dict[str, str] = {name: entry.gym_id for name, entry in REGISTRY.items(
 
 #: The best expected undiscounted return of each built-in env (what learning curves are drawn
 #: against); ``REGISTRY[name].optimal_return_reason`` says why.
-OPTIMAL_RETURNS: dict[str, float] = {name: entry.optimal_return
-                                     for name, entry in REGISTRY.items()}
+OPTIMAL_RETURNS: dict[str, float] = {name: entry.optimal_return for name, entry in REGISTRY.items()}
 
 
 def names() -> list[str]:
@@ -151,9 +167,13 @@ def lookup(name: str | os.PathLike) -> EnvEntry:
     if name.endswith(".pomdp"):
         if not os.path.isfile(name):
             raise UnknownEnvError(f"no such .pomdp file: {name!r}")
-        return EnvEntry(name=name, family="tabular", build=_tabular(lambda: load_pomdp(name)),
-                        description=f"the POMDP in {name}",
-                        max_episode_steps=TabularCore.default_max_steps)
+        return EnvEntry(
+            name=name,
+            family="tabular",
+            build=_tabular(lambda: load_pomdp(name)),
+            description=f"the POMDP in {name}",
+            max_episode_steps=TabularCore.default_max_steps,
+        )
     raise UnknownEnvError(
         f"unknown env {name!r}; valid names: {', '.join(names())}, or a path to a .pomdp file"
     )

@@ -71,8 +71,9 @@ class RewardTable:
     on (a, s) (all benchmark files) or on (a, s, o) need no override at all.
     """
 
-    def __init__(self, base: np.ndarray,
-                 overrides: Mapping[tuple[int, int, int], Any] | None = None):
+    def __init__(
+        self, base: np.ndarray, overrides: Mapping[tuple[int, int, int], Any] | None = None
+    ):
         base = np.array(base, dtype=np.float64)
         if base.ndim != 3:
             raise ValueError(f"reward base must have shape (A, S, O), got {base.shape}")
@@ -91,18 +92,20 @@ class RewardTable:
         self.base = _readonly(base)
         self.override_keys = _readonly(np.asarray(keys, dtype=np.int64)[order])
         self.override_values = _readonly(
-            np.asarray(rows, dtype=np.float64).reshape(len(rows), O)[order])
+            np.asarray(rows, dtype=np.float64).reshape(len(rows), O)[order]
+        )
 
     @classmethod
-    def from_dense(cls, rewards: np.ndarray) -> "RewardTable":
+    def from_dense(cls, rewards: np.ndarray) -> RewardTable:
         """Compress a dense (A, S, S, O) reward array (for small models)."""
         rewards = np.asarray(rewards, dtype=np.float64)
         if rewards.ndim != 4 or rewards.shape[1] != rewards.shape[2]:
             raise ValueError(f"dense rewards must have shape (A, S, S, O), got {rewards.shape}")
         base = rewards[:, :, 0, :]
         differs = (rewards != base[:, :, None, :]).any(axis=-1)
-        overrides = {(int(a), int(s), int(t)): rewards[a, s, t]
-                     for a, s, t in zip(*differs.nonzero())}
+        overrides = {
+            (int(a), int(s), int(t)): rewards[a, s, t] for a, s, t in zip(*differs.nonzero())
+        }
         return cls(base, overrides)
 
     @property
@@ -110,11 +113,17 @@ class RewardTable:
         """How many (a, s, s') triples have an s'-specific reward row."""
         return int(self.override_keys.size)
 
-    def lookup(self, actions: np.ndarray, states: np.ndarray, next_states: np.ndarray,
-               observations: np.ndarray) -> np.ndarray:
+    def lookup(
+        self,
+        actions: np.ndarray,
+        states: np.ndarray,
+        next_states: np.ndarray,
+        observations: np.ndarray,
+    ) -> np.ndarray:
         """R[a, s, s', o] for arrays of equal shape (vectorised)."""
-        a, s, t, o = (np.asarray(x, dtype=np.int64) for x in (actions, states, next_states,
-                                                               observations))
+        a, s, t, o = (
+            np.asarray(x, dtype=np.int64) for x in (actions, states, next_states, observations)
+        )
         out = self.base[a, s, o]
         if self.override_keys.size:
             key = (a * self.num_states + s) * self.num_states + t
@@ -149,9 +158,13 @@ class RewardTable:
         t, o = np.meshgrid(next_states, np.arange(self.num_observations), indexing="ij")
         return self.lookup(np.full(t.shape, a), np.full(t.shape, s), t, o)
 
-    def differences(self, other: "RewardTable", atol: float = 1e-9,
-                    action_names: Sequence[str] | None = None,
-                    state_names: Sequence[str] | None = None) -> list[str]:
+    def differences(
+        self,
+        other: RewardTable,
+        atol: float = 1e-9,
+        action_names: Sequence[str] | None = None,
+        state_names: Sequence[str] | None = None,
+    ) -> list[str]:
         """Where the two tables differ by more than ``atol`` in any entry (empty: they agree).
 
         Within one (a, s) block every s' without an override (in either table) has the same row,
@@ -167,22 +180,31 @@ class RewardTable:
         found: list[str] = []
         bad = plain & (np.abs(self.base - other.base) > atol).any(axis=-1)
         for a, s in zip(*bad.nonzero()):
-            found.append(f"R[action {_label(action_names, a)}, state {_label(state_names, s)}]: "
-                         f"{self.base[a, s].tolist()} != {other.base[a, s].tolist()}")
+            found.append(
+                f"R[action {_label(action_names, a)}, state {_label(state_names, s)}]: "
+                f"{self.base[a, s].tolist()} != {other.base[a, s].tolist()}"
+            )
+
         def block_keys(keys: np.ndarray, lo: int, hi: int) -> np.ndarray:
-            return keys[np.searchsorted(keys, lo):np.searchsorted(keys, hi)]
+            return keys[np.searchsorted(keys, lo) : np.searchsorted(keys, hi)]
 
         for block in blocks:
             a, s = divmod(int(block), S)
             lo, hi = block * S, (block + 1) * S
-            overridden = np.union1d(block_keys(self.override_keys, lo, hi),
-                                    block_keys(other.override_keys, lo, hi)) - lo
+            overridden = (
+                np.union1d(
+                    block_keys(self.override_keys, lo, hi), block_keys(other.override_keys, lo, hi)
+                )
+                - lo
+            )
             free = np.setdiff1d(np.arange(min(S, overridden.size + 1)), overridden)[:1]
             checked = np.concatenate([overridden, free])
             mine, theirs = self._rows(a, s, checked), other._rows(a, s, checked)
             for t in checked[(np.abs(mine - theirs) > atol).any(axis=-1)]:
-                found.append(f"R[action {_label(action_names, a)}, state {_label(state_names, s)}, "
-                             f"next state {_label(state_names, int(t))}] differs")
+                found.append(
+                    f"R[action {_label(action_names, a)}, state {_label(state_names, s)}, "
+                    f"next state {_label(state_names, int(t))}] differs"
+                )
         return found
 
 
@@ -195,20 +217,27 @@ class TabularModel:
     array (None: no action ends the episode). ``discount`` is informational only.
     """
 
-    def __init__(self, transitions: Sequence[Any] | np.ndarray, observations: np.ndarray,
-                 rewards: RewardTable | np.ndarray, start: np.ndarray,
-                 reset: np.ndarray | None = None, *,
-                 state_names: Sequence[str] | None = None,
-                 action_names: Sequence[str] | None = None,
-                 observation_names: Sequence[str] | None = None,
-                 discount: float | None = None):
+    def __init__(
+        self,
+        transitions: Sequence[Any] | np.ndarray,
+        observations: np.ndarray,
+        rewards: RewardTable | np.ndarray,
+        start: np.ndarray,
+        reset: np.ndarray | None = None,
+        *,
+        state_names: Sequence[str] | None = None,
+        action_names: Sequence[str] | None = None,
+        observation_names: Sequence[str] | None = None,
+        discount: float | None = None,
+    ):
         O = np.array(observations, dtype=np.float64)
         if O.ndim != 3:
             raise ValueError(f"observations must have shape (A, S, O), got {O.shape}")
         A, S, num_obs = O.shape
         if len(transitions) != A:
-            raise ValueError(f"expected {A} transition matrices (one per action), "
-                             f"got {len(transitions)}")
+            raise ValueError(
+                f"expected {A} transition matrices (one per action), got {len(transitions)}"
+            )
         self.num_states, self.num_actions, self.num_observations = S, A, num_obs
         self.state_names = self._names(state_names, S, "state")
         self.action_names = self._names(action_names, A, "action")
@@ -219,8 +248,10 @@ class TabularModel:
         for a, matrix in enumerate(transitions):
             m = sp.csr_matrix(matrix, dtype=np.float64, copy=True)
             if m.shape != (S, S):
-                raise ValueError(f"transition matrix of action {self._a(a)} has shape {m.shape}, "
-                                 f"expected {(S, S)}")
+                raise ValueError(
+                    f"transition matrix of action {self._a(a)} has shape {m.shape}, "
+                    f"expected {(S, S)}"
+                )
             m.eliminate_zeros()
             m.sort_indices()
             if (m.data < 0).any():
@@ -228,8 +259,10 @@ class TabularModel:
             sums = np.asarray(m.sum(axis=1)).ravel()
             bad = np.flatnonzero(np.abs(sums - 1.0) > ROW_SUM_TOL)
             if bad.size:
-                raise ValueError(f"row of T for action {self._a(a)} state {self._s(bad[0])} sums "
-                                 f"to {sums[bad[0]]:.9g}, not 1")
+                raise ValueError(
+                    f"row of T for action {self._a(a)} state {self._s(bad[0])} sums "
+                    f"to {sums[bad[0]]:.9g}, not 1"
+                )
             for array in (m.data, m.indices, m.indptr):
                 _readonly(array)
             T.append(m)
@@ -241,15 +274,18 @@ class TabularModel:
         bad = np.argwhere(np.abs(sums - 1.0) > ROW_SUM_TOL)
         if bad.size:
             a, s = bad[0]
-            raise ValueError(f"row of O for action {self._a(a)} next state {self._s(s)} sums to "
-                             f"{sums[a, s]:.9g}, not 1")
+            raise ValueError(
+                f"row of O for action {self._a(a)} next state {self._s(s)} sums to "
+                f"{sums[a, s]:.9g}, not 1"
+            )
         self.O = _readonly(O)
 
         if not isinstance(rewards, RewardTable):
             rewards = RewardTable.from_dense(rewards)
         if rewards.base.shape != (A, S, num_obs):
-            raise ValueError(f"reward table is for shape {rewards.base.shape}, "
-                             f"expected {(A, S, num_obs)}")
+            raise ValueError(
+                f"reward table is for shape {rewards.base.shape}, expected {(A, S, num_obs)}"
+            )
         self.R = rewards
 
         start = np.array(start, dtype=np.float64)
@@ -295,12 +331,13 @@ class TabularModel:
 
         cdf = np.cumsum(self.O, axis=-1)
         cdf /= cdf[..., -1:]
-        self._o_keys = _readonly(_sampling_keys(
-            np.repeat(np.arange(A * S), self.num_observations), cdf.reshape(-1)))
+        self._o_keys = _readonly(
+            _sampling_keys(np.repeat(np.arange(A * S), self.num_observations), cdf.reshape(-1))
+        )
         start_cdf = np.cumsum(self.start)
         self._start_cdf = _readonly(start_cdf / start_cdf[-1])
 
-    def __deepcopy__(self, memo: dict) -> "TabularModel":
+    def __deepcopy__(self, memo: dict) -> TabularModel:
         return self
 
     # --- single-entry accessors -------------------------------------------------------------
@@ -321,16 +358,20 @@ class TabularModel:
         """Whether taking ``a`` in ``s`` ends the episode."""
         return bool(self.reset[a, s])
 
-    def belief_update(self, belief: np.ndarray, a: int, o: int,
-                      continued: bool = True) -> np.ndarray:
+    def belief_update(
+        self, belief: np.ndarray, a: int, o: int, continued: bool = True
+    ) -> np.ndarray:
         """Bayes filter: b'(s') proportional to O[a, s', o] * sum_s b(s) c(s) T[a][s, s'].
 
         ``continued=True`` (the episode goes on after ``a``) conditions on that: c(s) = 0 where
         (s, a) ends the episode, 1 elsewhere; ``continued=False`` gives c = 1 (the plain filter).
         """
-        return self.belief_update_batch(np.asarray(belief, dtype=np.float64)[None],
-                                        np.array([a]), np.array([o]),
-                                        np.array([continued]))[0]
+        return self.belief_update_batch(
+            np.asarray(belief, dtype=np.float64)[None],
+            np.array([a]),
+            np.array([o]),
+            np.array([continued]),
+        )[0]
 
     # --- vectorised batch methods (arrays over copies) ----------------------------------------
 
@@ -338,22 +379,31 @@ class TabularModel:
         """``n`` start states, int64."""
         return np.searchsorted(self._start_cdf, rng.random(n), side="right").astype(np.int64)
 
-    def sample_next(self, states: np.ndarray, actions: np.ndarray,
-                    rng: np.random.Generator) -> np.ndarray:
+    def sample_next(
+        self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
         """s' ~ T[a][s, .] for every copy."""
-        rows = (np.asarray(actions, dtype=np.int64) * self.num_states
-                + np.asarray(states, dtype=np.int64))
+        rows = np.asarray(actions, dtype=np.int64) * self.num_states + np.asarray(
+            states, dtype=np.int64
+        )
         return self._t_next[_sample_rows(self._t_keys, rows, rng)]
 
-    def sample_obs(self, actions: np.ndarray, next_states: np.ndarray,
-                   rng: np.random.Generator) -> np.ndarray:
+    def sample_obs(
+        self, actions: np.ndarray, next_states: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
         """o ~ O[a, s', .] for every copy."""
-        rows = np.asarray(actions, dtype=np.int64) * self.num_states + np.asarray(next_states,
-                                                                                dtype=np.int64)
+        rows = np.asarray(actions, dtype=np.int64) * self.num_states + np.asarray(
+            next_states, dtype=np.int64
+        )
         return _sample_rows(self._o_keys, rows, rng) - rows * self.num_observations
 
-    def rewards(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray,
-                observations: np.ndarray) -> np.ndarray:
+    def rewards(
+        self,
+        states: np.ndarray,
+        actions: np.ndarray,
+        next_states: np.ndarray,
+        observations: np.ndarray,
+    ) -> np.ndarray:
         """R[a, s, s', o] for every copy, float64."""
         return self.R.lookup(actions, states, next_states, observations)
 
@@ -361,9 +411,13 @@ class TabularModel:
         """reset[a, s] for every copy, bool."""
         return self.reset[np.asarray(actions, dtype=np.int64), np.asarray(states, dtype=np.int64)]
 
-    def belief_update_batch(self, beliefs: np.ndarray, actions: np.ndarray,
-                            observations: np.ndarray,
-                            continued: np.ndarray | None = None) -> np.ndarray:
+    def belief_update_batch(
+        self,
+        beliefs: np.ndarray,
+        actions: np.ndarray,
+        observations: np.ndarray,
+        continued: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The Bayes filter applied to every row of ``beliefs`` (N, S); returns a new (N, S) array.
 
         ``continued`` (bool (N,), default all True) marks the copies whose episode went on after
@@ -382,7 +436,8 @@ class TabularModel:
                 raise ValueError(
                     f"action {self._a(actions_[dead[0]])} ends the episode in every state the "
                     f"belief allows, so the episode cannot have continued ({dead.size} copies, "
-                    f"first {dead[:5].tolist()}); pass continued=False for a terminal step")
+                    f"first {dead[:5].tolist()}); pass continued=False for a terminal step"
+                )
         actions = np.asarray(actions, dtype=np.int64)
         observations = np.asarray(observations, dtype=np.int64)
         posterior = np.empty_like(beliefs)
@@ -399,7 +454,8 @@ class TabularModel:
                 raise ValueError(
                     f"observation {_label(self.observation_names, observations[n])} has zero "
                     f"probability after action {self._a(a)} under the current belief "
-                    f"({impossible.size} copies, first {group[impossible[:5]].tolist()})")
+                    f"({impossible.size} copies, first {group[impossible[:5]].tolist()})"
+                )
             block /= total
             posterior[group] = block.T
         return posterior
@@ -414,7 +470,7 @@ class TabularModel:
         """R as a dense (A, S, S, O) array (small models only)."""
         return self.R.dense()
 
-    def differences(self, other: "TabularModel", atol: float = 1e-9) -> list[str]:
+    def differences(self, other: TabularModel, atol: float = 1e-9) -> list[str]:
         """Human-readable differences in T, O, R (every entry), start and reset; empty if equal."""
         shape = (self.num_states, self.num_actions, self.num_observations)
         other_shape = (other.num_states, other.num_actions, other.num_observations)
@@ -426,31 +482,39 @@ class TabularModel:
             if diff.nnz and diff.data.max() > atol:
                 k = int(np.argmax(diff.data))
                 s, t = int(diff.row[k]), int(diff.col[k])
-                found.append(f"T differs for action {self._a(a)} (e.g. state {self._s(s)} -> "
-                             f"{self._s(t)}: {mine[s, t]} vs {theirs[s, t]})")
+                found.append(
+                    f"T differs for action {self._a(a)} (e.g. state {self._s(s)} -> "
+                    f"{self._s(t)}: {mine[s, t]} vs {theirs[s, t]})"
+                )
         bad = np.argwhere((np.abs(self.O - other.O) > atol).any(axis=-1))
         if bad.size:
             a, s = bad[0]
-            found.append(f"O differs in {len(bad)} rows, e.g. action {self._a(a)} "
-                         f"next state {self._s(s)}")
+            found.append(
+                f"O differs in {len(bad)} rows, e.g. action {self._a(a)} next state {self._s(s)}"
+            )
         found += self.R.differences(other.R, atol, self.action_names, self.state_names)
         if (np.abs(self.start - other.start) > atol).any():
-            found.append(f"start differs: {np.flatnonzero(self.start > 0).tolist()} vs "
-                         f"{np.flatnonzero(other.start > 0).tolist()} (support)")
+            found.append(
+                f"start differs: {np.flatnonzero(self.start > 0).tolist()} vs "
+                f"{np.flatnonzero(other.start > 0).tolist()} (support)"
+            )
         bad = np.argwhere(self.reset != other.reset)
         if bad.size:
             a, s = bad[0]
-            found.append(f"reset differs in {len(bad)} entries, e.g. action {self._a(a)} "
-                         f"state {self._s(s)}")
+            found.append(
+                f"reset differs in {len(bad)} entries, e.g. action {self._a(a)} state {self._s(s)}"
+            )
         return found
 
-    def allclose(self, other: "TabularModel", atol: float = 1e-9) -> bool:
+    def allclose(self, other: TabularModel, atol: float = 1e-9) -> bool:
         """Whether T, O, R (every entry), start and reset agree within ``atol``."""
         return not self.differences(other, atol)
 
     def __repr__(self) -> str:
-        return (f"TabularModel(S={self.num_states}, A={self.num_actions}, "
-                f"O={self.num_observations}, reward overrides={self.R.num_overrides})")
+        return (
+            f"TabularModel(S={self.num_states}, A={self.num_actions}, "
+            f"O={self.num_observations}, reward overrides={self.R.num_overrides})"
+        )
 
 
 class TabularCore(BatchedCore):
@@ -473,7 +537,7 @@ class TabularCore(BatchedCore):
         self.state_space = gym.spaces.Discrete(model.num_states)
         self._states = np.zeros(self.num_envs, dtype=np.int64)
         self.obs = np.full(self.num_envs, self.no_observation, dtype=np.int64)
-        self._beliefs = (np.tile(model.start, (self.num_envs, 1)) if self.track_belief else None)
+        self._beliefs = np.tile(model.start, (self.num_envs, 1)) if self.track_belief else None
 
     def reset(self, mask: np.ndarray, rng: np.random.Generator) -> None:
         idx = np.flatnonzero(mask)
@@ -490,8 +554,9 @@ class TabularCore(BatchedCore):
         rewards = self.model.rewards(states, actions, next_states, obs)
         terminated = self.model.terminals(states, actions)
         if self._beliefs is not None:
-            self._beliefs = self.model.belief_update_batch(self._beliefs, actions, obs,
-                                                           continued=~terminated)
+            self._beliefs = self.model.belief_update_batch(
+                self._beliefs, actions, obs, continued=~terminated
+            )
         self._states = next_states
         self.obs = obs
         return rewards.astype(np.float64), terminated.astype(bool)

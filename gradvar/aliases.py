@@ -17,11 +17,22 @@ from types import ModuleType
 
 #: old module path -> new module path
 MOVED = {
-    **{f"gradvar.{name}": f"gradvar.measure.{name}"
-       for name in ("estimators", "gradients", "oracle", "critic_fit", "stats", "verdict",
-                    "training_log")},
-    **{f"gradvar.{name}": f"gradvar.report.{name}"
-       for name in ("results", "studies", "plots", "table")},
+    **{
+        f"gradvar.{name}": f"gradvar.measure.{name}"
+        for name in (
+            "estimators",
+            "gradients",
+            "oracle",
+            "critic_fit",
+            "stats",
+            "verdict",
+            "training_log",
+        )
+    },
+    **{
+        f"gradvar.{name}": f"gradvar.report.{name}"
+        for name in ("results", "studies", "plots", "table")
+    },
     "gradvar.executors": "gradvar.sweep.executors",
 }
 
@@ -31,8 +42,11 @@ class _MovedModuleLoader(importlib.abc.Loader):
         self.new = new
 
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType:
-        warnings.warn(f"{spec.name} is now {self.new}; the old path goes in gradvar 0.4",
-                      DeprecationWarning, stacklevel=2)
+        warnings.warn(
+            f"{spec.name} is now {self.new}; the old path goes in gradvar 0.4",
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return importlib.import_module(self.new)
 
     def exec_module(self, module: ModuleType) -> None:
@@ -42,8 +56,9 @@ class _MovedModuleLoader(importlib.abc.Loader):
 class MovedModuleFinder(importlib.abc.MetaPathFinder):
     """Finds the old paths of :data:`MOVED` and loads the modules at their new paths."""
 
-    def find_spec(self, fullname: str, path: object, target: object = None
-                  ) -> importlib.machinery.ModuleSpec | None:
+    def find_spec(
+        self, fullname: str, path: object, target: object = None
+    ) -> importlib.machinery.ModuleSpec | None:
         new = MOVED.get(fullname)
         if new is None:
             return None

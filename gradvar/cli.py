@@ -13,38 +13,61 @@ from pathlib import Path
 import agents
 import envs
 from agents.config import AGENTS, Q_ESTIMATORS, ConfigError, parse_override, resolve
-from gradvar.choices import (CHECKPOINT_WORDS, CRITIC_SOURCES, FORMS, UNITS, split_ints,
-                             split_list)
 from envs.errors import GradvarError
+from gradvar.choices import CHECKPOINT_WORDS, CRITIC_SOURCES, FORMS, UNITS, split_ints, split_list
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train an agent on an env",
-                       description="Train one agent; writes config.json, metrics.parquet, "
-                                   "checkpoints/ and DONE into --out.")
-    p.add_argument("--env", required=True, help=f"one of {', '.join(envs.names())}, or a .pomdp path")
+    p = sub.add_parser(
+        "train",
+        help="train an agent on an env",
+        description="Train one agent; writes config.json, metrics.parquet, "
+        "checkpoints/ and DONE into --out.",
+    )
+    p.add_argument(
+        "--env", required=True, help=f"one of {', '.join(envs.names())}, or a .pomdp path"
+    )
     p.add_argument("--agent", required=True, choices=AGENTS)
     p.add_argument("--steps", type=int, help="env steps (default: the env's shipped config)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, type=Path, help="run directory")
     p.add_argument("--config", help="JSON file of TrainConfig fields")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a TrainConfig field (JSON value), repeatable")
-    p.add_argument("--reference", action="store_true",
-                   help="run as the reference implementation's code does: its "
-                        "hyper-parameters (not the per-env config's; the episode cap is kept) "
-                        "and its quirks")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a TrainConfig field (JSON value), repeatable",
+    )
+    p.add_argument(
+        "--reference",
+        action="store_true",
+        help="run as the reference implementation's code does: its "
+        "hyper-parameters (not the per-env config's; the episode cap is kept) "
+        "and its quirks",
+    )
     p.add_argument("--shadow-critic", action="store_true", help="also train the other critic")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, or a finished one to a larger --steps")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run in --out, or a finished one to a larger --steps",
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tb")
-    p.add_argument("--log-gradients", action="store_true",
-                   help="log the HOPG and SHPG estimates of every update into "
-                        "<out>/gradients.parquet (implies --shadow-critic)")
-    p.add_argument("--log-gradients-every", type=int, metavar="K",
-                   help="with --log-gradients: every K updates also the cosines to a "
-                        "Monte-Carlo reference gradient (log_gradients_ref_every)")
+    p.add_argument(
+        "--log-gradients",
+        action="store_true",
+        help="log the HOPG and SHPG estimates of every update into "
+        "<out>/gradients.parquet (implies --shadow-critic)",
+    )
+    p.add_argument(
+        "--log-gradients-every",
+        type=int,
+        metavar="K",
+        help="with --log-gradients: every K updates also the cosines to a "
+        "Monte-Carlo reference gradient (log_gradients_ref_every)",
+    )
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -66,8 +89,9 @@ def _train(args: argparse.Namespace) -> int:
         raise ConfigError("--log-gradients-every needs --log-gradients")
     from gradvar.measure.training_log import training_hooks
 
-    out = agents.train(cfg, args.out, resume=args.resume, force=args.force,
-                       hooks=training_hooks(cfg))
+    out = agents.train(
+        cfg, args.out, resume=args.resume, force=args.force, hooks=training_hooks(cfg)
+    )
     print(f"run written to {out}")
     return 0
 
@@ -82,17 +106,25 @@ def _ints(text: str) -> tuple[int, ...]:
 def _add_measure(sub: argparse._SubParsersAction) -> None:
     from gradvar.measure.estimators import ESTIMATORS
 
-    p = sub.add_parser("measure", help="measure HOPG vs SHPG gradient estimates",
-                       description="Measure every estimator's minibatch gradients on frozen "
-                                   "checkpoints; without --run/--checkpoint, first train a "
-                                   "short asym-ac policy on --env with the shipped config.")
-    p.add_argument("--env", help=f"one of {', '.join(envs.names())}, or a .pomdp path "
-                                 "(needed without --run/--checkpoint)")
+    p = sub.add_parser(
+        "measure",
+        help="measure HOPG vs SHPG gradient estimates",
+        description="Measure every estimator's minibatch gradients on frozen "
+        "checkpoints; without --run/--checkpoint, first train a "
+        "short asym-ac policy on --env with the shipped config.",
+    )
+    p.add_argument(
+        "--env",
+        help=f"one of {', '.join(envs.names())}, or a .pomdp path "
+        "(needed without --run/--checkpoint)",
+    )
     p.add_argument("--run", type=Path, help="a run directory of `gradvar train`")
     p.add_argument("--checkpoint", type=Path, help="one checkpoint file")
-    p.add_argument("--checkpoints", default="final",
-                   help=f"with --run: {', '.join(CHECKPOINT_WORDS)} or env steps, "
-                        "comma-separated")
+    p.add_argument(
+        "--checkpoints",
+        default="final",
+        help=f"with --run: {', '.join(CHECKPOINT_WORDS)} or env steps, comma-separated",
+    )
     p.add_argument("--out", type=Path, help="results directory (default results/measure-<env>)")
     p.add_argument("--batch-sizes", type=_ints, help="minibatch sizes, e.g. 1,2,4,8,16")
     p.add_argument("--draws", type=int, help="minibatch draws at the largest size")
@@ -101,11 +133,17 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unit", choices=UNITS, help="minibatch unit")
     p.add_argument("--estimators", type=split_list, help=f"subset of {', '.join(ESTIMATORS)}")
     p.add_argument("--form", choices=FORMS, help="psi: Q (paper) or advantage (A2C)")
-    p.add_argument("--q-estimator", choices=(*Q_ESTIMATORS, "run"),
-                   help="Q estimator of the learned critics' weights (default td0, the "
-                        "one-step target r + gamma V; run: the run's own)")
-    p.add_argument("--critics", choices=CRITIC_SOURCES,
-                   help="fresh critics with equal budgets (default) or the run's own")
+    p.add_argument(
+        "--q-estimator",
+        choices=(*Q_ESTIMATORS, "run"),
+        help="Q estimator of the learned critics' weights (default td0, the "
+        "one-step target r + gamma V; run: the run's own)",
+    )
+    p.add_argument(
+        "--critics",
+        choices=CRITIC_SOURCES,
+        help="fresh critics with equal budgets (default) or the run's own",
+    )
     p.add_argument("--fit-updates", type=int, help="gradient steps of each fitted critic")
     p.add_argument("--oracle-rollouts", type=int, help="MC rollouts per oracle value")
     p.add_argument("--train-steps", type=int, help="budget of the default training run")
@@ -117,10 +155,10 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
 def _measure(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    import torch
+
     from gradvar.measure import check_out, checkpoint_paths, defaults_for, measure
     from gradvar.report.table import print_table
-
-    import torch
 
     torch.set_num_threads(args.threads)
     if args.checkpoint is not None:
@@ -131,18 +169,30 @@ def _measure(args: argparse.Namespace) -> int:
         env = agents.load_file(paths[0]).config.env
     else:
         if args.env is None:
-            raise ConfigError("give --env (to train a short asym-ac policy first), --run or "
-                              "--checkpoint")
+            raise ConfigError(
+                "give --env (to train a short asym-ac policy first), --run or --checkpoint"
+            )
         env = args.env
     out = args.out or Path("results") / f"measure-{Path(env).stem}"
     check_out(out, args.force)
     mc, train_steps = defaults_for(env)
-    changes = {k: v for k, v in (
-        ("batch_sizes", args.batch_sizes), ("draws", args.draws),
-        ("ref_episodes", args.ref_episodes), ("ref_estimator", args.ref_estimator),
-        ("unit", args.unit), ("estimators", args.estimators), ("form", args.form),
-        ("q_estimator", args.q_estimator), ("critics", args.critics),
-        ("oracle_rollouts", args.oracle_rollouts), ("seed", args.seed)) if v is not None}
+    changes = {
+        k: v
+        for k, v in (
+            ("batch_sizes", args.batch_sizes),
+            ("draws", args.draws),
+            ("ref_episodes", args.ref_episodes),
+            ("ref_estimator", args.ref_estimator),
+            ("unit", args.unit),
+            ("estimators", args.estimators),
+            ("form", args.form),
+            ("q_estimator", args.q_estimator),
+            ("critics", args.critics),
+            ("oracle_rollouts", args.oracle_rollouts),
+            ("seed", args.seed),
+        )
+        if v is not None
+    }
     if changes.get("q_estimator") == "run":
         changes["q_estimator"] = None  # MeasureConfig's "the run's own"
     mc = replace(mc, **changes)
@@ -151,8 +201,11 @@ def _measure(args: argparse.Namespace) -> int:
     mc.validate()
     extra = {}
     if args.checkpoint is None and args.run is None:
-        cfg = resolve(env, "asym-ac", {"steps": args.train_steps or train_steps,
-                                       "seed": args.seed, "shadow_critic": True})
+        cfg = resolve(
+            env,
+            "asym-ac",
+            {"steps": args.train_steps or train_steps, "seed": args.seed, "shadow_critic": True},
+        )
         run_dir = out / "train"
         print(f"training asym-ac on {env} for {cfg.steps} env steps into {run_dir} ...")
         try:
@@ -194,58 +247,103 @@ def _sweep_shorthand(argv: list[str]) -> list[str]:
 def _add_sweep(sub: argparse._SubParsersAction) -> None:
     from gradvar.sweep.executors import EXECUTORS, SUBMITIT_CLUSTERS
 
-    p = sub.add_parser("sweep", help="run a grid of training (and measurement) jobs",
-                       description=_SWEEP_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "sweep",
+        help="run a grid of training (and measurement) jobs",
+        description=_SWEEP_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     actions = p.add_subparsers(dest="sweep_command", required=True, metavar="{run,status}")
-    r = actions.add_parser("run", help="run or continue a sweep (the default action)",
-                           description=_SWEEP_HELP,
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    r = actions.add_parser(
+        "run",
+        help="run or continue a sweep (the default action)",
+        description=_SWEEP_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     r.add_argument("spec", nargs="?", type=Path, help="a sweep TOML file (README: Sweeps)")
     what = r.add_argument_group("what to run (each overrides the spec's field)")
-    what.add_argument("--envs", type=split_list, help=f"comma-separated: {', '.join(envs.names())}, "
-                                                  ".pomdp paths")
+    what.add_argument(
+        "--envs", type=split_list, help=f"comma-separated: {', '.join(envs.names())}, .pomdp paths"
+    )
     what.add_argument("--agents", type=split_list, help=f"comma-separated: {', '.join(AGENTS)}")
     what.add_argument("--seeds", type=int, help="seeds per env and agent (default 1)")
     what.add_argument("--steps", type=int, help="env steps per run (default: each env's config)")
     what.add_argument("--root-seed", type=int, help="every job's seeds derive from it (default 0)")
-    what.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                      help="a TrainConfig field for every job (JSON value), repeatable")
+    what.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a TrainConfig field for every job (JSON value), repeatable",
+    )
     what.add_argument("--config", help="JSON file of TrainConfig fields for every job")
-    what.add_argument("--reference", action="store_true", default=None,
-                      help="the reference implementation's quirks, as gradvar train --reference")
-    what.add_argument("--measure", metavar="CHECKPOINTS",
-                      help="measure every job's checkpoints: start, early, mid, final or env "
-                           "steps, comma-separated")
-    what.add_argument("--measure-set", action="append", default=[], metavar="KEY=VALUE",
-                      help="a MeasureConfig setting (JSON value), e.g. draws=8, "
-                           "batch_sizes=[1,2], fit.updates=20; repeatable")
+    what.add_argument(
+        "--reference",
+        action="store_true",
+        default=None,
+        help="the reference implementation's quirks, as gradvar train --reference",
+    )
+    what.add_argument(
+        "--measure",
+        metavar="CHECKPOINTS",
+        help="measure every job's checkpoints: start, early, mid, final or env "
+        "steps, comma-separated",
+    )
+    what.add_argument(
+        "--measure-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a MeasureConfig setting (JSON value), e.g. draws=8, "
+        "batch_sizes=[1,2], fit.updates=20; repeatable",
+    )
     what.add_argument("--out", type=Path, help="the sweep folder (default: the spec's out)")
     where = r.add_argument_group("where to run it (each overrides the spec's [executor] table)")
     where.add_argument("--executor", choices=EXECUTORS, help="default local")
-    where.add_argument("--workers", type=int,
-                       help="local: processes (default: the cores); ray: CPUs of a Ray "
-                            "instance started here")
+    where.add_argument(
+        "--workers",
+        type=int,
+        help="local: processes (default: the cores); ray: CPUs of a Ray instance started here",
+    )
     where.add_argument("--address", help="ray: join this cluster (auto, host:port)")
     where.add_argument("--partition", help="slurm: partition")
-    where.add_argument("--time", type=int, metavar="MINUTES",
-                       help="slurm: time limit per job (default 1440; requeued past it)")
+    where.add_argument(
+        "--time",
+        type=int,
+        metavar="MINUTES",
+        help="slurm: time limit per job (default 1440; requeued past it)",
+    )
     where.add_argument("--array-parallelism", type=int, help="slurm: array tasks at once")
     where.add_argument("--cpus-per-task", type=int, help="ray, slurm: CPUs per job (default 1)")
     where.add_argument("--mem-gb", type=float, help="slurm: memory per job")
-    where.add_argument("--submitit-cluster", choices=SUBMITIT_CLUSTERS,
-                       help="slurm: submitit's cluster (local: run the array as local "
-                            "processes, for testing)")
-    where.add_argument("--wait", action="store_true", default=None,
-                       help="slurm: wait until every job has ended (local and ray always wait)")
-    r.add_argument("--force", action="store_true",
-                   help="use --out although its manifest holds another spec")
-    s = actions.add_parser("status", help="print the state of every job of a sweep",
-                           description="Print done / running / failed / pending per job, with "
-                                       "each failed job's error; exit 0 when all are done.")
+    where.add_argument(
+        "--submitit-cluster",
+        choices=SUBMITIT_CLUSTERS,
+        help="slurm: submitit's cluster (local: run the array as local processes, for testing)",
+    )
+    where.add_argument(
+        "--wait",
+        action="store_true",
+        default=None,
+        help="slurm: wait until every job has ended (local and ray always wait)",
+    )
+    r.add_argument(
+        "--force", action="store_true", help="use --out although its manifest holds another spec"
+    )
+    s = actions.add_parser(
+        "status",
+        help="print the state of every job of a sweep",
+        description="Print done / running / failed / pending per job, with "
+        "each failed job's error; exit 0 when all are done.",
+    )
     s.add_argument("target", type=Path, help="the sweep folder, or its TOML spec")
-    s.add_argument("--watch", type=float, metavar="SECONDS",
-                   help="show a progress bar, refreshed every SECONDS, until no job is left "
-                        "pending or running")
+    s.add_argument(
+        "--watch",
+        type=float,
+        metavar="SECONDS",
+        help="show a progress bar, refreshed every SECONDS, until no job is left "
+        "pending or running",
+    )
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -258,9 +356,15 @@ def _sweep_run(args: argparse.Namespace) -> int:
     from gradvar import sweep
     from gradvar.sweep.executors import ExecutorOptions
 
-    flags = {"envs": args.envs and list(args.envs), "agents": args.agents and list(args.agents),
-             "seeds": args.seeds, "steps": args.steps, "root_seed": args.root_seed,
-             "config": args.config, "reference": args.reference}
+    flags = {
+        "envs": args.envs and list(args.envs),
+        "agents": args.agents and list(args.agents),
+        "seeds": args.seeds,
+        "steps": args.steps,
+        "root_seed": args.root_seed,
+        "config": args.config,
+        "reference": args.reference,
+    }
     changes = {k: v for k, v in flags.items() if v is not None}
     if args.set:
         changes["overrides"] = dict(parse_override(s) for s in args.set)
@@ -270,7 +374,7 @@ def _sweep_run(args: argparse.Namespace) -> int:
     for text in args.measure_set:
         key, value = parse_override(text)
         if key.startswith("fit."):
-            measure.setdefault("fit", {})[key[len("fit."):]] = value
+            measure.setdefault("fit", {})[key[len("fit.") :]] = value
         else:
             measure[key] = value
     if measure:
@@ -278,13 +382,22 @@ def _sweep_run(args: argparse.Namespace) -> int:
     spec, out, executor = sweep.load_spec(args.spec, changes)
     out = args.out or out
     if out is None:
-        raise sweep.SweepError("give the sweep folder: --out DIR, or out = \"DIR\" in the spec")
-    where = {"kind": args.executor, "workers": args.workers, "address": args.address,
-             "partition": args.partition, "time": args.time,
-             "array_parallelism": args.array_parallelism, "cpus_per_task": args.cpus_per_task,
-             "mem_gb": args.mem_gb, "cluster": args.submitit_cluster, "wait": args.wait}
-    options = ExecutorOptions.from_dict({**executor, **{k: v for k, v in where.items()
-                                                        if v is not None}})
+        raise sweep.SweepError('give the sweep folder: --out DIR, or out = "DIR" in the spec')
+    where = {
+        "kind": args.executor,
+        "workers": args.workers,
+        "address": args.address,
+        "partition": args.partition,
+        "time": args.time,
+        "array_parallelism": args.array_parallelism,
+        "cpus_per_task": args.cpus_per_task,
+        "mem_gb": args.mem_gb,
+        "cluster": args.submitit_cluster,
+        "wait": args.wait,
+    }
+    options = ExecutorOptions.from_dict(
+        {**executor, **{k: v for k, v in where.items() if v is not None}}
+    )
     jobs = sweep.prepare(spec, out, force=args.force)
     print(f"sweep of {len(jobs)} job(s) in {out} ({options.kind} executor)", flush=True)
     bar = tqdm(total=len(jobs), unit="job", desc="sweep", disable=not sys.stderr.isatty())
@@ -322,8 +435,12 @@ def _sweep_status(args: argparse.Namespace) -> int:
     out = sweep.resolve_sweep_dir(args.target)
     statuses = sweep.sweep_status(out)
     if args.watch:
-        bar = tqdm(total=sum(s.job.budget for s in statuses), unit="step", desc="env steps",
-                   initial=sum(s.env_steps for s in statuses))
+        bar = tqdm(
+            total=sum(s.job.budget for s in statuses),
+            unit="step",
+            desc="env steps",
+            initial=sum(s.env_steps for s in statuses),
+        )
         while True:
             bar.update(sum(s.env_steps for s in statuses) - bar.n)
             bar.set_postfix(sweep.counts(statuses))
@@ -337,25 +454,40 @@ def _sweep_status(args: argparse.Namespace) -> int:
 
 
 def _add_params(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-p", "--parameter", nargs=2, action="append", default=[],
-                   metavar=("NAME", "VALUE"), dest="params",
-                   help="a study parameter (see `gradvar study list`), repeatable")
-    p.add_argument("--timeout", type=int, default=600,
-                   help="seconds each notebook cell may run (default 600)")
+    p.add_argument(
+        "-p",
+        "--parameter",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("NAME", "VALUE"),
+        dest="params",
+        help="a study parameter (see `gradvar study list`), repeatable",
+    )
+    p.add_argument(
+        "--timeout", type=int, default=600, help="seconds each notebook cell may run (default 600)"
+    )
 
 
 def _add_study(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("study", help="list or run the study notebooks",
-                       description="Run a study notebook (studies/*.ipynb) through papermill on "
-                                   "a results folder, or list the studies and their parameters.")
+    p = sub.add_parser(
+        "study",
+        help="list or run the study notebooks",
+        description="Run a study notebook (studies/*.ipynb) through papermill on "
+        "a results folder, or list the studies and their parameters.",
+    )
     actions = p.add_subparsers(dest="action", required=True)
     actions.add_parser("list", help="the studies and their parameters")
-    run = actions.add_parser("run", help="execute one study on a results folder",
-                             description="Execute a study; writes <out>/<name>.ipynb and its "
-                                         "tables (CSV) into <out>/tables.")
+    run = actions.add_parser(
+        "run",
+        help="execute one study on a results folder",
+        description="Execute a study; writes <out>/<name>.ipynb and its "
+        "tables (CSV) into <out>/tables.",
+    )
     run.add_argument("name", help="the study (see `gradvar study list`)")
-    run.add_argument("--results", required=True, type=Path,
-                     help="results folder: runs, measurements or a sweep")
+    run.add_argument(
+        "--results", required=True, type=Path, help="results folder: runs, measurements or a sweep"
+    )
     run.add_argument("--out", type=Path, help="output folder (default <results>/studies/<name>)")
     run.add_argument("--force", action="store_true", help="replace an executed study in --out")
     _add_params(run)
@@ -372,26 +504,42 @@ def _study(args: argparse.Namespace) -> int:
         return 0
     study = studies.get_study(args.name)
     params = studies.check_parameters(study, dict(args.params))
-    path = studies.run_study(args.name, args.results, params, out=args.out, force=args.force,
-                             timeout=args.timeout)
+    path = studies.run_study(
+        args.name, args.results, params, out=args.out, force=args.force, timeout=args.timeout
+    )
     print(f"study written to {path} (tables in {path.parent / 'tables'})")
     return 0
 
 
 def _add_report(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="one self-contained HTML report of executed studies",
-                       description="Turn the executed studies of a results folder (running "
-                                   "them first where needed) into one HTML file that opens "
-                                   "from disk: figures inline, code hidden, verdict first.")
+    p = sub.add_parser(
+        "report",
+        help="one self-contained HTML report of executed studies",
+        description="Turn the executed studies of a results folder (running "
+        "them first where needed) into one HTML file that opens "
+        "from disk: figures inline, code hidden, verdict first.",
+    )
     p.add_argument("results", type=Path, help="results folder: runs, measurements or a sweep")
-    p.add_argument("-o", "--out", type=Path, default=Path("report.html"),
-                   help="the HTML file (default report.html)")
-    p.add_argument("--study", action="append", default=[], dest="studies", metavar="NAME",
-                   help="include only this study, repeatable (default: every study the "
-                        "results can feed)")
-    p.add_argument("--force", action="store_true",
-                   help="replace an existing report, and rerun studies executed with other "
-                        "parameters")
+    p.add_argument(
+        "-o",
+        "--out",
+        type=Path,
+        default=Path("report.html"),
+        help="the HTML file (default report.html)",
+    )
+    p.add_argument(
+        "--study",
+        action="append",
+        default=[],
+        dest="studies",
+        metavar="NAME",
+        help="include only this study, repeatable (default: every study the results can feed)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing report, and rerun studies executed with other parameters",
+    )
     p.add_argument("--rerun", action="store_true", help="execute every study afresh")
     _add_params(p)
 
@@ -399,8 +547,15 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
 def _report(args: argparse.Namespace) -> int:
     from gradvar.report import build_report
 
-    out = build_report(args.results, args.out, args.studies, dict(args.params), force=args.force,
-                       rerun=args.rerun, timeout=args.timeout)
+    out = build_report(
+        args.results,
+        args.out,
+        args.studies,
+        dict(args.params),
+        force=args.force,
+        rerun=args.rerun,
+        timeout=args.timeout,
+    )
     print(f"report written to {out}")
     return 0
 
@@ -416,8 +571,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_COMMANDS = {"train": _train, "measure": _measure, "sweep": _sweep, "study": _study,
-             "report": _report}
+_COMMANDS = {
+    "train": _train,
+    "measure": _measure,
+    "sweep": _sweep,
+    "study": _study,
+    "report": _report,
+}
 #: What a user can fix: every such error of gradvar, agents and envs derives from GradvarError;
 #: a path the user named that does not exist raises the built-in FileNotFoundError.
 _USER_ERRORS = (GradvarError, FileNotFoundError)

@@ -11,8 +11,15 @@ estimators during training, as a hook of the training loop.
 
 from gradvar.choices import UNITS
 from gradvar.measure.config import MeasureConfig, MeasureError, defaults_for
-from gradvar.measure.run import (check_out, checkpoint_paths,
-                                 measure, measure_checkpoint)
+from gradvar.measure.run import check_out, checkpoint_paths, measure, measure_checkpoint
 
-__all__ = ["UNITS", "MeasureConfig", "MeasureError", "check_out", "checkpoint_paths",
-           "defaults_for", "measure", "measure_checkpoint"]
+__all__ = [
+    "UNITS",
+    "MeasureConfig",
+    "MeasureError",
+    "check_out",
+    "checkpoint_paths",
+    "defaults_for",
+    "measure",
+    "measure_checkpoint",
+]

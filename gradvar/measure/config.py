@@ -6,18 +6,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-
-from envs.errors import GradvarError
 from agents.config import QEstimator
-from gradvar.choices import (CRITIC_SOURCES, FORMS, UNITS, CriticSource, Form,
-                             Unit)
+from envs.errors import GradvarError
+from gradvar.choices import CRITIC_SOURCES, FORMS, UNITS, CriticSource, Form, Unit
 from gradvar.measure.critic_fit import CriticFit
-from gradvar.measure.estimators import (ESTIMATORS, UNBIASED)
+from gradvar.measure.estimators import ESTIMATORS, UNBIASED
 
 
 class MeasureError(ValueError, GradvarError):
     """A measurement request that cannot be carried out as asked."""
-
 
 
 @dataclass
@@ -41,7 +38,8 @@ class MeasureConfig:
     """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
     q_estimator: QEstimator | None = "td0"
     """Q estimator of the learned critics' weights: td0 (the one-step target r_t + gamma
-    V(x_{t+1}), the paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the run's own."""
+    V(x_{t+1}), the paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the
+    run's own."""
     critics: CriticSource = "fitted"
     """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
     fit: CriticFit = field(default_factory=CriticFit)
@@ -55,7 +53,7 @@ class MeasureConfig:
     seed: int = 0
     """Seeds every bank, rollout, fit and bootstrap."""
 
-    def validate(self) -> "MeasureConfig":
+    def validate(self) -> MeasureConfig:
         known = ESTIMATORS
         bad = [e for e in self.estimators if e not in known]
         if bad:
@@ -67,8 +65,9 @@ class MeasureConfig:
         if self.form not in FORMS:
             raise MeasureError(f"unknown form {self.form!r}; valid: {', '.join(FORMS)}")
         if self.critics not in CRITIC_SOURCES:
-            raise MeasureError(f"unknown critics {self.critics!r}; valid: "
-                               f"{', '.join(CRITIC_SOURCES)}")
+            raise MeasureError(
+                f"unknown critics {self.critics!r}; valid: {', '.join(CRITIC_SOURCES)}"
+            )
         sizes = list(self.batch_sizes)
         if not sizes or any(int(m) < 1 for m in sizes) or len(set(sizes)) != len(sizes):
             raise MeasureError(f"batch sizes must be distinct integers >= 1, got {sizes}")
@@ -83,16 +82,21 @@ class MeasureConfig:
         return max(self.batch_sizes)
 
 
-
 #: Per-env defaults of `gradvar measure` (MeasureConfig changes, and the env steps of the
 #: short default training run), sized so the default command finishes in minutes on 2 cores.
 _ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
-    "cleaner": ({"batch_sizes": (1, 2, 4, 8), "draws": 32, "oracle_rollouts": 1,
-                 "fit": CriticFit(updates=40)}, 20_000),
+    "cleaner": (
+        {
+            "batch_sizes": (1, 2, 4, 8),
+            "draws": 32,
+            "oracle_rollouts": 1,
+            "fit": CriticFit(updates=40),
+        },
+        20_000,
+    ),
     "car-flag": ({"batch_sizes": (1, 2, 4, 8), "oracle_rollouts": 2}, 50_000),
     "shopping-6": ({"batch_sizes": (1, 2, 4, 8)}, 50_000),
 }
-
 
 
 def defaults_for(env: str) -> tuple[MeasureConfig, int]:

@@ -34,8 +34,9 @@ class CriticFit:
     """Sync the target critics every this many steps."""
 
 
-def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
-                seed: int) -> dict[str, Critic]:
+def fit_critics(
+    loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit, seed: int
+) -> dict[str, Critic]:
     """Fresh critics of each kind in ``kinds`` (h, hs, s) fitted to the frozen policy."""
     cfg = loaded.config
     env = make_env(cfg, fit.episodes_per_update, seed=seed)
@@ -44,8 +45,10 @@ def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
     torch.manual_seed(seed)
     critics = {k: build_critic(k, cfg, *probe) for k in kinds}
     targets = {k: copy.deepcopy(c).requires_grad_(False) for k, c in critics.items()}
-    opts = {k: torch.optim.Adam(c.parameters(), lr=fit.lr, eps=cfg.critic_eps, fused=True)
-            for k, c in critics.items()}
+    opts = {
+        k: torch.optim.Adam(c.parameters(), lr=fit.lr, eps=cfg.critic_eps, fused=True)
+        for k, c in critics.items()
+    }
     agent = loaded.agent
     policy = agent.frozen_policy_step()  # the policy is fixed while the critics fit
     # the measured objective is the return up to the episode cap (the estimators, the oracle and
@@ -66,4 +69,3 @@ def fit_critics(loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit,
     for c in critics.values():
         c.eval().requires_grad_(False)
     return critics
-

@@ -9,7 +9,7 @@ their per-unit gradients:
 - ``diff-oracle``: psi = psi_shpg-oracle - psi_hopg-oracle, so ||g||^2 = ||g_S - g_H||^2;
 - ``state-sampling``: psi = sqrt(Var_{s ~ P(.|h)} Qtilde(s, h, a)) (in the advantage form, of
   Atilde = Qtilde - Vtilde), so per transition ||g||^2 = ||gamma^t grad log pi||^2 Var_{s|h}
-  Qtilde (the term SHPG adds, measurement.md);
+  Qtilde (the term SHPG adds, docs/measurement.md);
 - ``state-sampling-noise``: psi = sqrt(sum_s b(1 - b) se_s^2), the Monte-Carlo noise of the
   oracle values that inflates both that term and the measured oracle variance gap;
 - ``hopg-critic-error`` / ``shpg-critic-error``: psi_learned - psi_oracle.
@@ -26,8 +26,13 @@ from agents.rollout import EpisodeBatch
 from gradvar.choices import FORMS
 
 ESTIMATORS = ("mc", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state")
-AUXILIARY = ("diff-oracle", "state-sampling", "state-sampling-noise", "hopg-critic-error",
-             "shpg-critic-error")
+AUXILIARY = (
+    "diff-oracle",
+    "state-sampling",
+    "state-sampling-noise",
+    "hopg-critic-error",
+    "shpg-critic-error",
+)
 #: Estimators whose mean is the true policy gradient (the oracle ones up to Monte-Carlo noise
 #: in Qtilde, which is independent of the score and so leaves them unbiased).
 UNBIASED = ("mc", "hopg-oracle", "shpg-oracle")
@@ -51,8 +56,9 @@ class WeightInputs:
 
 
 def needs_oracle(names: tuple[str, ...]) -> bool:
-    return any("oracle" in n or n in ("state-sampling",) or n.endswith("critic-error")
-               for n in names)
+    return any(
+        "oracle" in n or n in ("state-sampling",) or n.endswith("critic-error") for n in names
+    )
 
 
 def needed_critics(names: tuple[str, ...]) -> tuple[str, ...]:
@@ -65,15 +71,24 @@ def _learned(inputs: WeightInputs, kind: str, form: str) -> torch.Tensor:
     b = inputs.batch
     values = inputs.values[kind].double()
     nxt = next_values(values, b.lengths, b.terminated, bootstrap_truncation=False)
-    q = q_estimates(b.rewards.double(), nxt, b.lengths, inputs.gamma, inputs.q_estimator,
-                    n=inputs.td_n, lam=inputs.td_lambda)
+    q = q_estimates(
+        b.rewards.double(),
+        nxt,
+        b.lengths,
+        inputs.gamma,
+        inputs.q_estimator,
+        n=inputs.td_n,
+        lam=inputs.td_lambda,
+    )
     return q - values[:, : b.horizon] if form == "advantage" else q
 
 
 def _oracle(inputs: WeightInputs, which: str, form: str) -> torch.Tensor:
     o = inputs.oracle
     if o is None:
-        raise ValueError("oracle estimators need oracle values (gradvar.measure.oracle.oracle_values)")
+        raise ValueError(
+            "oracle estimators need oracle values (gradvar.measure.oracle.oracle_values)"
+        )
     if which == "state":
         return o.q_state - o.v_state if form == "advantage" else o.q_state
     return o.q_hist - o.v_hist if form == "advantage" else o.q_hist
@@ -97,10 +112,12 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
         return _oracle(inputs, "state", form) - _oracle(inputs, "hist", form)
     if name in ("state-sampling", "state-sampling-noise"):
         o = inputs.oracle
-        var = {("state-sampling", "q"): o.q_var_state,
-               ("state-sampling", "advantage"): o.a_var_state,
-               ("state-sampling-noise", "q"): o.q_var_state_noise,
-               ("state-sampling-noise", "advantage"): o.a_var_state_noise}[name, form]
+        var = {
+            ("state-sampling", "q"): o.q_var_state,
+            ("state-sampling", "advantage"): o.a_var_state,
+            ("state-sampling-noise", "q"): o.q_var_state_noise,
+            ("state-sampling-noise", "advantage"): o.a_var_state_noise,
+        }[name, form]
         return var.clamp(min=0).sqrt()
     if name in ("hopg-critic-error", "shpg-critic-error"):
         base = name.split("-")[0]

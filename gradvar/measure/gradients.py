@@ -1,6 +1,6 @@
 """Per-episode score-function gradients for several estimators at once, and their minibatch means.
 
-Every estimator of ``measurement.md`` has the form
+Every estimator of ``docs/measurement.md`` has the form
 
     g^e_i = grad_theta sum_t w^e_{i,t} log pi(a_t | h_t)        (episode i, estimator e)
 
@@ -14,8 +14,8 @@ that already hold gamma^t and the estimator's psi_t. They share the score functi
   the ReLU MLP) and forms each layer's per-episode weight gradient as one batched matmul of the
   layer's output cotangents with its inputs (sum over time inside the matmul): the same FLOPs as
   E ordinary backward passes. Within a chunk, episodes run sorted by length so finished ones drop
-  out of the recurrence, and the MLP head runs on the real (unpadded) steps only. At the spec's
-  sizes it takes 0.9-1.3x the time of :func:`mean_gradient` (``benchmarks/gradients.py``).
+  out of the recurrence, and the MLP head runs on the real (unpadded) steps only. At the default
+  network sizes it takes 0.9-1.3x the time of :func:`mean_gradient` (``benchmarks/gradients.py``).
   ``method="vmap"`` is the generic ``torch.func`` route (``vmap`` over episodes of ``vjp`` of
   the unrolled GRU, ``vmap`` over estimators inside): about 10x slower than ``fused`` (the
   per-episode W_hh gradient is accumulated step by step as outer products), but it only needs
@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from typing import NamedTuple, Protocol, Union
+from typing import NamedTuple, Protocol
 
 import torch
 import torch.nn.functional as F
@@ -110,7 +110,7 @@ def unflatten(flat: torch.Tensor, agent: Agent) -> dict[str, torch.Tensor]:
         raise ValueError(f"expected a last dimension of {total} (P), got {tuple(flat.shape)}")
     out, offset = {}, 0
     for name, p in params.items():
-        out[name] = flat[..., offset: offset + p.numel()].unflatten(-1, p.shape)
+        out[name] = flat[..., offset : offset + p.numel()].unflatten(-1, p.shape)
         offset += p.numel()
     return out
 
@@ -146,15 +146,16 @@ def unique_actor_parameters(agent: Agent) -> list[nn.Parameter]:
 # --- weights and chunking --------------------------------------------------------------------
 
 
-def _masked_weights(batch: EpisodeBatch, weights: torch.Tensor,
-                    dtype: torch.dtype) -> torch.Tensor:
+def _masked_weights(batch: EpisodeBatch, weights: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """(E, B, T) weights in ``dtype`` with every padded position set to exactly 0."""
     w = torch.as_tensor(weights)
     if w.dim() == 2:
         w = w.unsqueeze(0)
     if w.dim() != 3 or tuple(w.shape[1:]) != (batch.batch_size, batch.horizon):
-        raise ValueError(f"weights must have shape (E, {batch.batch_size}, {batch.horizon}) "
-                         f"(estimators, episodes, steps), got {tuple(w.shape)}")
+        raise ValueError(
+            f"weights must have shape (E, {batch.batch_size}, {batch.horizon}) "
+            f"(estimators, episodes, steps), got {tuple(w.shape)}"
+        )
     return torch.where(batch.mask.bool().unsqueeze(0), w.to(dtype), torch.zeros((), dtype=dtype))
 
 
@@ -168,8 +169,9 @@ def _buffer_widths(agent: Agent) -> tuple[int, int]:
     return 10 * hidden + hidden + sum(widths), 11 * hidden + sum(widths[:-1])
 
 
-def default_chunk(agent: Agent, batch: EpisodeBatch, num_estimators: int,
-                  memory_bytes: int = DEFAULT_MEMORY_BYTES) -> int:
+def default_chunk(
+    agent: Agent, batch: EpisodeBatch, num_estimators: int, memory_bytes: int = DEFAULT_MEMORY_BYTES
+) -> int:
     """Episodes per chunk that keep one chunk's memory under ``memory_bytes``.
 
     Per episode: E * (P + T * per-estimator buffers) + T * shared buffers floats (T the bank's
@@ -177,8 +179,10 @@ def default_chunk(agent: Agent, batch: EpisodeBatch, num_estimators: int,
     """
     itemsize = next(agent.policy.parameters()).element_size()
     per_estimator, shared = _buffer_widths(agent)
-    per_episode = (num_estimators * (num_params(agent) + batch.horizon * per_estimator)
-                   + batch.horizon * shared) * itemsize
+    per_episode = (
+        num_estimators * (num_params(agent) + batch.horizon * per_estimator)
+        + batch.horizon * shared
+    ) * itemsize
     return int(max(1, min(batch.batch_size, memory_bytes // per_episode)))
 
 
@@ -191,8 +195,9 @@ class _Workspace:
     def __init__(self) -> None:
         self._buffers: dict[str, torch.Tensor] = {}
 
-    def get(self, name: str, shape: tuple[int, ...], dtype: torch.dtype,
-            zero: bool = False) -> torch.Tensor:
+    def get(
+        self, name: str, shape: tuple[int, ...], dtype: torch.dtype, zero: bool = False
+    ) -> torch.Tensor:
         size = math.prod(shape)
         buf = self._buffers.get(name)
         if buf is None or buf.numel() < size or buf.dtype != dtype:
@@ -215,16 +220,18 @@ class _FusedActor:
         enc = agent.actor_encoder
         if not isinstance(enc, HistoryEncoder):
             raise NotImplementedError(f"fused engine: unsupported encoder {type(enc).__name__}")
-        self.names = {id(p): n for n, p in zip(actor_params(agent),
-                                                unique_actor_parameters(agent))}
+        self.names = {id(p): n for n, p in zip(actor_params(agent), unique_actor_parameters(agent))}
         self.offsets = _flat_offsets(actor_params(agent))
         self.num_params = sum(b - a for a, b in self.offsets.values())
         if not isinstance(enc.phi_a, DiscreteEncoder):
             raise NotImplementedError("fused engine: action encoder must be a DiscreteEncoder")
         self.num_actions = enc.phi_a.num
         emb = enc.phi_a.embedding
-        self.emb_a = None if emb is None else (emb.weight.detach(), emb.padding_idx,
-                                               self.names[id(emb.weight)])
+        self.emb_a = (
+            None
+            if emb is None
+            else (emb.weight.detach(), emb.padding_idx, self.names[id(emb.weight)])
+        )
         self.size_a = enc.phi_a.size
         if isinstance(enc.phi_o, nn.Embedding):
             if enc.phi_o.padding_idx is not None or enc.phi_o.max_norm is not None:
@@ -233,29 +240,40 @@ class _FusedActor:
         elif isinstance(enc.phi_o, BoxEncoder):
             self.emb_o = None
         else:
-            raise NotImplementedError(f"fused engine: unsupported observation encoder "
-                                      f"{type(enc.phi_o).__name__}")
+            raise NotImplementedError(
+                f"fused engine: unsupported observation encoder {type(enc.phi_o).__name__}"
+            )
         self.size_o = enc.phi_o.size
         self.with_reward = enc.with_reward
         rnn = enc.gru.rnn
         self.hidden = enc.gru.hidden_size
         self.w_ih, self.b_ih = rnn.weight_ih_l0.detach(), rnn.bias_ih_l0.detach()
         self.w_hh, self.b_hh = rnn.weight_hh_l0.detach(), rnn.bias_hh_l0.detach()
-        self.gru_names = tuple(self.names[id(p)] for p in (rnn.weight_ih_l0, rnn.weight_hh_l0,
-                                                           rnn.bias_ih_l0, rnn.bias_hh_l0))
+        self.gru_names = tuple(
+            self.names[id(p)]
+            for p in (rnn.weight_ih_l0, rnn.weight_hh_l0, rnn.bias_ih_l0, rnn.bias_hh_l0)
+        )
         self.layers: list[tuple[torch.Tensor, torch.Tensor | None, str, str | None]] = []
         modules = list(agent.policy)
         for i, m in enumerate(modules):
             if isinstance(m, nn.Linear):
                 if i > 0 and not isinstance(modules[i - 1], nn.ReLU):
-                    raise NotImplementedError("fused engine: policy layers must alternate "
-                                              "Linear and ReLU")
-                self.layers.append((m.weight.detach(),
-                                    None if m.bias is None else m.bias.detach(),
-                                    self.names[id(m.weight)],
-                                    None if m.bias is None else self.names[id(m.bias)]))
-            elif not (isinstance(m, nn.ReLU) and i + 1 < len(modules)
-                      and isinstance(modules[i + 1], nn.Linear)):
+                    raise NotImplementedError(
+                        "fused engine: policy layers must alternate Linear and ReLU"
+                    )
+                self.layers.append(
+                    (
+                        m.weight.detach(),
+                        None if m.bias is None else m.bias.detach(),
+                        self.names[id(m.weight)],
+                        None if m.bias is None else self.names[id(m.bias)],
+                    )
+                )
+            elif not (
+                isinstance(m, nn.ReLU)
+                and i + 1 < len(modules)
+                and isinstance(modules[i + 1], nn.Linear)
+            ):
                 raise NotImplementedError(f"fused engine: unsupported policy layer {m}")
         self.dtype = self.w_hh.dtype
         self.workspace = _Workspace()
@@ -266,9 +284,16 @@ class _FusedActor:
         lo, hi = self.offsets[name]
         return out[:, :, lo:hi].unflatten(-1, shape)
 
-    def _linear_grads(self, out: torch.Tensor, w_name: str, b_name: str | None,
-                      d: torch.Tensor, inp: torch.Tensor, episodes: list[tuple[int, int, int]],
-                      padded: bool) -> None:
+    def _linear_grads(
+        self,
+        out: torch.Tensor,
+        w_name: str,
+        b_name: str | None,
+        d: torch.Tensor,
+        inp: torch.Tensor,
+        episodes: list[tuple[int, int, int]],
+        padded: bool,
+    ) -> None:
         """Per-episode grads of y = x W^T + b from output cotangents ``d`` and inputs ``inp``.
 
         ``episodes`` lists (output row, start, length). Packed rows (``padded=False``): d is
@@ -284,7 +309,7 @@ class _FusedActor:
             if padded:
                 d_ep, x_ep = d[:, start, :length], inp[start, :length]
             else:
-                d_ep, x_ep = d[:, start: start + length], inp[start: start + length]
+                d_ep, x_ep = d[:, start : start + length], inp[start : start + length]
             torch.bmm(d_ep.transpose(1, 2), x_ep.expand(E, length, i), out=w_view[:, row])
             if b_view is not None:
                 torch.sum(d_ep, dim=1, out=b_view[:, row])
@@ -337,11 +362,11 @@ class _FusedActor:
             h = h[:m]
             gh = torch.addmm(self.b_hh, h, w_hh_t)
             rz = torch.sigmoid(gi[:m, t, : 2 * H] + gh[:, : 2 * H])
-            n = torch.tanh(gi[:m, t, 2 * H:] + rz[:, :H] * gh[:, 2 * H:])
+            n = torch.tanh(gi[:m, t, 2 * H :] + rz[:, :H] * gh[:, 2 * H :])
             h = n + rz[:, H:] * (h - n)
             rz_all[:m, t] = rz
             n_all[:m, t] = n
-            hn_all[:m, t] = gh[:, 2 * H:]
+            hn_all[:m, t] = gh[:, 2 * H :]
             hs[:m, t + 1] = h
         h_prev = hs[:, :T]
         r_all, z_all = rz_all[..., :H], rz_all[..., H:]
@@ -364,8 +389,11 @@ class _FusedActor:
         probs = torch.softmax(a, dim=-1)  # (n, A)
 
         # -- backward, batched over estimators --
-        out = (ws.get("out", (E, b, self.num_params), dtype) if self.reuse_output
-               else x.new_empty(E, b, self.num_params))
+        out = (
+            ws.get("out", (E, b, self.num_params), dtype)
+            if self.reuse_output
+            else x.new_empty(E, b, self.num_params)
+        )
         packed = list(zip(rows, starts, Ls))
         onehot = F.one_hot(chunk.actions[order, :T][valid], probs.shape[-1]).to(dtype)
         w_sorted = w[:, order]
@@ -390,11 +418,11 @@ class _FusedActor:
             m = active[t]
             dh = dfeat[:, :m, t] + carry[:, :m]
             gi_t, gh_t = dgi[:, :m, t], dgh[:, :m, t]
-            dan = torch.mul(dh, c_n[:m, t], out=gi_t[..., 2 * H:])
+            dan = torch.mul(dh, c_n[:m, t], out=gi_t[..., 2 * H :])
             torch.mul(dan, c_r[:m, t], out=gi_t[..., :H])
-            torch.mul(dh, c_z[:m, t], out=gi_t[..., H: 2 * H])
+            torch.mul(dh, c_z[:m, t], out=gi_t[..., H : 2 * H])
             gh_t[..., : 2 * H] = gi_t[..., : 2 * H]
-            torch.mul(dan, r_all[:m, t], out=gh_t[..., 2 * H:])
+            torch.mul(dan, r_all[:m, t], out=gh_t[..., 2 * H :])
             carry[:, :m] = torch.matmul(gh_t, w_hh).addcmul_(dh, z_all[:m, t])
         del dfeat, carry
         name_ih, name_hh, name_bih, name_bhh = self.gru_names
@@ -411,8 +439,15 @@ class _FusedActor:
                 self._embedding_grad(out, self.emb_o, self.size_a, obs[valid], episode, dgi_real)
         return out
 
-    def _embedding_grad(self, out: torch.Tensor, emb: tuple, offset: int, idx: torch.Tensor,
-                        episode: torch.Tensor, dgi: torch.Tensor) -> None:
+    def _embedding_grad(
+        self,
+        out: torch.Tensor,
+        emb: tuple,
+        offset: int,
+        idx: torch.Tensor,
+        episode: torch.Tensor,
+        dgi: torch.Tensor,
+    ) -> None:
         """Per-episode grad of an embedding feeding the GRU input at columns ``offset``...
 
         Sums dgi over the steps that looked up each row first (E, b, K, 3H), then maps it
@@ -424,7 +459,7 @@ class _FusedActor:
         summed = dgi.new_zeros(E, b * K, dgi.shape[-1])
         summed.index_add_(1, episode * K + idx, dgi)
         view = self._view(out, name, (K, size))
-        view.copy_(torch.matmul(summed.view(E, b, K, -1), self.w_ih[:, offset: offset + size]))
+        view.copy_(torch.matmul(summed.view(E, b, K, -1), self.w_ih[:, offset : offset + size]))
         if padding_idx is not None:  # nn.Embedding never updates its padding row
             view[:, :, padding_idx] = 0
 
@@ -446,8 +481,10 @@ class _UnrolledActor(nn.Module):
 
     def forward(self, prev_actions, onehot_actions, obs, prev_rewards, actions):
         enc = self.actor_encoder
-        parts = [onehot_actions if enc.phi_a.embedding is None else enc.phi_a(prev_actions),
-                 enc.phi_o(obs)]
+        parts = [
+            onehot_actions if enc.phi_a.embedding is None else enc.phi_a(prev_actions),
+            enc.phi_o(obs),
+        ]
         if enc.with_reward:
             parts.append(prev_rewards.unsqueeze(-1).float())
         feats = enc.gru.unrolled(torch.cat(parts, dim=-1))
@@ -471,7 +508,8 @@ def _vmap_gradients(agent: Agent, chunk: EpisodeBatch, w: torch.Tensor) -> torch
         return torch.func.vmap(vjp_fn)(w_ep)[0]
 
     grads = torch.func.vmap(one_episode, in_dims=(0, 0, 0, 0, 0, 1))(
-        prev_a, onehot, chunk.obs[:, :T], chunk.prev_rewards[:, :T], chunk.actions[:, :T], w)
+        prev_a, onehot, chunk.obs[:, :T], chunk.prev_rewards[:, :T], chunk.actions[:, :T], w
+    )
     E, b = w.shape[:2]
     return torch.cat([grads[n].transpose(0, 1).reshape(E, b, -1) for n in params], dim=-1)
 
@@ -479,10 +517,15 @@ def _vmap_gradients(agent: Agent, chunk: EpisodeBatch, w: torch.Tensor) -> torch
 # --- public engines ----------------------------------------------------------------------------
 
 
-def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor,
-                          chunk: int | None = None, method: str = "fused",
-                          memory_bytes: int = DEFAULT_MEMORY_BYTES,
-                          reuse_buffer: bool = False) -> Iterator[torch.Tensor]:
+def per_episode_gradients(
+    agent: Agent,
+    batch: EpisodeBatch,
+    weights: torch.Tensor,
+    chunk: int | None = None,
+    method: str = "fused",
+    memory_bytes: int = DEFAULT_MEMORY_BYTES,
+    reuse_buffer: bool = False,
+) -> Iterator[torch.Tensor]:
     """Yield per-episode gradients (E, b, P), b episodes at a time, in bank order.
 
     Row [e, i] of the k-th chunk is grad_theta sum_t w[e, k*chunk + i, t] log pi(a_t | h_t),
@@ -498,7 +541,7 @@ def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tens
         reuse_buffer: fused engine only: yield the same buffer every chunk, overwritten when the
             next chunk is computed, so the caller must be done with a chunk (or copy it) before
             asking for the next. Saves the page faults of fresh memory (~20% of the engine's
-            time at the spec's sizes); :func:`minibatch_estimates` is such a consumer as long
+            time at the default sizes); :func:`minibatch_estimates` is such a consumer as long
             as its sinks keep no references to the draws (``StreamingEstimates`` keeps none).
             Default False: every chunk is a fresh tensor the caller may keep.
 
@@ -515,6 +558,7 @@ def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tens
     if method == "fused":
         compute = _FusedActor(agent, reuse_output=reuse_buffer).gradients
     elif method == "vmap":
+
         def compute(sub: EpisodeBatch, w: torch.Tensor) -> torch.Tensor:
             return _vmap_gradients(agent, sub, w)
     else:
@@ -522,9 +566,12 @@ def per_episode_gradients(agent: Agent, batch: EpisodeBatch, weights: torch.Tens
     return _chunks(batch, w_all, chunk, compute)
 
 
-def _chunks(batch: EpisodeBatch, w_all: torch.Tensor, chunk: int,
-            compute: Callable[[EpisodeBatch, torch.Tensor], torch.Tensor]
-            ) -> Iterator[torch.Tensor]:
+def _chunks(
+    batch: EpisodeBatch,
+    w_all: torch.Tensor,
+    chunk: int,
+    compute: Callable[[EpisodeBatch, torch.Tensor], torch.Tensor],
+) -> Iterator[torch.Tensor]:
     for start in range(0, batch.batch_size, chunk):
         stop = min(batch.batch_size, start + chunk)
         sub = batch.select(slice(start, stop))
@@ -532,16 +579,24 @@ def _chunks(batch: EpisodeBatch, w_all: torch.Tensor, chunk: int,
             yield compute(sub, w_all[:, start:stop, : sub.horizon])
 
 
-def _summed_objective_grads(agent: Agent, batch: EpisodeBatch, w: torch.Tensor,
-                            params: list[nn.Parameter]) -> torch.Tensor:
+def _summed_objective_grads(
+    agent: Agent, batch: EpisodeBatch, w: torch.Tensor, params: list[nn.Parameter]
+) -> torch.Tensor:
     """(E, P) sum over episodes of the gradients: one forward, one backward per estimator."""
     logp, _ = agent.log_probs(batch)
     rows = []
     for e in range(w.shape[0]):
-        grads = torch.autograd.grad((w[e] * logp).sum(), params,
-                                    retain_graph=e + 1 < w.shape[0], allow_unused=True)
-        rows.append(torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
-                               for g, p in zip(grads, params)]))
+        grads = torch.autograd.grad(
+            (w[e] * logp).sum(), params, retain_graph=e + 1 < w.shape[0], allow_unused=True
+        )
+        rows.append(
+            torch.cat(
+                [
+                    (torch.zeros_like(p) if g is None else g).reshape(-1)
+                    for g, p in zip(grads, params)
+                ]
+            )
+        )
     return torch.stack(rows)
 
 
@@ -553,7 +608,7 @@ class MeanGradient(NamedTuple):
     half2: torch.Tensor
 
     def split_half_cosines(self) -> list[float]:
-        """cos(half1[e], half2[e]) per estimator (``measurement.md`` flags < 0.99)."""
+        """cos(half1[e], half2[e]) per estimator (``docs/measurement.md`` flags < 0.99)."""
         from gradvar.measure.stats import split_half_cosine
 
         return [split_half_cosine(a, b) for a, b in zip(self.half1, self.half2)]
@@ -583,8 +638,9 @@ def mean_gradient(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor) -> M
     return MeanGradient((sums[0] + sums[1]) / B, sums[0] / half, sums[1] / (B - half))
 
 
-def naive_per_episode_gradients(agent: Agent, batch: EpisodeBatch,
-                                weights: torch.Tensor) -> torch.Tensor:
+def naive_per_episode_gradients(
+    agent: Agent, batch: EpisodeBatch, weights: torch.Tensor
+) -> torch.Tensor:
     """Reference (slow): (E, B, P) by a Python loop over episodes and estimators.
 
     Each episode alone goes through ``agent.log_probs`` (packed ``nn.GRU``) and each estimator
@@ -600,10 +656,18 @@ def naive_per_episode_gradients(agent: Agent, batch: EpisodeBatch,
             sub = batch.select(slice(i, i + 1))
             logp, _ = agent.log_probs(sub)
             for e in range(E):
-                grads = torch.autograd.grad((w[e, i: i + 1, : sub.horizon] * logp).sum(), params,
-                                            retain_graph=e + 1 < E, allow_unused=True)
-                out[e, i] = torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
-                                       for g, p in zip(grads, params)])
+                grads = torch.autograd.grad(
+                    (w[e, i : i + 1, : sub.horizon] * logp).sum(),
+                    params,
+                    retain_graph=e + 1 < E,
+                    allow_unused=True,
+                )
+                out[e, i] = torch.cat(
+                    [
+                        (torch.zeros_like(p) if g is None else g).reshape(-1)
+                        for g, p in zip(grads, params)
+                    ]
+                )
     return out
 
 
@@ -623,8 +687,9 @@ class MinibatchDraws(NamedTuple):
     draws: torch.Tensor  # (E, k, P)
 
 
-def minibatch_means(grad_chunks: Iterable[torch.Tensor],
-                    batch_sizes: Sequence[int]) -> Iterator[MinibatchDraws]:
+def minibatch_means(
+    grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequence[int]
+) -> Iterator[MinibatchDraws]:
     """Stream per-episode gradient chunks (E, b, P), in bank order, into minibatch draws.
 
     For each M in ``batch_sizes`` draw k is the mean of episodes [k M, (k + 1) M); chunk
@@ -656,7 +721,7 @@ def minibatch_means(grad_chunks: Iterable[torch.Tensor],
                     filled[m], carry[m] = 0, None
             full = (b - pos) // m
             if full:
-                block = g[:, pos: pos + full * m]
+                block = g[:, pos : pos + full * m]
                 draws = block if m == 1 else block.reshape(E, full, m, P).mean(dim=2)
                 yield MinibatchDraws(m, next_draw[m], draws)
                 next_draw[m] += full
@@ -672,7 +737,7 @@ class Sink(Protocol):
     def add(self, draws: torch.Tensor) -> None: ...
 
 
-SinkLike = Union[Sink, Callable[[torch.Tensor], None]]
+SinkLike = Sink | Callable[[torch.Tensor], None]
 
 
 class StreamResult(NamedTuple):
@@ -683,9 +748,12 @@ class StreamResult(NamedTuple):
     dropped: dict[int, int]
 
 
-def minibatch_estimates(grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequence[int],
-                        sinks: Mapping[tuple[Hashable, int], SinkLike],
-                        estimators: Sequence[Hashable] | None = None) -> StreamResult:
+def minibatch_estimates(
+    grad_chunks: Iterable[torch.Tensor],
+    batch_sizes: Sequence[int],
+    sinks: Mapping[tuple[Hashable, int], SinkLike],
+    estimators: Sequence[Hashable] | None = None,
+) -> StreamResult:
     """Feed the minibatch draws of every (estimator, M) to its sink, chunk by chunk.
 
     Args:
@@ -693,8 +761,8 @@ def minibatch_estimates(grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequen
             ``per_episode_gradients(agent, bank, weights)``.
         batch_sizes: the minibatch sizes M (episodes per draw).
         sinks: ``{(estimator, M): sink}``; a sink has ``add(draws (k, P))`` (like
-            :class:`gradvar.measure.stats.StreamingEstimates`) or is a callable taking the draws. Keys
-            may cover any subset of estimators x ``batch_sizes``; draws without a sink are
+            :class:`gradvar.measure.stats.StreamingEstimates`) or is a callable taking the draws.
+            Keys may cover any subset of estimators x ``batch_sizes``; draws without a sink are
             not computed at all (an M with no sink costs nothing).
         estimators: names of the E rows (``estimators[e]`` is row e); default: 0 .. E - 1.
 
@@ -723,11 +791,14 @@ def minibatch_estimates(grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequen
                 names = list(range(g.shape[0]))
                 for key in sinks:
                     if key[0] not in names:
-                        raise ValueError(f"sink {key!r}: unknown estimator {key[0]!r}; "
-                                         f"rows are 0 .. {g.shape[0] - 1}")
+                        raise ValueError(
+                            f"sink {key!r}: unknown estimator {key[0]!r}; "
+                            f"rows are 0 .. {g.shape[0] - 1}"
+                        )
             if g.shape[0] != len(names):
-                raise ValueError(f"gradient chunk has {g.shape[0]} estimators, "
-                                 f"expected {len(names)} ({names})")
+                raise ValueError(
+                    f"gradient chunk has {g.shape[0]} estimators, expected {len(names)} ({names})"
+                )
             counts["episodes"] += g.shape[1]
             yield g
 

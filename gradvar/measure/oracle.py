@@ -11,7 +11,7 @@ t of every episode i and for every candidate state s of the belief b_t = P(. | h
 
 each the mean discounted return of ``num_rollouts`` independent rollouts. The history values are
 the belief averages Q(h_t, a_t) = sum_s b_t(s) Qtilde(s, h_t, a_t) and V(h_t) likewise
-(measurement.md, "hopg-oracle / shpg-oracle"), computed from the SAME Qtilde samples as the
+(docs/measurement.md, "hopg-oracle / shpg-oracle"), computed from the SAME Qtilde samples as the
 state values, so a point-mass belief gives Q(h, a) == Qtilde(s, h, a) bit for bit.
 
 Conventions and choices:
@@ -46,8 +46,8 @@ Conventions and choices:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -135,8 +135,14 @@ JobInfo = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, torch.Tensor, np.
 
 
 @torch.no_grad()
-def rollout_returns(loaded: LoadedAgent, num_jobs: int, job_info: JobInfo, gamma: float,
-                    seed: int, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def rollout_returns(
+    loaded: LoadedAgent,
+    num_jobs: int,
+    job_info: JobInfo,
+    gamma: float,
+    seed: int,
+    chunk: int = 4096,
+) -> tuple[np.ndarray, np.ndarray]:
     """Discounted return and length of the first episode of every job, both (num_jobs,).
 
     Each job restarts an env copy in its state after its elapsed steps, takes its first action
@@ -229,20 +235,25 @@ def _starting_points(env, batch: EpisodeBatch) -> dict[str, np.ndarray]:
     ep, st = np.nonzero(valid)
     order = np.lexsort((ep, st))
     ep, st = ep[order], st[order]
-    cols: dict[str, list] = {k: [] for k in ("episode", "step", "support_index", "weight",
-                                              "is_true", "state")}
+    cols: dict[str, list] = {
+        k: [] for k in ("episode", "step", "support_index", "weight", "is_true", "state")
+    }
     # Preprocessing only: one belief_support call per (episode, step); the rollouts are batched.
     for i, t in zip(ep.tolist(), st.tolist()):
         state = states[i, t]
         support = np.asarray(env.belief_support(state))
         b = beliefs[i, t]
         if support.shape[0] != b.shape[0]:
-            raise ValueError(f"belief has {b.shape[0]} entries but belief_support gives "
-                             f"{support.shape[0]} states (episode {i}, step {t})")
+            raise ValueError(
+                f"belief has {b.shape[0]} entries but belief_support gives "
+                f"{support.shape[0]} states (episode {i}, step {t})"
+            )
         match = (support.reshape(len(support), -1) == state.reshape(1, -1)).all(axis=1)
         if match.sum() != 1:
-            raise ValueError(f"the true state matches {int(match.sum())} rows of its belief "
-                             f"support (episode {i}, step {t})")
+            raise ValueError(
+                f"the true state matches {int(match.sum())} rows of its belief "
+                f"support (episode {i}, step {t})"
+            )
         keep = np.flatnonzero((b > 0) | match)
         total = b.sum()
         cols["episode"].append(np.full(keep.size, i))
@@ -253,9 +264,14 @@ def _starting_points(env, batch: EpisodeBatch) -> dict[str, np.ndarray]:
         cols["state"].append(support[keep])
     if not cols["episode"]:
         shape = (0,) + tuple(env.single_state_space.shape)
-        return {"episode": np.zeros(0, np.int64), "step": np.zeros(0, np.int64),
-                "support_index": np.zeros(0, np.int64), "weight": np.zeros(0),
-                "is_true": np.zeros(0, bool), "state": np.zeros(shape, states.dtype)}
+        return {
+            "episode": np.zeros(0, np.int64),
+            "step": np.zeros(0, np.int64),
+            "support_index": np.zeros(0, np.int64),
+            "weight": np.zeros(0),
+            "is_true": np.zeros(0, bool),
+            "state": np.zeros(shape, states.dtype),
+        }
     return {k: np.concatenate(v) for k, v in cols.items()}
 
 
@@ -269,8 +285,14 @@ def _mean_se(returns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @torch.no_grad()
-def oracle_values(loaded: LoadedAgent, batch: EpisodeBatch, num_rollouts: int, seed: int,
-                  gamma: float | None = None, chunk: int = 4096) -> OracleValues:
+def oracle_values(
+    loaded: LoadedAgent,
+    batch: EpisodeBatch,
+    num_rollouts: int,
+    seed: int,
+    gamma: float | None = None,
+    chunk: int = 4096,
+) -> OracleValues:
     """Monte-Carlo oracle values Qtilde, Vtilde, Q, V of the frozen policy on ``batch``.
 
     ``batch`` must come from ``loaded``'s policy, sampled with ``belief=True`` (see the module
@@ -332,15 +354,32 @@ def oracle_values(loaded: LoadedAgent, batch: EpisodeBatch, num_rollouts: int, s
         return torch.from_numpy(x.reshape(B, T))
 
     points = OraclePoints(
-        episode=torch.from_numpy(ep.astype(np.int64)), step=torch.from_numpy(st.astype(np.int64)),
+        episode=torch.from_numpy(ep.astype(np.int64)),
+        step=torch.from_numpy(st.astype(np.int64)),
         support_index=torch.from_numpy(pts["support_index"].astype(np.int64)),
-        weight=torch.from_numpy(w), is_true=torch.from_numpy(pts["is_true"]),
-        q=torch.from_numpy(q), q_se=torch.from_numpy(q_se),
-        v=torch.from_numpy(v), v_se=torch.from_numpy(v_se))
+        weight=torch.from_numpy(w),
+        is_true=torch.from_numpy(pts["is_true"]),
+        q=torch.from_numpy(q),
+        q_se=torch.from_numpy(q_se),
+        v=torch.from_numpy(v),
+        v_se=torch.from_numpy(v_se),
+    )
     return OracleValues(
-        q_state=table(at_true(q)), q_hist=table(q_hist), v_state=table(at_true(v)),
-        v_hist=table(v_hist), q_var_state=table(q_var), q_state_se=table(at_true(q_se)),
-        q_hist_se=table(q_hist_se), v_state_se=table(at_true(v_se)), v_hist_se=table(v_hist_se),
-        q_var_state_noise=table(noise), a_var_state=table(a_var),
-        a_var_state_noise=table(a_noise), mask=batch.mask.double(), num_rollouts=R, gamma=gamma,
-        points=points, rollout_steps=int(lengths.sum()))
+        q_state=table(at_true(q)),
+        q_hist=table(q_hist),
+        v_state=table(at_true(v)),
+        v_hist=table(v_hist),
+        q_var_state=table(q_var),
+        q_state_se=table(at_true(q_se)),
+        q_hist_se=table(q_hist_se),
+        v_state_se=table(at_true(v_se)),
+        v_hist_se=table(v_hist_se),
+        q_var_state_noise=table(noise),
+        a_var_state=table(a_var),
+        a_var_state_noise=table(a_noise),
+        mask=batch.mask.double(),
+        num_rollouts=R,
+        gamma=gamma,
+        points=points,
+        rollout_steps=int(lengths.sum()),
+    )

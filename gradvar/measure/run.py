@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -30,24 +31,33 @@ import torch
 
 import agents
 from agents import LoadedAgent
-from agents.io import atomic_write_parquet, atomic_write_text, package_version, source_commit
 from agents.critics import Critic
+from agents.io import atomic_write_parquet, atomic_write_text, package_version, source_commit
 from agents.rollout import EpisodeBatch
-from gradvar.choices import (CHECKPOINT_WORDS, split_list)
+from gradvar.choices import CHECKPOINT_WORDS, split_list
+from gradvar.measure.config import MeasureConfig, MeasureError
 from gradvar.measure.critic_fit import fit_critics
-from gradvar.measure.estimators import (AUXILIARY, WeightInputs, needed_critics,
-                                needs_oracle, weights)
+from gradvar.measure.estimators import (
+    AUXILIARY,
+    WeightInputs,
+    needed_critics,
+    needs_oracle,
+    weights,
+)
 from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
 from gradvar.measure.oracle import oracle_values
-from gradvar.measure.stats import StreamingEstimates, bootstrap_ci, paired_difference, ratio_of_means
+from gradvar.measure.stats import (
+    StreamingEstimates,
+    bootstrap_ci,
+    paired_difference,
+    ratio_of_means,
+)
 from gradvar.measure.verdict import verdict
-from gradvar.measure.config import MeasureConfig, MeasureError
 
 
 def _critic_values(critics: dict[str, Critic], batch: EpisodeBatch) -> dict[str, torch.Tensor]:
     with torch.no_grad():
         return {k: c(batch).double() for k, c in critics.items()}
-
 
 
 def _run_critics(loaded: LoadedAgent, kinds: tuple[str, ...]) -> dict[str, Critic]:
@@ -57,12 +67,12 @@ def _run_critics(loaded: LoadedAgent, kinds: tuple[str, ...]) -> dict[str, Criti
         if hit is None:
             raise MeasureError(
                 f"the run ({loaded.config.agent}) has no critic of kind {kind!r}; train with "
-                "--shadow-critic, drop the estimators that need it, or use critics=fitted")
+                "--shadow-critic, drop the estimators that need it, or use critics=fitted"
+            )
         which, crit = hit
         shared = crit.history is None and "h" in kind
         found[kind] = _SharedFeatures(loaded.agent, which) if shared else crit
     return found
-
 
 
 class _SharedFeatures(torch.nn.Module):
@@ -76,14 +86,13 @@ class _SharedFeatures(torch.nn.Module):
         return self.agent.values(batch, self.which)
 
 
-
 #: Tags the transition bank's keep-and-step stream apart from every env's and policy's seed.
 _KEEP_STREAM = 0x6B656570
 
 
-
-def transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, belief: bool
-                     ) -> tuple[EpisodeBatch, np.ndarray]:
+def transition_bank(
+    loaded: LoadedAgent, n: int, pool_size: int, seed: int, belief: bool
+) -> tuple[EpisodeBatch, np.ndarray]:
     """``n`` episodes and one step of each: i.i.d. draws of the policy's transitions.
 
     A transition drawn uniformly from all the transitions the policy makes comes from an episode
@@ -110,24 +119,22 @@ def transition_bank(loaded: LoadedAgent, n: int, pool_size: int, seed: int, beli
     raise MeasureError(f"could not draw {n} transitions from pools of up to {pool_size} episodes")
 
 
-
-def _transition_stream(agent, bank: EpisodeBatch, w: torch.Tensor, steps: np.ndarray,
-                       block: int = 256) -> Iterator[torch.Tensor]:
+def _transition_stream(
+    agent, bank: EpisodeBatch, w: torch.Tensor, steps: np.ndarray, block: int = 256
+) -> Iterator[torch.Tensor]:
     """Per-transition gradients (E, b, P): step ``steps[i]`` of episode i, in bank order."""
     for start in range(0, len(steps), block):
         ep = torch.arange(start, min(start + block, len(steps)))
-        t = torch.from_numpy(steps[start: start + block])
+        t = torch.from_numpy(steps[start : start + block])
         sub = bank.select(ep)
         one_hot = torch.zeros(w.shape[0], len(ep), sub.horizon)
         one_hot[:, torch.arange(len(ep)), t] = w[:, ep, t]
         yield from per_episode_gradients(agent, sub, one_hot)
 
 
-
 def _strip_states(batch: EpisodeBatch) -> EpisodeBatch:
     """The bank without states and beliefs (the score function needs neither)."""
     return replace(batch, states=torch.zeros(batch.states.shape[:2]), beliefs=None)
-
 
 
 def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
@@ -141,7 +148,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         if mc.oracle_rollouts >= 2:  # one rollout has no error estimate
             names += ("state-sampling-noise",)
     kinds = needed_critics(names)
-    for est, kind in (("hopg", "h"), ("shpg", "hs")):
+    for est in ("hopg", "shpg"):
         if est in mc.estimators and "hopg-oracle" in mc.estimators:
             names += (f"{est}-critic-error",)
     # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
@@ -152,19 +159,26 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     seeds = np.random.SeedSequence([mc.seed, loaded.env_steps]).generate_state(4)
     fit_seed, ref_seed, bank_seed, roll_seed = (int(s) for s in seeds)
 
-    critics = (fit_critics(loaded, kinds, mc.fit, fit_seed) if mc.critics == "fitted"
-               else _run_critics(loaded, kinds))
+    critics = (
+        fit_critics(loaded, kinds, mc.fit, fit_seed)
+        if mc.critics == "fitted"
+        else _run_critics(loaded, kinds)
+    )
     q_est = mc.q_estimator or cfg.q_estimator
 
     def inputs(bank: EpisodeBatch, oracle=None) -> WeightInputs:
-        return WeightInputs(bank, cfg.gamma, _critic_values(critics, bank), oracle, q_est,
-                            cfg.td_n, cfg.td_lambda)
+        return WeightInputs(
+            bank, cfg.gamma, _critic_values(critics, bank), oracle, q_est, cfg.td_n, cfg.td_lambda
+        )
 
     # reference gradient on its own bank
     ref_n = mc.ref_episodes or 100 * mc.max_batch
     ref_bank = loaded.sample(ref_n, seed=ref_seed, belief=needs_oracle((mc.ref_estimator,)))
-    ref_oracle = (oracle_values(loaded, ref_bank, mc.oracle_rollouts, roll_seed + 1)
-                  if needs_oracle((mc.ref_estimator,)) else None)
+    ref_oracle = (
+        oracle_values(loaded, ref_bank, mc.oracle_rollouts, roll_seed + 1)
+        if needs_oracle((mc.ref_estimator,))
+        else None
+    )
     ref_w = weights((mc.ref_estimator,), inputs(ref_bank, ref_oracle), mc.form)
     ref = mean_gradient(agent, _strip_states(ref_bank), ref_w)
     g_ref = ref.mean[0].double()
@@ -179,14 +193,17 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     else:  # a pool big enough that about 1.2 bank_n episodes are kept (see transition_bank)
         longest = int(ref_bank.lengths.max())
         pool = int(math.ceil(1.2 * bank_n * longest * ref_n / max(ref_bank.num_steps, 1))) + 8
-        bank, steps_drawn = transition_bank(loaded, bank_n, pool, bank_seed,
-                                             needs_oracle(names))
-    oracle = (oracle_values(loaded, bank, mc.oracle_rollouts, roll_seed)
-              if needs_oracle(names) else None)
+        bank, steps_drawn = transition_bank(loaded, bank_n, pool, bank_seed, needs_oracle(names))
+    oracle = (
+        oracle_values(loaded, bank, mc.oracle_rollouts, roll_seed) if needs_oracle(names) else None
+    )
     w = weights(names, inputs(bank, oracle), mc.form)
     bare = _strip_states(bank)
-    stream = (per_episode_gradients(agent, bare, w) if mc.unit == "episodes"
-              else _transition_stream(agent, bare, w, steps_drawn))
+    stream = (
+        per_episode_gradients(agent, bare, w)
+        if mc.unit == "episodes"
+        else _transition_stream(agent, bare, w, steps_drawn)
+    )
     sinks = {}
     for e in names:
         for m in mc.batch_sizes:
@@ -210,7 +227,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         n1 = ref_n // 2
         d = (ref.half1[0] - ref.half2[0]).double()
         tr_sigma = float(d @ d) / (1 / n1 + 1 / (ref_n - n1))
-        ref_noise = ref_n * tr_sigma / ref_bank.num_steps ** 2
+        ref_noise = ref_n * tr_sigma / ref_bank.num_steps**2
     if ref_noise is not None:
         for s in sinks.values():
             s.ref_trace_cov = ref_noise
@@ -221,79 +238,138 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         if e in AUXILIARY:
             continue
         summ = s.summary(confidence=mc.confidence, n_boot=mc.n_boot, seed=mc.seed)
-        rows.append({"checkpoint_steps": steps, "estimator": e, "batch_size": m,
-                     "unit": mc.unit, "form": mc.form, **summ,
-                     "ref_split_half_cos": split_half})
-        draw_rows.append(pd.DataFrame({
-            "checkpoint_steps": steps, "estimator": e, "batch_size": m,
-            "draw": np.arange(s.n_draws), "sq_norm": s.sq_norms,
-            "cos_ref": s.cos_ref_values, "rel_error": s.rel_error_values}))
+        rows.append(
+            {
+                "checkpoint_steps": steps,
+                "estimator": e,
+                "batch_size": m,
+                "unit": mc.unit,
+                "form": mc.form,
+                **summ,
+                "ref_split_half_cos": split_half,
+            }
+        )
+        draw_rows.append(
+            pd.DataFrame(
+                {
+                    "checkpoint_steps": steps,
+                    "estimator": e,
+                    "batch_size": m,
+                    "draw": np.arange(s.n_draws),
+                    "sq_norm": s.sq_norms,
+                    "cos_ref": s.cos_ref_values,
+                    "rel_error": s.rel_error_values,
+                }
+            )
+        )
     summary = pd.DataFrame(rows)
     decomposition = _decomposition(sinks, oracle, critics, bank, inputs(bank, oracle), mc, steps)
     result = {
         "summary": summary,
         "estimates": pd.concat(draw_rows, ignore_index=True),
         "decomposition": decomposition,
-        "meta": {"checkpoint_steps": steps, "checkpoint": str(loaded.path),
-                 "bank_episodes": bank_n, "bank_units": bank_n, "ref_episodes": ref_n,
-                 "ref_split_half_cos": split_half, "ref_bank_too_small": split_half < 0.99,
-                 # the transition bank keeps long episodes more often: these are the policy's,
-                 # from i.i.d. episodes
-                 "mean_episode_length": (bank.num_steps / bank_n if mc.unit == "episodes"
-                                         else ref_bank.num_steps / ref_n),
-                 "bank_return_mean": float((bank if mc.unit == "episodes" else ref_bank)
-                                           .returns().mean()),
-                 "oracle_rollout_steps": oracle.rollout_steps if oracle is not None else 0},
+        "meta": {
+            "checkpoint_steps": steps,
+            "checkpoint": str(loaded.path),
+            "bank_episodes": bank_n,
+            "bank_units": bank_n,
+            "ref_episodes": ref_n,
+            "ref_split_half_cos": split_half,
+            "ref_bank_too_small": split_half < 0.99,
+            # the transition bank keeps long episodes more often: these are the policy's,
+            # from i.i.d. episodes
+            "mean_episode_length": (
+                bank.num_steps / bank_n if mc.unit == "episodes" else ref_bank.num_steps / ref_n
+            ),
+            "bank_return_mean": float(
+                (bank if mc.unit == "episodes" else ref_bank).returns().mean()
+            ),
+            "oracle_rollout_steps": oracle.rollout_steps if oracle is not None else 0,
+        },
     }
     result["verdict"] = verdict(sinks, result["meta"], decomposition, mc)
     return result
 
 
-
 def _sq_mean_ci(sink: StreamingEstimates, mc: MeasureConfig) -> tuple[float, float, float]:
-    ci = bootstrap_ci(sink.sq_norms, confidence=mc.confidence, seed=mc.seed,
-                      n_resamples=mc.n_boot)
+    ci = bootstrap_ci(sink.sq_norms, confidence=mc.confidence, seed=mc.seed, n_resamples=mc.n_boot)
     return ci.estimate, ci.lo, ci.hi
 
 
-
-def _decomposition(sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInputs,
-                   mc: MeasureConfig, steps: int) -> pd.DataFrame:
+def _decomposition(
+    sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInputs, mc: MeasureConfig, steps: int
+) -> pd.DataFrame:
     """Var[shpg-oracle] - Var[hopg-oracle] against its terms; critic errors."""
     rows = []
 
     def row(term: str, est: float, lo: float, hi: float, note: str) -> None:
-        rows.append({"checkpoint_steps": steps, "unit": mc.unit, "term": term,
-                     "value": est, "lo": lo, "hi": hi, "note": note})
+        rows.append(
+            {
+                "checkpoint_steps": steps,
+                "unit": mc.unit,
+                "term": term,
+                "value": est,
+                "lo": lo,
+                "hi": hi,
+                "note": note,
+            }
+        )
 
     if ("shpg-oracle", 1) in sinks and ("hopg-oracle", 1) in sinks:
-        gap = paired_difference(sinks[("shpg-oracle", 1)], sinks[("hopg-oracle", 1)],
-                                "trace_cov", confidence=mc.confidence, seed=mc.seed,
-                                n_boot=mc.n_boot)
-        row("oracle_variance_gap", gap["mean"], gap["lo"], gap["hi"],
-            "Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1)")
-        row("shpg_minus_hopg_sq", *_sq_mean_ci(sinks[("diff-oracle", 1)], mc),
-            "E||g_S - g_H||^2: the gap when the cross term vanishes (transitions)")
-        row("state_sampling_term", *_sq_mean_ci(sinks[("state-sampling", 1)], mc),
+        gap = paired_difference(
+            sinks[("shpg-oracle", 1)],
+            sinks[("hopg-oracle", 1)],
+            "trace_cov",
+            confidence=mc.confidence,
+            seed=mc.seed,
+            n_boot=mc.n_boot,
+        )
+        row(
+            "oracle_variance_gap",
+            gap["mean"],
+            gap["lo"],
+            gap["hi"],
+            "Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1)",
+        )
+        row(
+            "shpg_minus_hopg_sq",
+            *_sq_mean_ci(sinks[("diff-oracle", 1)], mc),
+            "E||g_S - g_H||^2: the gap when the cross term vanishes (transitions)",
+        )
+        row(
+            "state_sampling_term",
+            *_sq_mean_ci(sinks[("state-sampling", 1)], mc),
             "E[||gamma^t grad log pi||^2 Var_{s|h} Qtilde] (exact per transition)"
-            if mc.unit == "transitions" else
-            "E||sum_t gamma^t grad log pi sqrt(Var_{s|h} Qtilde)||^2 (episode units: "
-            "not the gap; see shpg_minus_hopg_sq and the cross term)")
+            if mc.unit == "transitions"
+            else "E||sum_t gamma^t grad log pi sqrt(Var_{s|h} Qtilde)||^2 (episode units: "
+            "not the gap; see shpg_minus_hopg_sq and the cross term)",
+        )
         if ("state-sampling-noise", 1) in sinks:
-            row("oracle_noise_term", *_sq_mean_ci(sinks[("state-sampling-noise", 1)], mc),
+            row(
+                "oracle_noise_term",
+                *_sq_mean_ci(sinks[("state-sampling-noise", 1)], mc),
                 "the Monte-Carlo noise of the oracle values, E[||gamma^t grad log pi||^2 "
                 "sum_s b(1-b) se_s^2], expected in both oracle_variance_gap and "
-                "state_sampling_term: subtract it for exact-critic values")
+                "state_sampling_term: subtract it for exact-critic values",
+            )
         if mc.unit == "episodes":
             d = rows[1]["value"]
-            row("cross_term", gap["mean"] - d, math.nan, math.nan,
+            row(
+                "cross_term",
+                gap["mean"] - d,
+                math.nan,
+                math.nan,
                 "gap - E||g_S - g_H||^2 = 2 Cov(g_H, g_S - g_H): nonzero per episode because "
-                "later histories depend on s_t")
+                "later histories depend on s_t",
+            )
     for est in ("hopg", "shpg"):
         key = (f"{est}-critic-error", 1)
         if key in sinks:
-            row(f"{est}_critic_error", *_sq_mean_ci(sinks[key], mc),
-                f"E||g_{est} - g_{est}-oracle||^2 per unit (learned critic vs oracle)")
+            row(
+                f"{est}_critic_error",
+                *_sq_mean_ci(sinks[key], mc),
+                f"E||g_{est} - g_{est}-oracle||^2 per unit (learned critic vs oracle)",
+            )
     if oracle is not None:
         mask = bank.mask.bool()
         targets = {"h": oracle.v_hist, "hs": oracle.v_state}
@@ -302,13 +378,22 @@ def _decomposition(sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInp
                 err = torch.where(mask, inputs.values[kind][:, : bank.horizon] - target, 0.0)
                 # the steps of an episode are correlated: the episodes (their sums of squared
                 # errors and their lengths) are what is resampled
-                per_episode = np.stack([(err ** 2).sum(1).numpy(), mask.sum(1).numpy()])
-                ci = bootstrap_ci(per_episode.astype(np.float64), ratio_of_means,
-                                  confidence=mc.confidence, seed=mc.seed, n_resamples=mc.n_boot)
-                row(f"critic_value_mse_{kind}", ci.estimate, ci.lo, ci.hi,
-                    f"mean (V_{kind} - oracle V)^2 over the bank's steps (CI over episodes)")
+                per_episode = np.stack([(err**2).sum(1).numpy(), mask.sum(1).numpy()])
+                ci = bootstrap_ci(
+                    per_episode.astype(np.float64),
+                    ratio_of_means,
+                    confidence=mc.confidence,
+                    seed=mc.seed,
+                    n_resamples=mc.n_boot,
+                )
+                row(
+                    f"critic_value_mse_{kind}",
+                    ci.estimate,
+                    ci.lo,
+                    ci.hi,
+                    f"mean (V_{kind} - oracle V)^2 over the bank's steps (CI over episodes)",
+                )
     return pd.DataFrame(rows)
-
 
 
 def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
@@ -316,8 +401,12 @@ def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
     kept = agents.list_checkpoints(run_dir)
     if not kept:
         raise MeasureError(f"{run_dir} has no kept checkpoints (checkpoints/step_*.pt)")
-    named = {"start": kept[0], "early": kept[min(1, len(kept) - 1)],
-             "mid": kept[len(kept) // 2], "final": kept[-1]}
+    named = {
+        "start": kept[0],
+        "early": kept[min(1, len(kept) - 1)],
+        "mid": kept[len(kept) // 2],
+        "final": kept[-1],
+    }
     out = []
     for token in split_list(which):
         if token in named:
@@ -325,26 +414,33 @@ def checkpoint_paths(run_dir: Path, which: str) -> list[Path]:
         elif token.isdigit():
             match = [p for s, p in kept if s == int(token)]
             if not match:
-                raise MeasureError(f"no checkpoint at {token} steps; kept: "
-                                   f"{', '.join(str(s) for s, _ in kept)}")
+                raise MeasureError(
+                    f"no checkpoint at {token} steps; kept: {', '.join(str(s) for s, _ in kept)}"
+                )
             out.append(match[0])
         else:
-            raise MeasureError(f"unknown checkpoint {token!r}; use {', '.join(CHECKPOINT_WORDS)} "
-                               "or env steps")
+            raise MeasureError(
+                f"unknown checkpoint {token!r}; use {', '.join(CHECKPOINT_WORDS)} or env steps"
+            )
     return list(dict.fromkeys(out))
-
 
 
 def check_out(out: Path, force: bool) -> None:
     """Refuse to overwrite finished results silently."""
     if (Path(out) / "verdict.json").exists() and not force:
-        raise MeasureError(f"{out} already holds finished measurement results; choose another "
-                           "--out or pass --force")
+        raise MeasureError(
+            f"{out} already holds finished measurement results; choose another "
+            "--out or pass --force"
+        )
 
 
-
-def measure(paths: list[Path], mc: MeasureConfig, out: Path, force: bool = False,
-            extra_config: dict | None = None) -> dict[str, Any]:
+def measure(
+    paths: list[Path],
+    mc: MeasureConfig,
+    out: Path,
+    force: bool = False,
+    extra_config: dict | None = None,
+) -> dict[str, Any]:
     """Measure every checkpoint in ``paths`` and write the results into ``out``."""
     mc.validate()
     out = Path(out)
@@ -352,14 +448,25 @@ def measure(paths: list[Path], mc: MeasureConfig, out: Path, force: bool = False
     loaded = [agents.load_file(p) for p in paths]
     results = [measure_checkpoint(run, mc) for run in loaded]
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.json", json.dumps(
-        {"measure": asdict(mc), "checkpoints": [str(p) for p in paths],
-         "runs": [run.config.to_dict() for run in loaded],
-         "package_version": package_version(),
-         "source_commit": source_commit(), **(extra_config or {})}, indent=2, default=str))
+    atomic_write_text(
+        out / "config.json",
+        json.dumps(
+            {
+                "measure": asdict(mc),
+                "checkpoints": [str(p) for p in paths],
+                "runs": [run.config.to_dict() for run in loaded],
+                "package_version": package_version(),
+                "source_commit": source_commit(),
+                **(extra_config or {}),
+            },
+            indent=2,
+            default=str,
+        ),
+    )
     for name in ("summary", "estimates", "decomposition"):
-        atomic_write_parquet(out / f"{name}.parquet",
-                             pd.concat([r[name] for r in results], ignore_index=True))
+        atomic_write_parquet(
+            out / f"{name}.parquet", pd.concat([r[name] for r in results], ignore_index=True)
+        )
     verdicts = {"checkpoints": [{**r["meta"], **r["verdict"]} for r in results]}
     atomic_write_text(out / "verdict.json", json.dumps(verdicts, indent=2, default=float))
     return {"results": results, "verdict": verdicts}

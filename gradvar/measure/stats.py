@@ -9,7 +9,7 @@ keeps only a float64 running sum vector plus a few scalars per draw and per pair
 * per draw k:  ||g_k||^2, <g_k, g_ref>, ||g_k - g_ref||^2
 * per pair j (draws 2j and 2j+1 of the whole stream):  <g_a, g_b>, ||g_a - g_b||^2
 
-Every metric of ``measurement.md`` ("Quantities") is a function of these, and every
+Every metric of ``docs/measurement.md`` ("Quantities") is a function of these, and every
 per-draw or per-pair scalar is an i.i.d. sample, so confidence intervals come from
 bootstrapping those scalars (:func:`bootstrap_ci`, which wraps ``scipy.stats.bootstrap``).
 Draw k of every estimator uses the same episodes, so two estimators' scalars are paired and
@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import scipy.stats
@@ -136,8 +137,13 @@ def bootstrap_ci(
         if not (np.isfinite(lo) and np.isfinite(hi)):
             # n_resamples=0 with bootstrap_result reuses the resamples already drawn.
             res = scipy.stats.bootstrap(
-                samples, statistic, n_resamples=0, method="percentile", rng=rng,
-                bootstrap_result=res, **kwargs,
+                samples,
+                statistic,
+                n_resamples=0,
+                method="percentile",
+                rng=rng,
+                bootstrap_result=res,
+                **kwargs,
             )
             lo, hi = res.confidence_interval
     return Interval(estimate, float(lo), float(hi))
@@ -170,8 +176,11 @@ def t_half_width(values: ArrayLike, axis: int = 0, confidence: float = 0.95) -> 
     n = values.shape[axis]
     if n < 2:
         return np.full(values.mean(axis=axis).shape, np.nan)
-    return (scipy.stats.t.ppf(0.5 + confidence / 2, n - 1) * values.std(axis=axis, ddof=1)
-            / math.sqrt(n))
+    return (
+        scipy.stats.t.ppf(0.5 + confidence / 2, n - 1)
+        * values.std(axis=axis, ddof=1)
+        / math.sqrt(n)
+    )
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -197,7 +206,7 @@ def split_half_cosine(g1: torch.Tensor, g2: torch.Tensor) -> float:
     With N/2 episodes per half and per-episode noise scale B (see :func:`noise_scale`),
     E cos(g1, g2) ~ 1 / (1 + 2B/N) in high dimension; the full-bank reference then has
     cos(g_ref, G) ~ sqrt(2c / (1 + c)) for split-half cosine c (the Spearman-Brown analogue).
-    ``measurement.md`` asks the report to flag c < 0.99 (bank too small).
+    ``docs/measurement.md`` asks the report to flag c < 0.99 (bank too small).
     """
     return cosine(g1, g2)
 
@@ -334,8 +343,9 @@ class StreamingEstimates:
     def _add_pairs(self, a: torch.Tensor, b: torch.Tensor) -> None:
         self._pair_dot.append(_to_numpy((a * b).sum(dim=1).double()))
         # Direct difference for the same cancellation reason as ||g - g_ref||^2.
-        self._pair_diff_sq.append(_to_numpy(torch.linalg.vector_norm(a - b, dim=1).square()
-                                            .double()))
+        self._pair_diff_sq.append(
+            _to_numpy(torch.linalg.vector_norm(a - b, dim=1).square().double())
+        )
 
     # --- per-draw / per-pair scalars (i.i.d. samples that the bootstrap resamples) ---
 
@@ -396,7 +406,7 @@ class StreamingEstimates:
         n_boot: int = DEFAULT_N_BOOT,
         seed: int | None = 0,
     ) -> dict[str, float | int | bool]:
-        """All metrics of ``measurement.md`` for this (estimator, M), with bootstrap CIs.
+        """All metrics of ``docs/measurement.md`` for this (estimator, M), with bootstrap CIs.
 
         Keys (``*_lo`` / ``*_hi``: ``confidence`` bootstrap CI, see :func:`bootstrap_ci`):
 

@@ -12,13 +12,13 @@
 One of the two critics is the agent's, the other its shadow critic (so ``shadow_critic`` is
 required); both use the agent's own Q estimator and advantage form (:func:`agents.a2c.advantages`
 with the run's config) and the critics' values before their own steps, as the update does. The
-gradients are over the actor's parameters only (``gradvar.measure.gradients.actor_params``: the actor
-encoder, shared with the critic under AIS, and the policy head).
+gradients are over the actor's parameters only (``gradvar.measure.gradients.actor_params``: the
+actor encoder, shared with the critic under AIS, and the policy head).
 
 Sign: logged vectors are ascent directions, grad_theta of mean_i sum_t w_t log pi, i.e. MINUS the
-loss gradient, the convention of :func:`gradvar.measure.gradients.mean_gradient`, so that the cosines to
-the Monte-Carlo reference below are positive for an estimate that points uphill. Norms and
-``cos_hopg_shpg`` do not depend on the sign.
+loss gradient, the convention of :func:`gradvar.measure.gradients.mean_gradient`, so that the
+cosines to the Monte-Carlo reference below are positive for an estimate that points uphill.
+Norms and ``cos_hopg_shpg`` do not depend on the sign.
 
 Every ``log_gradients_ref_every`` updates (updates 0, K, 2K, ...) the logger also samples a side
 bank of ``log_gradients_ref_episodes`` episodes from the current policy, with its own env and
@@ -73,34 +73,61 @@ from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
 from agents.train import make_env
 from gradvar.measure.estimators import WeightInputs, weights
-from gradvar.measure.gradients import actor_requires_grad, unique_actor_parameters, mean_gradient
+from gradvar.measure.gradients import actor_requires_grad, mean_gradient, unique_actor_parameters
 from gradvar.measure.stats import cosine
 
-__all__ = ["COLUMNS", "FILE_NAME", "GradientLogger", "reference_gradient", "reference_seed",
-           "update_gradients"]
+__all__ = [
+    "COLUMNS",
+    "FILE_NAME",
+    "GradientLogger",
+    "reference_gradient",
+    "reference_seed",
+    "update_gradients",
+]
 
 FILE_NAME = "gradients.parquet"
-COLUMNS = ("update", "env_steps", "agent_critic", "hopg_norm", "shpg_norm", "cos_hopg_shpg",
-           "cos_hopg_ref", "cos_shpg_ref", "ref_norm", "ref_split_half_cos", "ref_episodes")
+COLUMNS = (
+    "update",
+    "env_steps",
+    "agent_critic",
+    "hopg_norm",
+    "shpg_norm",
+    "cos_hopg_shpg",
+    "cos_hopg_ref",
+    "cos_shpg_ref",
+    "ref_norm",
+    "ref_split_half_cos",
+    "ref_episodes",
+)
 #: Mixed into the side bank's seed so it never coincides with a training or evaluation stream.
 _REFERENCE_TAG = 0x67726164  # "grad"
 #: Estimator name -> the critic kind its advantages come from.
 _KINDS = {"hopg": "h", "shpg": "hs"}
 #: The file's columns and dtypes while there are no rows.
-_EMPTY = pd.DataFrame({c: pd.Series(dtype="int64" if c in ("update", "env_steps") else
-                                    "object" if c == "agent_critic" else "float64")
-                       for c in COLUMNS})
+_EMPTY = pd.DataFrame(
+    {
+        c: pd.Series(
+            dtype="int64"
+            if c in ("update", "env_steps")
+            else "object"
+            if c == "agent_critic"
+            else "float64"
+        )
+        for c in COLUMNS
+    }
+)
 
 
-def update_gradients(agent: Agent, batch: EpisodeBatch, cfg: TrainConfig
-                     ) -> dict[str, torch.Tensor]:
+def update_gradients(
+    agent: Agent, batch: EpisodeBatch, cfg: TrainConfig
+) -> dict[str, torch.Tensor]:
     """``{"hopg": g_H, "shpg": g_S}``: flat (P,) ascent directions of the update's actor loss.
 
     g = grad_theta mean_i sum_t gamma^t A_t log pi(a_t | h_t) over the actor parameters
-    (:func:`gradvar.measure.gradients.actor_params` order), with A from the V(h) critic for HOPG and the
-    V(h, s) critic for SHPG, computed like :func:`agents.a2c.update` computes the agent's (same
-    Q estimator, float32, values of the online critics). One forward pass of the actor, one
-    backward per estimate through ``torch.autograd.grad``: no ``.grad`` is touched.
+    (:func:`gradvar.measure.gradients.actor_params` order), with A from the V(h) critic for HOPG
+    and the V(h, s) critic for SHPG, computed like :func:`agents.a2c.update` computes the
+    agent's (same Q estimator, float32, values of the online critics). One forward pass of the
+    actor, one backward per estimate through ``torch.autograd.grad``: no ``.grad`` is touched.
     """
     disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
     w = {}
@@ -108,8 +135,10 @@ def update_gradients(agent: Agent, batch: EpisodeBatch, cfg: TrainConfig
         for name, kind in _KINDS.items():
             found = agent.critic_of_kind(kind)
             if found is None:
-                raise ValueError(f"the agent has no V({', '.join(kind)}) critic; gradient logging "
-                                 "needs both V(h) and V(h, s) (shadow_critic=true)")
+                raise ValueError(
+                    f"the agent has no V({', '.join(kind)}) critic; gradient logging "
+                    "needs both V(h) and V(h, s) (shadow_critic=true)"
+                )
             values = agent.values(batch, found[0])
             w[name] = disc * advantages(batch, values, cfg)
     mask = batch.mask
@@ -120,10 +149,15 @@ def update_gradients(agent: Agent, batch: EpisodeBatch, cfg: TrainConfig
         names = list(w)
         for i, name in enumerate(names):
             objective = (w[name] * logp * mask).sum(1).mean()
-            grads = torch.autograd.grad(objective, params, retain_graph=i + 1 < len(names),
-                                        allow_unused=True)
-            out[name] = torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1)
-                                   for g, p in zip(grads, params)]).detach()
+            grads = torch.autograd.grad(
+                objective, params, retain_graph=i + 1 < len(names), allow_unused=True
+            )
+            out[name] = torch.cat(
+                [
+                    (torch.zeros_like(p) if g is None else g).reshape(-1)
+                    for g, p in zip(grads, params)
+                ]
+            ).detach()
     return out
 
 
@@ -133,8 +167,9 @@ def reference_seed(cfg: TrainConfig, update: int) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-def reference_gradient(agent: Agent, cfg: TrainConfig, update: int
-                       ) -> tuple[torch.Tensor, float, EpisodeBatch]:
+def reference_gradient(
+    agent: Agent, cfg: TrainConfig, update: int
+) -> tuple[torch.Tensor, float, EpisodeBatch]:
     """(g_ref, split-half cosine, bank): the mean MC REINFORCE gradient of a fresh side bank.
 
     The bank is ``cfg.log_gradients_ref_episodes`` episodes of the current policy from an env and
@@ -157,42 +192,54 @@ class GradientLogger:
         if not cfg.shadow_critic:
             raise ConfigError("gradient logging needs shadow_critic=true (both critics are used)")
         if cfg.agent.startswith("state"):
-            raise ConfigError("gradient logging compares V(h) and V(h,s): use sym-ac or "
-                              "asym-ac(-ais)")
+            raise ConfigError(
+                "gradient logging compares V(h) and V(h,s): use sym-ac or asym-ac(-ais)"
+            )
         if cfg.log_gradients_ref_every < 1:
-            raise ConfigError(f"log_gradients_ref_every must be >= 1, got "
-                              f"{cfg.log_gradients_ref_every}")
+            raise ConfigError(
+                f"log_gradients_ref_every must be >= 1, got {cfg.log_gradients_ref_every}"
+            )
         if cfg.log_gradients_ref_episodes < 2:
-            raise ConfigError("log_gradients_ref_episodes must be >= 2 (the split-half cosine "
-                              f"needs two halves), got {cfg.log_gradients_ref_episodes}")
+            raise ConfigError(
+                "log_gradients_ref_episodes must be >= 2 (the split-half cosine "
+                f"needs two halves), got {cfg.log_gradients_ref_episodes}"
+            )
         self.cfg = cfg
         self.log = RowLog("gradients", _EMPTY)
 
-    def row(self, agent: Agent, batch: EpisodeBatch, update: int, env_steps: int
-            ) -> dict[str, Any]:
+    def row(self, agent: Agent, batch: EpisodeBatch, update: int, env_steps: int) -> dict[str, Any]:
         """The row of one update (computed, not stored)."""
         g = update_gradients(agent, batch, self.cfg)
         nan = math.nan
         row: dict[str, Any] = {
-            "update": int(update), "env_steps": int(env_steps), "agent_critic": agent.critic.kind,
+            "update": int(update),
+            "env_steps": int(env_steps),
+            "agent_critic": agent.critic.kind,
             "hopg_norm": float(torch.linalg.vector_norm(g["hopg"].double())),
             "shpg_norm": float(torch.linalg.vector_norm(g["shpg"].double())),
             "cos_hopg_shpg": cosine(g["hopg"], g["shpg"]),
-            "cos_hopg_ref": nan, "cos_shpg_ref": nan, "ref_norm": nan,
-            "ref_split_half_cos": nan, "ref_episodes": nan,
+            "cos_hopg_ref": nan,
+            "cos_shpg_ref": nan,
+            "ref_norm": nan,
+            "ref_split_half_cos": nan,
+            "ref_episodes": nan,
         }
         if update % self.cfg.log_gradients_ref_every == 0:
             g_ref, split_half, bank = reference_gradient(agent, self.cfg, update)
-            row.update(cos_hopg_ref=cosine(g["hopg"], g_ref), cos_shpg_ref=cosine(g["shpg"], g_ref),
-                       ref_norm=float(torch.linalg.vector_norm(g_ref.double())),
-                       ref_split_half_cos=float(split_half),
-                       ref_episodes=float(bank.batch_size))
+            row.update(
+                cos_hopg_ref=cosine(g["hopg"], g_ref),
+                cos_shpg_ref=cosine(g["shpg"], g_ref),
+                ref_norm=float(torch.linalg.vector_norm(g_ref.double())),
+                ref_split_half_cos=float(split_half),
+                ref_episodes=float(bank.batch_size),
+            )
         return row
 
     # --- the TrainHook protocol ----------------------------------------------------------------
 
-    def before_update(self, learner: Learner, batch: EpisodeBatch, update: int,
-                      env_steps: int) -> None:
+    def before_update(
+        self, learner: Learner, batch: EpisodeBatch, update: int, env_steps: int
+    ) -> None:
         self.log.append(self.row(learner.agent, batch, update, env_steps))
 
     def frame(self) -> pd.DataFrame:
@@ -213,8 +260,9 @@ class GradientLogger:
         prefix and tail checkpoint ``data`` names, or without ``data`` (or from a checkpoint
         older than the tail) those of the file.
         """
-        self.log.restore(Path(run_dir) / FILE_NAME, data,
-                         legacy=lambda frame: frame[frame["update"] < update])
+        self.log.restore(
+            Path(run_dir) / FILE_NAME, data, legacy=lambda frame: frame[frame["update"] < update]
+        )
 
 
 def training_hooks(cfg: TrainConfig) -> tuple[GradientLogger, ...]:

@@ -31,52 +31,73 @@ def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
     m_max = max(mc.batch_sizes)
     if (hopg, 1) not in sinks or (shpg, 1) not in sinks:
         return None
-    ratio = paired_ratio(sinks[(shpg, 1)], sinks[(hopg, 1)], "trace_cov",
-                         confidence=mc.confidence, seed=mc.seed, n_boot=mc.n_boot)
-    cos = paired_difference(sinks[(shpg, m_max)], sinks[(hopg, m_max)], "cos_ref",
-                            confidence=mc.confidence, seed=mc.seed, n_boot=mc.n_boot)
+    ratio = paired_ratio(
+        sinks[(shpg, 1)],
+        sinks[(hopg, 1)],
+        "trace_cov",
+        confidence=mc.confidence,
+        seed=mc.seed,
+        n_boot=mc.n_boot,
+    )
+    cos = paired_difference(
+        sinks[(shpg, m_max)],
+        sinks[(hopg, m_max)],
+        "cos_ref",
+        confidence=mc.confidence,
+        seed=mc.seed,
+        n_boot=mc.n_boot,
+    )
     lower_var = _side(ratio["lo"], ratio["hi"], 1.0)
     # a difference SHPG - HOPG below 0 means HOPG has the higher cosine
     swap = {"shpg": "hopg", "hopg": "shpg"}
     side = _side(cos["lo"], cos["hi"], 0.0)
     better_cos = swap.get(side, side)
-    return {"variance_ratio_shpg_over_hopg": ratio["mean"], "variance_ratio_lo": ratio["lo"],
-            "variance_ratio_hi": ratio["hi"], "lower_variance": lower_var,
-            "cos_ref_diff_shpg_minus_hopg": cos["mean"], "cos_ref_diff_lo": cos["lo"],
-            "cos_ref_diff_hi": cos["hi"], "cos_batch_size": m_max, "higher_cosine": better_cos}
+    return {
+        "variance_ratio_shpg_over_hopg": ratio["mean"],
+        "variance_ratio_lo": ratio["lo"],
+        "variance_ratio_hi": ratio["hi"],
+        "lower_variance": lower_var,
+        "cos_ref_diff_shpg_minus_hopg": cos["mean"],
+        "cos_ref_diff_lo": cos["lo"],
+        "cos_ref_diff_hi": cos["hi"],
+        "cos_batch_size": m_max,
+        "higher_cosine": better_cos,
+    }
 
 
 def _fmt(c: dict[str, Any]) -> str:
-    return (f"Var[SHPG]/Var[HOPG] = {c['variance_ratio_shpg_over_hopg']:.3g} "
-            f"(95% CI {c['variance_ratio_lo']:.3g}-{c['variance_ratio_hi']:.3g})")
+    return (
+        f"Var[SHPG]/Var[HOPG] = {c['variance_ratio_shpg_over_hopg']:.3g} "
+        f"(95% CI {c['variance_ratio_lo']:.3g}-{c['variance_ratio_hi']:.3g})"
+    )
 
 
 #: The Sec. 3.3 sentence of a verdict, by (learned side, oracle side); None: any oracle side.
 SEC33_SENTENCES = {
     ("shpg", "hopg"): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics, "
-                      "but its explanation does not: with exact critics HOPG is lower, so the "
-                      "gain comes from how the critics learn (compare the critic-error terms), "
-                      "not from sampling (s, h) jointly.",
+    "but its explanation does not: with exact critics HOPG is lower, so the "
+    "gain comes from how the critics learn (compare the critic-error terms), "
+    "not from sampling (s, h) jointly.",
     ("shpg", "tie"): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics, "
-                     "but its explanation does not: with exact critics SHPG is not "
-                     "significantly lower, so the gain comes from how the critics learn "
-                     "(compare the critic-error terms), not from sampling (s, h) jointly.",
+    "but its explanation does not: with exact critics SHPG is not "
+    "significantly lower, so the gain comes from how the critics learn "
+    "(compare the critic-error terms), not from sampling (s, h) jointly.",
     ("shpg", "shpg", "episodes"): "Sec. 3.3's claim holds here and so does its explanation: SHPG "
-                                  "is lower with learned and with exact critics (per episode, "
-                                  "through the cross term; check the oracle's Monte-Carlo noise).",
+    "is lower with learned and with exact critics (per episode, "
+    "through the cross term; check the oracle's Monte-Carlo noise).",
     ("shpg", "shpg", "transitions"): "SHPG is lower with learned and with oracle critics; per "
-                                     "transition exact critics forbid the latter, so check the "
-                                     "oracle's Monte-Carlo noise first; whether Sec. 3.3's "
-                                     "explanation holds is left open.",
+    "transition exact critics forbid the latter, so check the "
+    "oracle's Monte-Carlo noise first; whether Sec. 3.3's "
+    "explanation holds is left open.",
     ("shpg", None): "Sec. 3.3's claim (SHPG has lower variance) holds here for learned critics; "
-                    "the oracle comparison is missing or undetermined, so whether its "
-                    "explanation holds is open.",
+    "the oracle comparison is missing or undetermined, so whether its "
+    "explanation holds is open.",
     ("hopg", None): "Sec. 3.3's claim does not hold here: HOPG has lower variance than SHPG "
-                    "with learned critics.",
+    "with learned critics.",
     ("tie", None): "Sec. 3.3's claim is neither supported nor refuted here: with learned "
-                   "critics the two variances do not differ significantly.",
+    "critics the two variances do not differ significantly.",
     ("undetermined", None): "Sec. 3.3's claim is not decided here: the learned comparison is "
-                            "undetermined.",
+    "undetermined.",
 }
 
 
@@ -87,8 +108,9 @@ def verdict(sinks, meta: dict[str, Any], decomposition: pd.DataFrame, mc) -> dic
     return {"learned": learned, "oracle": oracle, **conclusions(learned, oracle, meta, mc.unit)}
 
 
-def conclusions(learned: dict[str, Any] | None, oracle: dict[str, Any] | None,
-                meta: dict[str, Any], unit: str) -> dict[str, Any]:
+def conclusions(
+    learned: dict[str, Any] | None, oracle: dict[str, Any] | None, meta: dict[str, Any], unit: str
+) -> dict[str, Any]:
     """Sec. 3.3's flags (:func:`sec33`) and the plain-language statement of two comparisons.
 
     A function of what ``verdict.json`` stores, so that results read later are stated with
@@ -96,39 +118,50 @@ def conclusions(learned: dict[str, Any] | None, oracle: dict[str, Any] | None,
     """
     lines = []
     if meta.get("ref_bank_too_small"):
-        lines.append(f"WARNING: the reference bank is too small (split-half cosine "
-                     f"{meta['ref_split_half_cos']:.3f} < 0.99); cosines to g_ref are "
-                     "unreliable: raise --ref-episodes.")
+        lines.append(
+            f"WARNING: the reference bank is too small (split-half cosine "
+            f"{meta['ref_split_half_cos']:.3f} < 0.99); cosines to g_ref are "
+            "unreliable: raise --ref-episodes."
+        )
     if learned:
-        word = {"shpg": "SHPG has lower variance than HOPG",
-                "hopg": "HOPG has lower variance than SHPG",
-                "tie": "SHPG and HOPG variances do not differ significantly",
-                "undetermined": "the variance comparison is undetermined"}[learned["lower_variance"]]
+        word = {
+            "shpg": "SHPG has lower variance than HOPG",
+            "hopg": "HOPG has lower variance than SHPG",
+            "tie": "SHPG and HOPG variances do not differ significantly",
+            "undetermined": "the variance comparison is undetermined",
+        }[learned["lower_variance"]]
         lines.append(f"With learned critics, {word}: {_fmt(learned)}.")
     if oracle:
-        word = {"shpg": "SHPG has LOWER variance than HOPG, which exact critics forbid per "
-                        "transition: suspect Monte-Carlo noise in the oracle values or too few "
-                        "draws" if unit == "transitions" else
-                        "SHPG has lower variance than HOPG: exact critics forbid it per "
-                        "transition, not per episode, where the cross term 2 Cov(g_H, g_S - "
-                        "g_H) can be negative (see the decomposition); rule out Monte-Carlo "
-                        "noise in the oracle values first",
-                "hopg": "HOPG has lower variance than SHPG, as Rao-Blackwellisation predicts",
-                "tie": "the two do not differ significantly (as when P(s|h) is nearly a point "
-                       "mass: the state-sampling term is small)",
-                "undetermined": "the comparison is undetermined"}[oracle["lower_variance"]]
+        word = {
+            "shpg": "SHPG has LOWER variance than HOPG, which exact critics forbid per "
+            "transition: suspect Monte-Carlo noise in the oracle values or too few "
+            "draws"
+            if unit == "transitions"
+            else "SHPG has lower variance than HOPG: exact critics forbid it per "
+            "transition, not per episode, where the cross term 2 Cov(g_H, g_S - "
+            "g_H) can be negative (see the decomposition); rule out Monte-Carlo "
+            "noise in the oracle values first",
+            "hopg": "HOPG has lower variance than SHPG, as Rao-Blackwellisation predicts",
+            "tie": "the two do not differ significantly (as when P(s|h) is nearly a point "
+            "mass: the state-sampling term is small)",
+            "undetermined": "the comparison is undetermined",
+        }[oracle["lower_variance"]]
         lines.append(f"With oracle critics, {word}: {_fmt(oracle)}.")
     sides = (learned and learned["lower_variance"], oracle and oracle["lower_variance"])
     claim, explanation = sec33(*sides, unit=unit)
     if learned:
         key = sides if sides != ("shpg", "shpg") else ("shpg", "shpg", unit)
         lines.append(SEC33_SENTENCES.get(key, SEC33_SENTENCES[sides[0], None]))
-    return {"sec33_claim_holds": claim, "sec33_explanation_holds": explanation,
-            "statement": " ".join(lines)}
+    return {
+        "sec33_claim_holds": claim,
+        "sec33_explanation_holds": explanation,
+        "statement": " ".join(lines),
+    }
 
 
-def sec33(learned: str | None, oracle: str | None, unit: str = "episodes"
-          ) -> tuple[bool | None, bool | None]:
+def sec33(
+    learned: str | None, oracle: str | None, unit: str = "episodes"
+) -> tuple[bool | None, bool | None]:
     """(claim holds, explanation holds) of Sec. 3.3 from the two variance comparisons' sides.
 
     The claim (SHPG has lower variance with the critics an agent learns) holds when the learned
@@ -144,7 +177,7 @@ def sec33(learned: str | None, oracle: str | None, unit: str = "episodes"
     """
     claim = {"shpg": True, "hopg": False}.get(learned or "")
     shpg_lower = None if unit == "transitions" else True
-    explanation = ({"hopg": False, "tie": False, "shpg": shpg_lower}.get(oracle or "")
-                   if claim else None)
+    explanation = (
+        {"hopg": False, "tie": False, "shpg": shpg_lower}.get(oracle or "") if claim else None
+    )
     return claim, explanation
-

@@ -16,22 +16,26 @@ import html
 import io
 import json
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import nbformat
 import pandas as pd
 
-from envs.errors import GradvarError
 from agents.io import atomic_write_text, package_version, source_commit
+from envs.errors import GradvarError
 from gradvar.report import results as gr
 from gradvar.report import studies as st
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 TEMPLATE = "gradvar_report"
 #: A tag or CSS rule that would make the browser fetch something: never in a report.
-_FETCH = re.compile(r"<(?:script|link|img|iframe|source|video|audio|embed)\b[^>]*\b(?:src|href)"
-                    r"\s*=\s*[\"']?(?:https?:)?//|url\(\s*[\"']?(?:https?:)?//", re.I)
+_FETCH = re.compile(
+    r"<(?:script|link|img|iframe|source|video|audio|embed)\b[^>]*\b(?:src|href)"
+    r"\s*=\s*[\"']?(?:https?:)?//|url\(\s*[\"']?(?:https?:)?//",
+    re.I,
+)
 
 CSS = """
 .gv-header { max-width: 1200px; margin: 0 auto 1.5em auto; font-size: 14px; }
@@ -74,14 +78,24 @@ def _study_params(chosen: list[st.Study], params: dict[str, Any]) -> dict[str, d
     known = {k for s in chosen for k in s.user_parameters}
     unknown = sorted(set(params) - known)
     if unknown:
-        raise st.StudyError(f"no chosen study has parameter(s) {', '.join(unknown)}; valid: "
-                            f"{', '.join(sorted(known))}")
-    return {s.name: st.check_parameters(s, {k: v for k, v in params.items()
-                                            if k in s.user_parameters}) for s in chosen}
+        raise st.StudyError(
+            f"no chosen study has parameter(s) {', '.join(unknown)}; valid: "
+            f"{', '.join(sorted(known))}"
+        )
+    return {
+        s.name: st.check_parameters(s, {k: v for k, v in params.items() if k in s.user_parameters})
+        for s in chosen
+    }
 
 
-def _executed(study: st.Study, results_dir: Path, params: dict[str, Any], force: bool,
-              rerun: bool, timeout: int) -> Path:
+def _executed(
+    study: st.Study,
+    results_dir: Path,
+    params: dict[str, Any],
+    force: bool,
+    rerun: bool,
+    timeout: int,
+) -> Path:
     """The executed notebook of ``study`` for ``params``, running it when needed."""
     out = st.default_output(results_dir, study.name)
     path = st.executed_notebook(out, study.name)
@@ -91,15 +105,21 @@ def _executed(study: st.Study, results_dir: Path, params: dict[str, Any], force:
         if _effective(study, stored) == _effective(study, wanted):
             return path
         if not force:
-            changed = {k: (stored.get(k), v) for k, v in _effective(study, wanted).items()
-                       if _effective(study, stored).get(k) != v}
-            raise ReportError(f"{path} was executed with other parameters (stored, asked): "
-                              f"{changed}; pass --force to rerun it, or --rerun")
+            changed = {
+                k: (stored.get(k), v)
+                for k, v in _effective(study, wanted).items()
+                if _effective(study, stored).get(k) != v
+            }
+            raise ReportError(
+                f"{path} was executed with other parameters (stored, asked): "
+                f"{changed}; pass --force to rerun it, or --rerun"
+            )
     return st.run_study(study.name, results_dir, params, out=out, force=True, timeout=timeout)
 
 
-def _table(frame: pd.DataFrame, cls: str = "", table_id: str = "",
-           cell_class: dict[str, Any] | None = None) -> str:
+def _table(
+    frame: pd.DataFrame, cls: str = "", table_id: str = "", cell_class: dict[str, Any] | None = None
+) -> str:
     """A plain HTML table (escaped) with optional per-column cell classes."""
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in frame.columns)
     rows = []
@@ -135,58 +155,105 @@ def _winner(side: Any) -> str:
 def _verdict_html(found: gr.Results) -> str:
     verdicts = found.verdicts()
     if verdicts.empty:
-        note = ("<p>No <code>gradvar measure</code> results among these results: there is no "
-                "verdict on Sec. 3.3 to show.</p>")
+        note = (
+            "<p>No <code>gradvar measure</code> results among these results: there is no "
+            "verdict on Sec. 3.3 to show.</p>"
+        )
         empty = pd.DataFrame({"verdict": ["no measurements"]})
         return note + _table(empty, "gv-verdict", "verdict-table")
     table = gr.verdict_table(verdicts)
-    out = _table(table, "gv-verdict", "verdict-table",
-                 {"learned: lower variance": _winner, "oracle: lower variance": _winner})
-    items = "".join(f"<li><b>{html.escape(f'{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,}')}"
-                    f"</b>: {html.escape(r.statement)}</li>" for r in verdicts.itertuples())
-    out += ("<p>Var[SHPG]/Var[HOPG] per unit with its 95% paired-bootstrap CI; below 1 "
-            "favours SHPG.</p><ul class='gv-statements'>" + items + "</ul>")
+    out = _table(
+        table,
+        "gv-verdict",
+        "verdict-table",
+        {"learned: lower variance": _winner, "oracle: lower variance": _winner},
+    )
+    items = "".join(
+        f"<li><b>{html.escape(f'{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,}')}"
+        f"</b>: {html.escape(r.statement)}</li>"
+        for r in verdicts.itertuples()
+    )
+    out += (
+        "<p>Var[SHPG]/Var[HOPG] per unit with its 95% paired-bootstrap CI; below 1 "
+        "favours SHPG.</p><ul class='gv-statements'>" + items + "</ul>"
+    )
     pooled = gr.across_seeds(verdicts)
     if (pooled["seeds"] > 1).any():
-        out += ("<h3 id='across-seeds'>Across seeds</h3>"
-                + _table(gr.across_seeds_table(pooled), "gv-verdict", "across-seeds-table")
-                + "<p>Per training stage (checkpoint over the run's budget): the geometric mean "
-                  "over seeds with a 95% t-interval over seeds, and how many seeds' own CI "
-                  "favours each side.</p>")
+        out += (
+            "<h3 id='across-seeds'>Across seeds</h3>"
+            + _table(gr.across_seeds_table(pooled), "gv-verdict", "across-seeds-table")
+            + "<p>Per training stage (checkpoint over the run's budget): the geometric mean "
+            "over seeds with a 95% t-interval over seeds, and how many seeds' own CI "
+            "favours each side.</p>"
+        )
     return out
 
 
-def _header(found: gr.Results, used: list[tuple[st.Study, Path]],
-            skipped: dict[str, str], toc: list[tuple[int, str, str]]) -> str:
+def _header(
+    found: gr.Results,
+    used: list[tuple[st.Study, Path]],
+    skipped: dict[str, str],
+    toc: list[tuple[int, str, str]],
+) -> str:
     now = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    meta = pd.DataFrame({"": ["results folder", "generated", "gradvar version", "source commit"],
-                         "value": [_shown_path(found.root), now, package_version(),
-                                   source_commit() or "unknown"]})
-    newest = max([_mtime(r.path / "metrics.parquet") for r in found.runs]
-                 + [_mtime(m.path / "summary.parquet") for m in found.measurements], default=0.0)
+    meta = pd.DataFrame(
+        {
+            "": ["results folder", "generated", "gradvar version", "source commit"],
+            "value": [
+                _shown_path(found.root),
+                now,
+                package_version(),
+                source_commit() or "unknown",
+            ],
+        }
+    )
+    newest = max(
+        [_mtime(r.path / "metrics.parquet") for r in found.runs]
+        + [_mtime(m.path / "summary.parquet") for m in found.measurements],
+        default=0.0,
+    )
     rows = []
     for study, path in used:
         nb = json.loads(path.read_text())
-        shown = {k: v for k, v in _effective(study, st.executed_parameters(path)).items()
-                 if k not in st.RESERVED}
+        shown = {
+            k: v
+            for k, v in _effective(study, st.executed_parameters(path)).items()
+            if k not in st.RESERVED
+        }
         ended = nb.get("metadata", {}).get("papermill", {}).get("end_time") or ""
         if ended:  # papermill's ISO time, shown as the header's date is
             ended = dt.datetime.fromisoformat(ended).strftime("%Y-%m-%d %H:%M UTC")
         stale = " (results changed since)" if newest > path.stat().st_mtime else ""
-        rows.append({"study": study.name, "parameters": ", ".join(
-            f"{k}={v!r}" for k, v in shown.items()), "executed": f"{ended}{stale}"})
-    parts = ["<div class='gv-header'>",
-             f"<h1>gradvar report: {html.escape(found.root.name)}</h1>", _table(meta),
-             "<h2 id='studies'>Studies</h2>", _table(pd.DataFrame(rows))]
+        rows.append(
+            {
+                "study": study.name,
+                "parameters": ", ".join(f"{k}={v!r}" for k, v in shown.items()),
+                "executed": f"{ended}{stale}",
+            }
+        )
+    parts = [
+        "<div class='gv-header'>",
+        f"<h1>gradvar report: {html.escape(found.root.name)}</h1>",
+        _table(meta),
+        "<h2 id='studies'>Studies</h2>",
+        _table(pd.DataFrame(rows)),
+    ]
     if any("results changed since" in r["executed"] for r in rows):
-        parts.append("<p class='gv-warning'>Some studies were executed before the newest results "
-                     "were written: rerun them with <code>gradvar report --rerun</code>.</p>")
+        parts.append(
+            "<p class='gv-warning'>Some studies were executed before the newest results "
+            "were written: rerun them with <code>gradvar report --rerun</code>.</p>"
+        )
     for name, reason in skipped.items():
-        parts.append(f"<p>Study <b>{html.escape(name)}</b> not included: "
-                     f"{html.escape(reason)}</p>")
-    parts += ["<h2 id='verdict'>Verdict</h2>", _verdict_html(found),
-              "<h2 id='contents'>Contents</h2>", _toc(toc), "<h2 id='configs'>Configs</h2>",
-              _configs(found), "</div>"]
+        parts.append(f"<p>Study <b>{html.escape(name)}</b> not included: {html.escape(reason)}</p>")
+    parts += [
+        "<h2 id='verdict'>Verdict</h2>",
+        _verdict_html(found),
+        "<h2 id='contents'>Contents</h2>",
+        _toc(toc),
+        "<h2 id='configs'>Configs</h2>",
+        _configs(found),
+        "</div>",
+    ]
     return "\n".join(parts)
 
 
@@ -223,23 +290,31 @@ def _configs(found: gr.Results) -> str:
     for r in found.runs:
         state = "finished" if r.finished else "unfinished"
         where = found.relative(r.path) if r.job_id is None else f"sweep dataset, job {r.job_id}"
-        parts.append(f"<details><summary>{html.escape(f'{r.env} {r.agent} seed {r.seed}')} — "
-                     f"{html.escape(where)} ({state})</summary>{_config_table(r.config)}"
-                     "</details>")
+        parts.append(
+            f"<details><summary>{html.escape(f'{r.env} {r.agent} seed {r.seed}')} — "
+            f"{html.escape(where)} ({state})</summary>{_config_table(r.config)}"
+            "</details>"
+        )
     parts.append("</details>")
     parts.append(f"<details><summary>{len(found.measurements)} measurement(s) used</summary>")
     for m in found.measurements:
-        config = {**m.config.get("measure", {}), "checkpoints": m.config.get("checkpoints"),
-                  "package_version": m.config.get("package_version")}
-        parts.append(f"<details><summary>{html.escape(f'{m.env} {m.agent} seed {m.seed}')} — "
-                     f"{html.escape(found.relative(m.path))}</summary>{_config_table(config)}"
-                     "</details>")
+        config = {
+            **m.config.get("measure", {}),
+            "checkpoints": m.config.get("checkpoints"),
+            "package_version": m.config.get("package_version"),
+        }
+        parts.append(
+            f"<details><summary>{html.escape(f'{m.env} {m.agent} seed {m.seed}')} — "
+            f"{html.escape(found.relative(m.path))}</summary>{_config_table(config)}"
+            "</details>"
+        )
     parts.append("</details>")
     return "".join(parts)
 
 
-def _study_cells(study: st.Study, path: Path, toc: list[tuple[int, str, str]],
-                 taken: set[str]) -> list[nbformat.NotebookNode]:
+def _study_cells(
+    study: st.Study, path: Path, toc: list[tuple[int, str, str]], taken: set[str]
+) -> list[nbformat.NotebookNode]:
     """The executed study's cells for the report: headings one level down with stable ids
     (recorded in ``toc``), outputs without stderr (warnings), no parameter or empty cells."""
     nb = nbformat.read(path, as_version=4)
@@ -266,12 +341,16 @@ def _study_cells(study: st.Study, path: Path, toc: list[tuple[int, str, str]],
                     lines.append(line)
             cells.append(nbformat.v4.new_markdown_cell("\n".join(lines)))
         elif cell.cell_type == "code" and not tags & {"parameters", "injected-parameters"}:
-            outputs = [o for o in cell.outputs
-                       if not (o.output_type == "stream" and o.get("name") == "stderr")]
+            outputs = [
+                o
+                for o in cell.outputs
+                if not (o.output_type == "stream" and o.get("name") == "stderr")
+            ]
             for o in outputs:  # alt text for the figures: the section they illustrate
                 if "image/png" in o.get("data", {}):
                     o.setdefault("metadata", {}).setdefault("image/png", {})["alt"] = (
-                        f"figure: {section} ({study.title})")
+                        f"figure: {section} ({study.title})"
+                    )
             if outputs:
                 new = nbformat.v4.new_code_cell("")
                 new.outputs = outputs
@@ -279,9 +358,15 @@ def _study_cells(study: st.Study, path: Path, toc: list[tuple[int, str, str]],
     return cells
 
 
-def build_report(results_dir: str | Path, out: str | Path, names: Iterable[str] = (),
-                 params: dict[str, Any] | None = None, force: bool = False,
-                 rerun: bool = False, timeout: int = 600) -> Path:
+def build_report(
+    results_dir: str | Path,
+    out: str | Path,
+    names: Iterable[str] = (),
+    params: dict[str, Any] | None = None,
+    force: bool = False,
+    rerun: bool = False,
+    timeout: int = 600,
+) -> Path:
     """Write the report of ``results_dir`` to ``out`` (module doc); returns ``out``.
 
     ``names``: the studies to include (default: every study the results can feed; the others
@@ -299,9 +384,11 @@ def build_report(results_dir: str | Path, out: str | Path, names: Iterable[str] 
     per_study = _study_params(chosen, params)
     found = gr.discover(results_dir)
     if not found.runs and not found.measurements:
-        raise gr.ResultsError(f"nothing to report under {found.root}: no `gradvar train` runs "
-                              "(config.json + metrics.parquet) and no `gradvar measure` outputs "
-                              "(verdict.json + summary.parquet)")
+        raise gr.ResultsError(
+            f"nothing to report under {found.root}: no `gradvar train` runs "
+            "(config.json + metrics.parquet) and no `gradvar measure` outputs "
+            "(verdict.json + summary.parquet)"
+        )
     found = found.select(params.get("envs", ""), params.get("agents", ""))
     used, skipped = [], {}
     for study in chosen:
@@ -311,19 +398,25 @@ def build_report(results_dir: str | Path, out: str | Path, names: Iterable[str] 
                 raise gr.ResultsError(f"study {study.name}: {reason}")
             skipped[study.name] = reason
             continue
-        used.append((study, _executed(study, results_dir, per_study[study.name], force, rerun,
-                                      timeout)))
+        used.append(
+            (study, _executed(study, results_dir, per_study[study.name], force, rerun, timeout))
+        )
     if not used:
-        raise gr.ResultsError("no study can run on these results: " + "; ".join(
-            f"{k}: {v}" for k, v in skipped.items()))
+        raise gr.ResultsError(
+            "no study can run on these results: "
+            + "; ".join(f"{k}: {v}" for k, v in skipped.items())
+        )
 
     toc: list[tuple[int, str, str]] = []
     taken: set[str] = set()
     body = [c for study, path in used for c in _study_cells(study, path, toc, taken)]
     header = nbformat.v4.new_code_cell("")
-    header.outputs = [nbformat.v4.new_output(
-        "display_data", data={"text/html": _header(found, used, skipped,
-                                                   [(1, "Verdict", "verdict")] + toc)})]
+    header.outputs = [
+        nbformat.v4.new_output(
+            "display_data",
+            data={"text/html": _header(found, used, skipped, [(1, "Verdict", "verdict")] + toc)},
+        )
+    ]
     book = nbformat.v4.new_notebook(cells=[header, *body])
     page = _export(book, f"gradvar report: {found.root.name}")
     atomic_write_text(out, page)
@@ -347,8 +440,9 @@ def compact_png(data: bytes, max_width: int = MAX_IMAGE_WIDTH) -> bytes:
 
     image = Image.open(io.BytesIO(data)).convert("RGB")
     if image.width > max_width:
-        image = image.resize((max_width, round(image.height * max_width / image.width)),
-                             Image.Resampling.LANCZOS)
+        image = image.resize(
+            (max_width, round(image.height * max_width / image.width)), Image.Resampling.LANCZOS
+        )
     out = io.BytesIO()
     image.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(out, "PNG", optimize=True)
     return out.getvalue() if out.tell() < len(data) else data
@@ -356,9 +450,11 @@ def compact_png(data: bytes, max_width: int = MAX_IMAGE_WIDTH) -> bytes:
 
 def compact_images(page: str) -> str:
     """``page`` with every inline PNG passed through :func:`compact_png`."""
+
     def shrink(match: re.Match) -> str:
         png = compact_png(base64.b64decode(match.group(1)))
         return "data:image/png;base64," + base64.b64encode(png).decode()
+
     return _PNG.sub(shrink, page)
 
 
@@ -381,11 +477,16 @@ def refresh_file(path: str | Path) -> Path:
 def _export(book: nbformat.NotebookNode, title: str) -> str:
     from nbconvert import HTMLExporter
 
-    exporter = HTMLExporter(template_name=TEMPLATE, extra_template_basedirs=[str(TEMPLATES)],
-                            exclude_input=True, exclude_input_prompt=True,
-                            exclude_output_prompt=True)
+    exporter = HTMLExporter(
+        template_name=TEMPLATE,
+        extra_template_basedirs=[str(TEMPLATES)],
+        exclude_input=True,
+        exclude_input_prompt=True,
+        exclude_output_prompt=True,
+    )
     page, _ = exporter.from_notebook_node(
-        book, resources={"gradvar_css": CSS, "metadata": {"name": title}})
+        book, resources={"gradvar_css": CSS, "metadata": {"name": title}}
+    )
     found = _FETCH.search(page)
     if found:  # the template must not let anything through that a browser would fetch
         raise RuntimeError(f"the report would fetch {found.group(0)!r}: fix the template")

@@ -1,4 +1,5 @@
-"""The study figures (matplotlib + seaborn), drawn from the tidy tables of :mod:`gradvar.report.results`.
+"""The study figures (matplotlib + seaborn), drawn from the tidy tables of
+:mod:`gradvar.report.results`.
 
 Every function returns one :class:`matplotlib.figure.Figure` with labelled axes and units; the
 style (:func:`setup`) uses a white grid, large fonts and colour-blind-safe colours with line
@@ -9,7 +10,7 @@ styles that stay distinct in greyscale print. HOPG (history critic) is always bl
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -20,17 +21,31 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, LogFormatter, NullFormatter, ScalarFormatter
 
 # seaborn's "colorblind" palette
-_BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _GREY = ("#0173b2", "#de8f05", "#029e73", "#d55e00",
-                                                "#cc78bc", "#949494")
+_BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _GREY = (
+    "#0173b2",
+    "#de8f05",
+    "#029e73",
+    "#d55e00",
+    "#cc78bc",
+    "#949494",
+)
 #: estimator -> (colour, line style, marker)
 ESTIMATOR_STYLE = {
-    "mc": (_GREY, "-", "o"), "hopg": (_BLUE, "-", "s"), "shpg": (_ORANGE, "-", "^"),
-    "hopg-oracle": (_BLUE, "--", "s"), "shpg-oracle": (_ORANGE, "--", "^"),
+    "mc": (_GREY, "-", "o"),
+    "hopg": (_BLUE, "-", "s"),
+    "shpg": (_ORANGE, "-", "^"),
+    "hopg-oracle": (_BLUE, "--", "s"),
+    "shpg-oracle": (_ORANGE, "--", "^"),
     "state": (_PURPLE, ":", "D"),
 }
 #: agent -> colour: the state-history critic agents orange, the history critic agents blue.
-AGENT_COLOURS = {"asym-ac": _ORANGE, "asym-ac-ais": _RED, "sym-ac": _BLUE, "sym-ac-ais": _GREEN,
-                 "state-ac": _PURPLE}
+AGENT_COLOURS = {
+    "asym-ac": _ORANGE,
+    "asym-ac-ais": _RED,
+    "sym-ac": _BLUE,
+    "sym-ac-ais": _GREEN,
+    "state-ac": _PURPLE,
+}
 AGENT_ORDER = ("asym-ac", "asym-ac-ais", "sym-ac", "sym-ac-ais", "state-ac")
 CRITIC_COLOURS = {"V(h)": _BLUE, "V(h,s)": _ORANGE, "V(s)": _PURPLE}
 
@@ -38,9 +53,17 @@ CRITIC_COLOURS = {"V(h)": _BLUE, "V(h,s)": _ORANGE, "V(s)": _PURPLE}
 def setup() -> None:
     """The shared style: readable on screen and in print."""
     sns.set_theme(style="whitegrid", context="notebook", font_scale=1.0)
-    plt.rcParams.update({"figure.dpi": 100, "savefig.dpi": 150, "axes.titlesize": 11,
-                         "axes.labelsize": 10, "legend.fontsize": 9, "lines.linewidth": 1.8,
-                         "figure.autolayout": False})
+    plt.rcParams.update(
+        {
+            "figure.dpi": 100,
+            "savefig.dpi": 150,
+            "axes.titlesize": 11,
+            "axes.labelsize": 10,
+            "legend.fontsize": 9,
+            "lines.linewidth": 1.8,
+            "figure.autolayout": False,
+        }
+    )
 
 
 def _agent_of(variant: str) -> str:
@@ -65,12 +88,10 @@ def _variant_colours(variants: list[str]) -> dict[str, str]:
     return out
 
 
-def _grid(n: int, ncols: int, width: float = 4.6, height: float = 3.4
-          ) -> tuple[Figure, np.ndarray]:
+def _grid(n: int, ncols: int, width: float = 4.6, height: float = 3.4) -> tuple[Figure, np.ndarray]:
     ncols = max(1, min(n, ncols))
     nrows = max(1, math.ceil(n / ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows),
-                             squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows), squeeze=False)
     for ax in axes.flat[n:]:
         ax.set_visible(False)
     return fig, axes
@@ -109,10 +130,25 @@ def _batch_axis(ax, sizes) -> None:
 
 def _estimator_legend(fig: Figure, estimators: list[str]) -> None:
     """One legend under the figure showing each estimator's colour, line style and marker."""
-    handles = [Line2D([], [], color=ESTIMATOR_STYLE[e][0], linestyle=ESTIMATOR_STYLE[e][1],
-                      marker=ESTIMATOR_STYLE[e][2], label=e) for e in estimators]
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False,
-               bbox_to_anchor=(0.5, 0.0), handlelength=3)
+    handles = [
+        Line2D(
+            [],
+            [],
+            color=ESTIMATOR_STYLE[e][0],
+            linestyle=ESTIMATOR_STYLE[e][1],
+            marker=ESTIMATOR_STYLE[e][2],
+            label=e,
+        )
+        for e in estimators
+    ]
+    fig.legend(
+        handles=handles,
+        loc="lower center",
+        ncol=len(handles),
+        frameon=False,
+        bbox_to_anchor=(0.5, 0.0),
+        handlelength=3,
+    )
 
 
 def _finish(fig: Figure, title: str, legend_rows: int = 1) -> Figure:
@@ -121,9 +157,12 @@ def _finish(fig: Figure, title: str, legend_rows: int = 1) -> Figure:
     return fig
 
 
-def learning_curves(curves: pd.DataFrame, band: str = "sd",
-                    optimal: Mapping[str, float | None] | None = None,
-                    ylabel: str = "undiscounted return") -> Figure:
+def learning_curves(
+    curves: pd.DataFrame,
+    band: str = "sd",
+    optimal: Mapping[str, float | None] | None = None,
+    ylabel: str = "undiscounted return",
+) -> Figure:
     """Mean return against env steps per env (one panel each), a band of one sd or the 95% CI
     over seeds, and the env's optimal return as a dashed black line (Sinha & Mahajan, Fig. 2)."""
     envs = sorted(curves["env"].unique())
@@ -134,13 +173,21 @@ def learning_curves(curves: pd.DataFrame, band: str = "sd",
         for variant in _variant_order(rows["variant"]):
             c = rows[rows["variant"] == variant]
             n = int(c["n"].iloc[0])
-            lo, hi = ((c["mean"] - c["sd"], c["mean"] + c["sd"]) if band == "sd"
-                      else (c["ci_lo"], c["ci_hi"]))
-            ax.plot(c["env_steps"], c["mean"], color=colours[variant],
-                    label=f"{variant} ({n} seed{'s' if n != 1 else ''})")
+            lo, hi = (
+                (c["mean"] - c["sd"], c["mean"] + c["sd"])
+                if band == "sd"
+                else (c["ci_lo"], c["ci_hi"])
+            )
+            ax.plot(
+                c["env_steps"],
+                c["mean"],
+                color=colours[variant],
+                label=f"{variant} ({n} seed{'s' if n != 1 else ''})",
+            )
             if n > 1:
-                ax.fill_between(c["env_steps"], lo, hi, color=colours[variant], alpha=0.2,
-                                linewidth=0)
+                ax.fill_between(
+                    c["env_steps"], lo, hi, color=colours[variant], alpha=0.2, linewidth=0
+                )
         best = (optimal or {}).get(env)
         if best is not None:
             ax.axhline(best, color="black", linestyle="--", linewidth=1.2, label="optimal")
@@ -155,8 +202,17 @@ def _errorbar(ax, x, y, lo, hi, estimator: str) -> None:
     y, lo, hi = (np.asarray(v, float) for v in (y, lo, hi))
     err = np.vstack([np.clip(y - lo, 0, None), np.clip(hi - y, 0, None)])
     err = np.where(np.isfinite(err), err, 0.0)
-    ax.errorbar(x, y, yerr=err, color=colour, linestyle=style, marker=marker, markersize=5,
-                capsize=3, label=estimator)
+    ax.errorbar(
+        x,
+        y,
+        yerr=err,
+        color=colour,
+        linestyle=style,
+        marker=marker,
+        markersize=5,
+        capsize=3,
+        label=estimator,
+    )
 
 
 def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
@@ -170,8 +226,14 @@ def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
         for est in [e for e in ESTIMATOR_STYLE if e in set(rows["estimator"])]:
             r = rows[rows["estimator"] == est].sort_values("batch_size")
             m = r["batch_size"].to_numpy()
-            _errorbar(row[0], m, r["per_episode_variance"], r["per_episode_variance_lo"],
-                      r["per_episode_variance_hi"], est)
+            _errorbar(
+                row[0],
+                m,
+                r["per_episode_variance"],
+                r["per_episode_variance_lo"],
+                r["per_episode_variance_hi"],
+                est,
+            )
             _errorbar(row[1], m, r["trace_cov"], r["trace_cov_lo"], r["trace_cov_hi"], est)
             _errorbar(row[2], m, r["cos_ref_mean"], r["cos_ref_lo"], r["cos_ref_hi"], est)
         for ax in row:
@@ -201,15 +263,23 @@ def bias_and_noise(summary: pd.DataFrame, title: str) -> Figure:
         colours = [ESTIMATOR_STYLE[e][0] for e in r.index]
         x = np.arange(len(r))
         ax_b.bar(x, r["bias_rel"], color=colours, edgecolor="black", linewidth=0.6)
-        ax_b.scatter(x, r["bias_rel_se"], color="black", marker="_", s=400, zorder=3,
-                     label="no-bias level (bias_rel_se)")
+        ax_b.scatter(
+            x,
+            r["bias_rel_se"],
+            color="black",
+            marker="_",
+            s=400,
+            zorder=3,
+            label="no-bias level (bias_rel_se)",
+        )
         ax_b.set_ylabel("||E g − g_ref|| / ||g_ref||")
         ax_b.set_title(f"relative bias @ {step:,} steps")
         ax_n.bar(x, r["noise_scale"], color=colours, edgecolor="black", linewidth=0.6)
         ax_n.set_ylabel("B_simple = tr Σ / |G|²  (episodes)")
         ax_n.set_title(f"gradient noise scale @ {step:,} steps")
         if (r["noise_scale"] > 0).all() and r["noise_scale"].max() / max(
-                r["noise_scale"].min(), 1e-300) > 50:
+            r["noise_scale"].min(), 1e-300
+        ) > 50:
             _log(ax_n)
         for ax in (ax_b, ax_n):
             ax.set_xticks(x, r.index, rotation=20)
@@ -235,9 +305,14 @@ def decomposition(decomp: pd.DataFrame, title: str) -> Figure:
     rows = decomp[decomp["term"].isin(list(DECOMPOSITION_TERMS))]
     steps = sorted(rows["checkpoint_steps"].unique())
     fig, axes = _grid(len(steps), 2, width=6.4, height=0.55 * len(DECOMPOSITION_TERMS) + 1.4)
-    colour = {"oracle_variance_gap": _GREY, "state_sampling_term": _GREEN,
-              "shpg_minus_hopg_sq": _GREEN, "cross_term": _PURPLE,
-              "hopg_critic_error": _BLUE, "shpg_critic_error": _ORANGE}
+    colour = {
+        "oracle_variance_gap": _GREY,
+        "state_sampling_term": _GREEN,
+        "shpg_minus_hopg_sq": _GREEN,
+        "cross_term": _PURPLE,
+        "hopg_critic_error": _BLUE,
+        "shpg_critic_error": _ORANGE,
+    }
     for ax, step in zip(axes.flat, steps):
         r = rows[rows["checkpoint_steps"] == step].set_index("term")
         terms = [t for t in DECOMPOSITION_TERMS if t in r.index][::-1]
@@ -246,8 +321,15 @@ def decomposition(decomp: pd.DataFrame, title: str) -> Figure:
         v, lo, hi = (r[c].to_numpy(float) for c in ("value", "lo", "hi"))
         err = np.vstack([np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)])
         err = np.where(np.isfinite(err), err, 0.0)
-        ax.barh(y, v, xerr=err, color=[colour[t] for t in terms], edgecolor="black",
-                linewidth=0.6, capsize=3)
+        ax.barh(
+            y,
+            v,
+            xerr=err,
+            color=[colour[t] for t in terms],
+            edgecolor="black",
+            linewidth=0.6,
+            capsize=3,
+        )
         ax.axvline(0, color="black", linewidth=0.8)
         ax.set_yticks(y, [DECOMPOSITION_TERMS[t] for t in terms])
         ax.set_xlabel("squared gradient norm per unit")
@@ -264,8 +346,10 @@ def training_gradients(gradients: pd.DataFrame) -> Figure:
     for row, (env, variant) in zip(axes, groups):
         g = gradients[(gradients["env"] == env) & (gradients["variant"] == variant)]
         ref = g[g["cos_hopg_ref"].notna()]
-        for col, colour, label in (("cos_hopg_ref", _BLUE, "HOPG"),
-                                   ("cos_shpg_ref", _ORANGE, "SHPG")):
+        for col, colour, label in (
+            ("cos_hopg_ref", _BLUE, "HOPG"),
+            ("cos_shpg_ref", _ORANGE, "SHPG"),
+        ):
             _mean_sd(row[0], ref, col, colour, label)
         _mean_sd(row[1], g, "cos_hopg_shpg", _GREEN, "cos(g_HOPG, g_SHPG)")
         ratio = g.assign(norm_ratio=g["shpg_norm"] / g["hopg_norm"])
@@ -287,12 +371,21 @@ def _mean_sd(ax, frame: pd.DataFrame, col: str, colour: str, label: str) -> None
     """Mean ± sd over runs at each logged update (runs log the same update indices)."""
     if frame.empty:
         return
-    stats = frame.groupby("update").agg(x=("env_steps", "mean"), m=(col, "mean"),
-                                        s=(col, "std")).sort_values("x")
+    stats = (
+        frame.groupby("update")
+        .agg(x=("env_steps", "mean"), m=(col, "mean"), s=(col, "std"))
+        .sort_values("x")
+    )
     ax.plot(stats["x"], stats["m"], color=colour, label=label)
     if stats["s"].notna().any():
-        ax.fill_between(stats["x"], stats["m"] - stats["s"].fillna(0),
-                        stats["m"] + stats["s"].fillna(0), color=colour, alpha=0.2, linewidth=0)
+        ax.fill_between(
+            stats["x"],
+            stats["m"] - stats["s"].fillna(0),
+            stats["m"] + stats["s"].fillna(0),
+            color=colour,
+            alpha=0.2,
+            linewidth=0,
+        )
 
 
 def critic_errors(errors: pd.DataFrame) -> Figure:
@@ -302,21 +395,34 @@ def critic_errors(errors: pd.DataFrame) -> Figure:
     groups = sorted(errors.groupby(["env", "agent", "critics"]).groups)
     fig, axes = _grid(len(groups), 3)
     for ax, (env, agent, critics) in zip(axes.flat, groups):
-        g = errors[(errors["env"] == env) & (errors["agent"] == agent)
-                   & (errors["critics"] == critics)]
+        g = errors[
+            (errors["env"] == env) & (errors["agent"] == agent) & (errors["critics"] == critics)
+        ]
         for critic in ("V(h)", "V(h,s)"):
             c = g[g["critic"] == critic]
             if c.empty:
                 continue
-            s = c.groupby("checkpoint_steps").agg(m=("mse", "mean"), lo=("lo", "min"),
-                                                  hi=("hi", "max"), n=("seed", "nunique"))
-            ax.plot(s.index, s["m"], color=CRITIC_COLOURS[critic], marker="o",
-                    linestyle="-" if critic == "V(h)" else "--",
-                    label=f"{critic} ({int(s['n'].max())} seed(s))")
-            ax.fill_between(s.index, s["lo"], s["hi"], color=CRITIC_COLOURS[critic], alpha=0.2,
-                            linewidth=0)
-        _panel(ax, "checkpoint (env steps)", "E[(V − V_oracle)²]  (return²)",
-               f"{env} {agent}, {critics} critics", log_y=bool((g["mse"] > 0).all()))
+            s = c.groupby("checkpoint_steps").agg(
+                m=("mse", "mean"), lo=("lo", "min"), hi=("hi", "max"), n=("seed", "nunique")
+            )
+            ax.plot(
+                s.index,
+                s["m"],
+                color=CRITIC_COLOURS[critic],
+                marker="o",
+                linestyle="-" if critic == "V(h)" else "--",
+                label=f"{critic} ({int(s['n'].max())} seed(s))",
+            )
+            ax.fill_between(
+                s.index, s["lo"], s["hi"], color=CRITIC_COLOURS[critic], alpha=0.2, linewidth=0
+            )
+        _panel(
+            ax,
+            "checkpoint (env steps)",
+            "E[(V − V_oracle)²]  (return²)",
+            f"{env} {agent}, {critics} critics",
+            log_y=bool((g["mse"] > 0).all()),
+        )
     return _finish(fig, "Critic error against the oracle values", legend_rows=0)
 
 
@@ -329,8 +435,18 @@ def critic_losses(curves: pd.DataFrame) -> Figure:
     for ax, (env, variant) in zip(axes.flat, groups):
         g = curves[(curves["env"] == env) & (curves["variant"] == variant)]
         for (critic, role), c in g.groupby(["critic", "role"]):
-            ax.plot(c["env_steps"], c["mean"], color=CRITIC_COLOURS.get(critic, "black"),
-                    linestyle="-" if role == "agent" else "--", label=f"{critic} ({role})")
-        _panel(ax, "env steps", "TD loss  (sum over an episode)", f"{env} {variant}",
-               log_y=bool((g["mean"] > 0).all()))
+            ax.plot(
+                c["env_steps"],
+                c["mean"],
+                color=CRITIC_COLOURS.get(critic, "black"),
+                linestyle="-" if role == "agent" else "--",
+                label=f"{critic} ({role})",
+            )
+        _panel(
+            ax,
+            "env steps",
+            "TD loss  (sum over an episode)",
+            f"{env} {variant}",
+            log_y=bool((g["mean"] > 0).all()),
+        )
     return _finish(fig, "Critic training losses (TD targets, not oracle errors)", legend_rows=0)

@@ -21,9 +21,10 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -32,15 +33,25 @@ import pandas as pd
 from envs.errors import GradvarError
 from gradvar.choices import split_list
 from gradvar.measure.stats import log_t_interval, t_half_width
-from gradvar.sweep import env_label, load_dataset
 from gradvar.measure.training_log import FILE_NAME as GRADIENTS_FILE
 from gradvar.measure.verdict import conclusions
+from gradvar.sweep import env_label, load_dataset
 
 #: Config fields that do not change what a run learns: never part of a variant label.
-_NOT_VARIANT = {"seed", "threads", "tensorboard", "package_version", "source_commit",
-                "checkpoint_every",
-                "milestones", "eval_every", "eval_episodes", "log_gradients",
-                "log_gradients_ref_every", "log_gradients_ref_episodes"}
+_NOT_VARIANT = {
+    "seed",
+    "threads",
+    "tensorboard",
+    "package_version",
+    "source_commit",
+    "checkpoint_every",
+    "milestones",
+    "eval_every",
+    "eval_episodes",
+    "log_gradients",
+    "log_gradients_ref_every",
+    "log_gradients_ref_episodes",
+}
 #: Folders never searched for results: bulky ones that hold none.
 _SKIP_DIRS = {"checkpoints", "tb", "__pycache__"}
 _DATASET = "dataset"
@@ -119,50 +130,65 @@ class Results:
         if not self.runs and not self.measurements:
             return "nothing"
         parts = [f"{len(self.runs)} run(s)", f"{len(self.measurements)} measurement(s)"]
-        return (", ".join(parts) + f" of env(s) {', '.join(self.envs)} and agent(s) "
-                f"{', '.join(self.agents)}")
+        return (
+            ", ".join(parts) + f" of env(s) {', '.join(self.envs)} and agent(s) "
+            f"{', '.join(self.agents)}"
+        )
 
-    def select(self, envs: str | Iterable[str] | None = None,
-               agents: str | Iterable[str] | None = None) -> "Results":
+    def select(
+        self, envs: str | Iterable[str] | None = None, agents: str | Iterable[str] | None = None
+    ) -> Results:
         """The runs and measurements of the given envs and agents ("" or None: all).
 
         Raises :class:`ResultsError` when an asked-for env or agent has nothing here, naming
         what does exist.
         """
         want_envs, want_agents = split_list(envs), split_list(agents)
-        for kind, wanted, have in (("env", want_envs, self.envs),
-                                   ("agent", want_agents, self.agents)):
+        for kind, wanted, have in (
+            ("env", want_envs, self.envs),
+            ("agent", want_agents, self.agents),
+        ):
             missing = [w for w in wanted if w not in have]
             if missing:
                 raise ResultsError(
                     f"no results for {kind}(s) {', '.join(missing)} under {self.root}; it holds "
-                    f"{self.describe()}")
+                    f"{self.describe()}"
+                )
 
         def keep(env: str, agent: str) -> bool:
-            return ((not want_envs or env in want_envs)
-                    and (not want_agents or agent in want_agents))
+            return (not want_envs or env in want_envs) and (not want_agents or agent in want_agents)
 
         def rows(frame: pd.DataFrame | None) -> pd.DataFrame | None:
             if frame is None:
                 return None
             return frame[[keep(e, a) for e, a in zip(frame["env"], frame["agent"])]]
 
-        return replace(self, runs=[r for r in self.runs if keep(r.env, r.agent)],
-                       measurements=[m for m in self.measurements if keep(m.env, m.agent)],
-                       dataset_metrics=rows(self.dataset_metrics),
-                       dataset_measure=rows(self.dataset_measure))
+        return replace(
+            self,
+            runs=[r for r in self.runs if keep(r.env, r.agent)],
+            measurements=[m for m in self.measurements if keep(m.env, m.agent)],
+            dataset_metrics=rows(self.dataset_metrics),
+            dataset_measure=rows(self.dataset_measure),
+        )
 
     # --- tidy tables ----------------------------------------------------------------------------
 
     def variants(self) -> dict[Path, str]:
         """Run path -> variant label (module doc)."""
         labels = differing_fields([(r.env, r.agent, r.config) for r in self.runs])
-        return {r.path: f"{r.agent} ({extra})" if extra else r.agent
-                for r, extra in zip(self.runs, labels)}
+        return {
+            r.path: f"{r.agent} ({extra})" if extra else r.agent
+            for r, extra in zip(self.runs, labels)
+        }
 
     def _run_columns(self, run: Run, variants: dict[Path, str]) -> dict[str, Any]:
-        return {"env": run.env, "agent": run.agent, "seed": run.seed,
-                "variant": variants[run.path], "run": self.relative(run.path)}
+        return {
+            "env": run.env,
+            "agent": run.agent,
+            "seed": run.seed,
+            "variant": variants[run.path],
+            "run": self.relative(run.path),
+        }
 
     def relative(self, path: Path) -> str:
         """``path`` relative to the results folder (as it is when outside it; the folder
@@ -189,15 +215,20 @@ class Results:
             ds["run"] = "dataset:" + ds["job_id"].astype(str)
             frames.append(ds)
         if not frames:
-            raise ResultsError(f"no training runs (config.json + metrics.parquet) under "
-                               f"{self.root}; it holds {self.describe()}")
+            raise ResultsError(
+                f"no training runs (config.json + metrics.parquet) under "
+                f"{self.root}; it holds {self.describe()}"
+            )
         return pd.concat(frames, ignore_index=True)
 
     def gradients(self) -> pd.DataFrame:
         """The ``gradients.parquet`` rows of every run that logged gradients (may be empty)."""
         variants = self.variants()
-        frames = [pd.read_parquet(r.path / GRADIENTS_FILE).assign(**self._run_columns(r, variants))
-                  for r in self.runs if r.job_id is None and (r.path / GRADIENTS_FILE).exists()]
+        frames = [
+            pd.read_parquet(r.path / GRADIENTS_FILE).assign(**self._run_columns(r, variants))
+            for r in self.runs
+            if r.job_id is None and (r.path / GRADIENTS_FILE).exists()
+        ]
         return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
     def _measure_frame(self, name: str) -> pd.DataFrame:
@@ -206,9 +237,15 @@ class Results:
             if m.job_id is not None or not (m.path / f"{name}.parquet").exists():
                 continue
             frame = pd.read_parquet(m.path / f"{name}.parquet")
-            frames.append(frame.assign(env=m.env, agent=m.agent, seed=m.seed,
-                                       measurement=self.relative(m.path),
-                                       critics=m.config.get("measure", {}).get("critics")))
+            frames.append(
+                frame.assign(
+                    env=m.env,
+                    agent=m.agent,
+                    seed=m.seed,
+                    measurement=self.relative(m.path),
+                    critics=m.config.get("measure", {}).get("critics"),
+                )
+            )
         return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
     def summary(self) -> pd.DataFrame:
@@ -216,7 +253,8 @@ class Results:
         frame = self._measure_frame("summary")
         if self.dataset_measure is not None and len(self.dataset_measure):
             ds = self.dataset_measure.assign(
-                measurement="dataset:" + self.dataset_measure["job_id"].astype(str))
+                measurement="dataset:" + self.dataset_measure["job_id"].astype(str)
+            )
             frame = pd.concat([frame, ds], ignore_index=True)
         return frame
 
@@ -224,26 +262,34 @@ class Results:
         """Every measurement's ``decomposition.parquet`` rows."""
         return self._measure_frame("decomposition")
 
-    def measured(self, checkpoints: str | Iterable[str] = "", estimators: str | Iterable[str] = ""
-                 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    def measured(
+        self, checkpoints: str | Iterable[str] = "", estimators: str | Iterable[str] = ""
+    ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
         """(summary, decomposition, verdicts) restricted to the given checkpoint env steps and
         estimators ("": all); one that was not measured raises :class:`ResultsError`."""
         summary, decomposition, verdicts = self.summary(), self.decomposition(), self.verdicts()
         try:
             steps = [int(s) for s in split_list(checkpoints)]
         except ValueError:
-            raise ResultsError(f"checkpoints must be env steps, comma-separated, got "
-                               f"{checkpoints!r}") from None
+            raise ResultsError(
+                f"checkpoints must be env steps, comma-separated, got {checkpoints!r}"
+            ) from None
         names = list(split_list(estimators))
         if (steps or names) and summary.empty:
-            raise ResultsError(f"no measurements under {self.root} to select checkpoints or "
-                               f"estimators from; it holds {self.describe()}")
-        for col, wanted, what in (("checkpoint_steps", steps, "checkpoint(s) at env steps"),
-                                  ("estimator", names, "estimator(s)")):
+            raise ResultsError(
+                f"no measurements under {self.root} to select checkpoints or "
+                f"estimators from; it holds {self.describe()}"
+            )
+        for col, wanted, what in (
+            ("checkpoint_steps", steps, "checkpoint(s) at env steps"),
+            ("estimator", names, "estimator(s)"),
+        ):
             missing = sorted(set(wanted) - set(summary[col])) if wanted else []
             if missing:
-                raise ResultsError(f"no measured {what} {', '.join(map(str, missing))}; "
-                                   f"measured: {', '.join(map(str, sorted(set(summary[col]))))}")
+                raise ResultsError(
+                    f"no measured {what} {', '.join(map(str, missing))}; "
+                    f"measured: {', '.join(map(str, sorted(set(summary[col]))))}"
+                )
         if steps:
             summary = summary[summary["checkpoint_steps"].isin(steps)]
             decomposition = decomposition[decomposition["checkpoint_steps"].isin(steps)]
@@ -263,19 +309,24 @@ class Results:
             settings = m.config.get("measure", {})
             run_config = (m.config.get("runs") or [{}])[0]
             for c in m.verdict.get("checkpoints", []):
-                row = {"env": m.env, "agent": m.agent, "seed": m.seed,
-                       "measurement": self.relative(m.path),
-                       "critics": settings.get("critics"),
-                       "setting": setting_label(settings, run_config),
-                       "checkpoint_steps": c["checkpoint_steps"],
-                       "budget_steps": budget or None,
-                       "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
-                       "policy_return": c.get("bank_return_mean", math.nan),
-                       "ref_split_half_cos": c.get("ref_split_half_cos")}
+                row = {
+                    "env": m.env,
+                    "agent": m.agent,
+                    "seed": m.seed,
+                    "measurement": self.relative(m.path),
+                    "critics": settings.get("critics"),
+                    "setting": setting_label(settings, run_config),
+                    "checkpoint_steps": c["checkpoint_steps"],
+                    "budget_steps": budget or None,
+                    "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
+                    "policy_return": c.get("bank_return_mean", math.nan),
+                    "ref_split_half_cos": c.get("ref_split_half_cos"),
+                }
                 for which in ("learned", "oracle"):
                     v = c.get(which) or {}
-                    row[f"{which}_variance_ratio"] = v.get("variance_ratio_shpg_over_hopg",
-                                                           math.nan)
+                    row[f"{which}_variance_ratio"] = v.get(
+                        "variance_ratio_shpg_over_hopg", math.nan
+                    )
                     row[f"{which}_variance_ratio_lo"] = v.get("variance_ratio_lo", math.nan)
                     row[f"{which}_variance_ratio_hi"] = v.get("variance_ratio_hi", math.nan)
                     row[f"{which}_lower_variance"] = v.get("lower_variance")
@@ -283,20 +334,24 @@ class Results:
                     row[f"{which}_higher_cosine"] = v.get("higher_cosine")
                 # from the comparisons, not the stored flags and text: verdicts written by
                 # earlier versions read with today's rules
-                row.update(conclusions(c.get("learned"), c.get("oracle"), c,
-                                       settings.get("unit", "episodes")))
+                row.update(
+                    conclusions(
+                        c.get("learned"), c.get("oracle"), c, settings.get("unit", "episodes")
+                    )
+                )
                 rows.append(row)
                 run_configs.append(run_config)
         frame = pd.DataFrame(rows)
         if rows:  # the budget is pooled on by itself (budget_steps)
             frame["training"] = differing_fields(
-                [(r["env"], r["agent"], cfg) for r, cfg in zip(rows, run_configs)],
-                ignore={"steps"})
+                [(r["env"], r["agent"], cfg) for r, cfg in zip(rows, run_configs)], ignore={"steps"}
+            )
         return frame
 
 
-def differing_fields(runs: list[tuple[str, str, dict[str, Any]]],
-                      ignore: set[str] | frozenset[str] = frozenset()) -> list[str]:
+def differing_fields(
+    runs: list[tuple[str, str, dict[str, Any]]], ignore: set[str] | frozenset[str] = frozenset()
+) -> list[str]:
     """For each (env, agent, run config): "key=value, ..." of the config fields in which the
     runs of its env and agent differ ("" where none do), leaving out ``_NOT_VARIANT`` and
     ``ignore``."""
@@ -306,10 +361,13 @@ def differing_fields(runs: list[tuple[str, str, dict[str, Any]]],
     differ = {}
     for key, cfgs in groups.items():
         names = sorted({k for c in cfgs for k in c} - _NOT_VARIANT - {"env", "agent"} - ignore)
-        differ[key] = [k for k in names
-                       if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
-    return [", ".join(f"{k}={_short(cfg.get(k))}" for k in differ[(env, agent)])
-            for env, agent, cfg in runs]
+        differ[key] = [
+            k for k in names if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1
+        ]
+    return [
+        ", ".join(f"{k}={_short(cfg.get(k))}" for k in differ[(env, agent)])
+        for env, agent, cfg in runs
+    ]
 
 
 def setting_label(measure: dict[str, Any], run: dict[str, Any] | None = None) -> str:
@@ -322,13 +380,17 @@ def setting_label(measure: dict[str, Any], run: dict[str, Any] | None = None) ->
         q += f" {run.get('td_lambda', '?')}"
     elif q == "td-n":
         q += f" {run.get('td_n', '?')}"
-    label = (f"{measure.get('unit', 'episodes')}, form {measure.get('form', 'q')}, Q {q}, "
-             f"{measure.get('oracle_rollouts', '?')} oracle rollouts")
+    label = (
+        f"{measure.get('unit', 'episodes')}, form {measure.get('form', 'q')}, Q {q}, "
+        f"{measure.get('oracle_rollouts', '?')} oracle rollouts"
+    )
     fit = measure.get("fit")
     if measure.get("critics") == "fitted" and isinstance(fit, dict):
         # the critics' fitting budget changes how well they learn, so what the ratio estimates
-        label += (f", critics fitted {fit.get('updates')} x {fit.get('episodes_per_update')} "
-                  f"episodes, lr {fit.get('lr')}")
+        label += (
+            f", critics fitted {fit.get('updates')} x {fit.get('episodes_per_update')} "
+            f"episodes, lr {fit.get('lr')}"
+        )
     return label
 
 
@@ -357,8 +419,11 @@ def _walk(root: Path) -> tuple[list[Run], list[Measurement]]:
     runs, measurements = [], []
     for here, dirs, files in os.walk(root):
         top = Path(here) == root
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _SKIP_DIRS
-                         and not (top and d in _SKIP_AT_ROOT))
+        dirs[:] = sorted(
+            d
+            for d in dirs
+            if not d.startswith(".") and d not in _SKIP_DIRS and not (top and d in _SKIP_AT_ROOT)
+        )
         if "config.json" not in files:
             continue
         path = Path(here)
@@ -366,8 +431,16 @@ def _walk(root: Path) -> tuple[list[Run], list[Measurement]]:
         if config is None:
             continue
         if "metrics.parquet" in files and "env" in config and "agent" in config:
-            runs.append(Run(path, env_label(config["env"]), str(config["agent"]),
-                            int(config.get("seed", 0)), config, (path / "DONE").exists()))
+            runs.append(
+                Run(
+                    path,
+                    env_label(config["env"]),
+                    str(config["agent"]),
+                    int(config.get("seed", 0)),
+                    config,
+                    (path / "DONE").exists(),
+                )
+            )
         if "summary.parquet" in files and "verdict.json" in files:
             who = _measured_run(config)
             verdict = _read_json(path / "verdict.json")
@@ -398,22 +471,41 @@ def discover(root: str | os.PathLike) -> Results:
     measure = _dataset(root, "measure", {m.key for m in measurements})
     if metrics is not None:
         for (env, agent, seed, job), _ in metrics.groupby(["env", "agent", "seed", "job_id"]):
-            runs.append(Run(root / _DATASET / "metrics" / f"env={env}" / f"agent={agent}"
-                            / f"seed={seed}", env, agent, int(seed), {}, True, str(job)))
+            runs.append(
+                Run(
+                    root / _DATASET / "metrics" / f"env={env}" / f"agent={agent}" / f"seed={seed}",
+                    env,
+                    agent,
+                    int(seed),
+                    {},
+                    True,
+                    str(job),
+                )
+            )
     if measure is not None:
         for (env, agent, seed, job), _ in measure.groupby(["env", "agent", "seed", "job_id"]):
-            measurements.append(Measurement(root / _DATASET / "measure" / f"env={env}"
-                                            / f"agent={agent}" / f"seed={seed}", env, agent,
-                                            int(seed), {}, {}, str(job)))
+            measurements.append(
+                Measurement(
+                    root / _DATASET / "measure" / f"env={env}" / f"agent={agent}" / f"seed={seed}",
+                    env,
+                    agent,
+                    int(seed),
+                    {},
+                    {},
+                    str(job),
+                )
+            )
     return Results(root, runs, measurements, metrics, measure)
 
 
-# --- derived tables (pure functions of the loaded rows) --------------------------------------------
+# --- derived tables (pure functions of the loaded rows) -----------------------------------------
 
 #: Learning-curve sources: (metrics kind, column).
-CURVE_SOURCES = {"train": ("train", "return_mean"),
-                 "eval_greedy": ("eval", "eval_return_greedy"),
-                 "eval_sampled": ("eval", "eval_return_sampled")}
+CURVE_SOURCES = {
+    "train": ("train", "return_mean"),
+    "eval_greedy": ("eval", "eval_return_greedy"),
+    "eval_sampled": ("eval", "eval_return_sampled"),
+}
 BANDS = ("sd", "ci95")
 
 
@@ -427,8 +519,9 @@ def window_mean(x: np.ndarray, y: np.ndarray, width: float) -> np.ndarray:
     return (csum[end] - csum[start]) / (end - start)
 
 
-def seed_curves(rows: pd.DataFrame, value: str, by: list[str], points: int = 200,
-                smooth: float = 0.02) -> pd.DataFrame:
+def seed_curves(
+    rows: pd.DataFrame, value: str, by: list[str], points: int = 200, smooth: float = 0.02
+) -> pd.DataFrame:
     """Mean, sd and 95% t-interval over runs of ``value`` against env steps, per ``by`` group.
 
     Each run's series is smoothed by a trailing window of ``smooth`` x the group's longest run in
@@ -444,22 +537,41 @@ def seed_curves(rows: pd.DataFrame, value: str, by: list[str], points: int = 200
         hi = min(float(g["env_steps"].iloc[-1]) for g in runs)
         width = smooth * max(float(g["env_steps"].iloc[-1]) for g in runs)
         grid = np.linspace(lo, hi, points) if hi > lo else np.array([hi])
-        ys = np.stack([np.interp(grid, g["env_steps"].to_numpy(float),
-                                 window_mean(g["env_steps"].to_numpy(float),
-                                              g[value].to_numpy(float), width)) for g in runs])
+        ys = np.stack(
+            [
+                np.interp(
+                    grid,
+                    g["env_steps"].to_numpy(float),
+                    window_mean(g["env_steps"].to_numpy(float), g[value].to_numpy(float), width),
+                )
+                for g in runs
+            ]
+        )
         n = len(runs)
         mean = ys.mean(0)
         sd = ys.std(0, ddof=1) if n > 1 else np.zeros_like(mean)
         half = t_half_width(ys)
         labels = dict(zip(by, key if isinstance(key, tuple) else (key,)))
-        out.append(pd.DataFrame({**labels, "env_steps": grid, "mean": mean, "sd": sd, "n": n,
-                                 "ci_lo": mean - half, "ci_hi": mean + half}))
+        out.append(
+            pd.DataFrame(
+                {
+                    **labels,
+                    "env_steps": grid,
+                    "mean": mean,
+                    "sd": sd,
+                    "n": n,
+                    "ci_lo": mean - half,
+                    "ci_hi": mean + half,
+                }
+            )
+        )
     cols = [*by, "env_steps", "mean", "sd", "n", "ci_lo", "ci_hi"]
     return pd.concat(out, ignore_index=True) if out else pd.DataFrame(columns=cols)
 
 
-def learning_curves(metrics: pd.DataFrame, source: str = "train", points: int = 200,
-                    smooth: float = 0.02) -> pd.DataFrame:
+def learning_curves(
+    metrics: pd.DataFrame, source: str = "train", points: int = 200, smooth: float = 0.02
+) -> pd.DataFrame:
     """The undiscounted return over seeds per env and variant (:func:`seed_curves`).
 
     ``source``: ``train`` (the mean return of each update's episodes), ``eval_greedy`` or
@@ -488,12 +600,21 @@ def final_returns(metrics: pd.DataFrame, last: float = 0.1) -> pd.DataFrame:
         train = g[g["kind"] == "train"].sort_values("env_steps", kind="stable")
         end = float(g["env_steps"].max())
         tail = train[train["env_steps"] >= (1 - last) * end]
-        per_run.append({
-            "env": env, "variant": variant, "run": run, "env_steps": end,
-            "final_greedy": float(evals["eval_return_greedy"].iloc[-1]) if len(evals) else math.nan,
-            "final_sampled": (float(evals["eval_return_sampled"].iloc[-1]) if len(evals)
-                              else math.nan),
-            "train_last": float(tail["return_mean"].mean()) if len(tail) else math.nan})
+        per_run.append(
+            {
+                "env": env,
+                "variant": variant,
+                "run": run,
+                "env_steps": end,
+                "final_greedy": float(evals["eval_return_greedy"].iloc[-1])
+                if len(evals)
+                else math.nan,
+                "final_sampled": (
+                    float(evals["eval_return_sampled"].iloc[-1]) if len(evals) else math.nan
+                ),
+                "train_last": float(tail["return_mean"].mean()) if len(tail) else math.nan,
+            }
+        )
     frame = pd.DataFrame(per_run)
     what = ["final_greedy", "final_sampled", "train_last"]
     agg: dict[str, Any] = {"runs": ("run", "count"), "env_steps": ("env_steps", "min")}
@@ -539,12 +660,13 @@ def critic_losses(metrics: pd.DataFrame) -> pd.DataFrame:
         kind = CRITIC_OF_AGENT.get(str(agent))
         if kind is None:
             continue
-        for col, role, k in (("critic_loss", "agent", kind), ("shadow_loss", "shadow",
-                                                              SHADOW_OF[kind])):
+        for col, role, k in (
+            ("critic_loss", "agent", kind),
+            ("shadow_loss", "shadow", SHADOW_OF[kind]),
+        ):
             if col in rows and rows[col].notna().any():
                 part = rows[["env", "variant", "run", "env_steps", col]].dropna()
-                frames.append(part.rename(columns={col: "loss"}).assign(critic=label[k],
-                                                                          role=role))
+                frames.append(part.rename(columns={col: "loss"}).assign(critic=label[k], role=role))
     cols = ["env", "variant", "run", "env_steps", "critic", "role", "loss"]
     return pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
 
@@ -556,17 +678,31 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
     of other units, forms, Q estimators or oracle rollouts are never pooled) and training stage
     (checkpoint env steps over the run's budget, so runs of one budget line up): the number of
     seeds, their mean policy return, and for learned and for oracle critics the geometric mean
-    over seeds of Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the seed; each
-    seed's bootstrap CI covers measurement noise only), and how many seeds' own CI favours
-    SHPG, HOPG or neither. ``<which>_seeds`` counts the seeds with a ratio (a positive, finite
-    one), which the interval is over. A seed whose checkpoint was measured more than once with
-    one setting, with different results, is refused (ValueError naming the folders): which one
-    to pool is the caller's choice.
+    over seeds of Var[SHPG]/Var[HOPG] with a t-interval on its log over seeds (the unit is the
+    seed; each seed's bootstrap CI covers measurement noise only), and how many seeds' own CI
+    favours SHPG, HOPG or neither. ``<which>_seeds`` counts the seeds with a ratio (a positive,
+    finite one), which the interval is over. A seed whose checkpoint was measured more than once
+    with one setting, with different results, is refused (ValueError naming the folders): which
+    one to pool is the caller's choice.
     """
     keys = ["env", "agent", "training", "budget_steps", "critics", "setting", "stage"]
-    cols = keys + ["seeds", "checkpoint_steps", "policy_return"] + [
-        f"{which}_{what}" for which in ("learned", "oracle")
-        for what in ("ratio", "ratio_lo", "ratio_hi", "seeds", "shpg_lower", "hopg_lower", "tie")]
+    cols = (
+        keys
+        + ["seeds", "checkpoint_steps", "policy_return"]
+        + [
+            f"{which}_{what}"
+            for which in ("learned", "oracle")
+            for what in (
+                "ratio",
+                "ratio_lo",
+                "ratio_hi",
+                "seeds",
+                "shpg_lower",
+                "hopg_lower",
+                "tie",
+            )
+        ]
+    )
     if verdicts.empty:
         return pd.DataFrame(columns=cols)
     for name, missing in (("setting", ""), ("training", ""), ("budget_steps", math.nan)):
@@ -578,51 +714,76 @@ def across_seeds(verdicts: pd.DataFrame, confidence: float = 0.95) -> pd.DataFra
         if len(g.drop_duplicates(ratios)) > 1:
             k = dict(zip(same, key))
             where = ", ".join(str(x) for x in g.get("measurement", pd.Series(["?"])).unique())
-            raise ValueError(f"{k['env']} {k['agent']} seed {k['seed']}: checkpoint "
-                             f"{k['checkpoint_steps']:,} was measured more than once with one "
-                             f"setting ({k['setting']}) and the results differ: {where}; pool a "
-                             "folder that holds one of them")
+            raise ValueError(
+                f"{k['env']} {k['agent']} seed {k['seed']}: checkpoint "
+                f"{k['checkpoint_steps']:,} was measured more than once with one "
+                f"setting ({k['setting']}) and the results differ: {where}; pool a "
+                "folder that holds one of them"
+            )
     # one row per seed and stage: a seed's last checkpoint there, should several round alike
     verdicts = verdicts.sort_values("checkpoint_steps", kind="stable").drop_duplicates(
-        keys + ["seed"], keep="last")
+        keys + ["seed"], keep="last"
+    )
     rows = []
     for key, g in verdicts.groupby(keys, sort=True, dropna=False):
         steps = sorted(set(g["checkpoint_steps"]))
-        row = dict(zip(keys, key), seeds=g["seed"].nunique(),
-                   checkpoint_steps=(f"{steps[0]:,}" if len(steps) == 1
-                                     else f"{steps[0]:,}-{steps[-1]:,}"),
-                   policy_return=float(g["policy_return"].mean()))
+        row = dict(
+            zip(keys, key),
+            seeds=g["seed"].nunique(),
+            checkpoint_steps=(
+                f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}"
+            ),
+            policy_return=float(g["policy_return"].mean()),
+        )
         for which in ("learned", "oracle"):
             ratios = g[f"{which}_variance_ratio"].to_numpy(dtype=float)
             ratios = ratios[np.isfinite(ratios) & (ratios > 0)]
             interval = log_t_interval(ratios, confidence)
             sides = g[f"{which}_lower_variance"]
-            row.update({f"{which}_ratio": interval.estimate, f"{which}_ratio_lo": interval.lo,
-                        f"{which}_ratio_hi": interval.hi, f"{which}_seeds": len(ratios),
-                        f"{which}_shpg_lower": int((sides == "shpg").sum()),
-                        f"{which}_hopg_lower": int((sides == "hopg").sum()),
-                        f"{which}_tie": int((sides == "tie").sum())})
+            row.update(
+                {
+                    f"{which}_ratio": interval.estimate,
+                    f"{which}_ratio_lo": interval.lo,
+                    f"{which}_ratio_hi": interval.hi,
+                    f"{which}_seeds": len(ratios),
+                    f"{which}_shpg_lower": int((sides == "shpg").sum()),
+                    f"{which}_hopg_lower": int((sides == "hopg").sum()),
+                    f"{which}_tie": int((sides == "tie").sum()),
+                }
+            )
         rows.append(row)
     return pd.DataFrame(rows, columns=cols)
 
 
 def across_seeds_table(pooled: pd.DataFrame) -> pd.DataFrame:
     """:func:`across_seeds` as a readable table (ratios with their intervals over seeds)."""
-    out = pd.DataFrame({
-        "env": pooled["env"], "agent": pooled["agent"],
-        "training": [t or "–" for t in pooled["training"]], "critics": pooled["critics"],
-        "measurement": pooled["setting"],
-        "stage (of budget)": [f"{s:.0%}" if math.isfinite(s) else "–" for s in pooled["stage"]],
-        "checkpoint (env steps)": pooled["checkpoint_steps"], "seeds": pooled["seeds"],
-        "policy return": pooled["policy_return"].round(3)})
+    out = pd.DataFrame(
+        {
+            "env": pooled["env"],
+            "agent": pooled["agent"],
+            "training": [t or "–" for t in pooled["training"]],
+            "critics": pooled["critics"],
+            "measurement": pooled["setting"],
+            "stage (of budget)": [f"{s:.0%}" if math.isfinite(s) else "–" for s in pooled["stage"]],
+            "checkpoint (env steps)": pooled["checkpoint_steps"],
+            "seeds": pooled["seeds"],
+            "policy return": pooled["policy_return"].round(3),
+        }
+    )
     for which in ("learned", "oracle"):
         out[f"{which}: Var[SHPG]/Var[HOPG] over seeds"] = [
             _ratio_text(v, lo, hi) + (f" ({used} of {n} seeds)" if used < n else "")
             for v, lo, hi, used, n in zip(
-                pooled[f"{which}_ratio"], pooled[f"{which}_ratio_lo"], pooled[f"{which}_ratio_hi"],
-                pooled[f"{which}_seeds"], pooled["seeds"])]
-        counts = zip(pooled[f"{which}_shpg_lower"], pooled[f"{which}_hopg_lower"],
-                     pooled[f"{which}_tie"])
+                pooled[f"{which}_ratio"],
+                pooled[f"{which}_ratio_lo"],
+                pooled[f"{which}_ratio_hi"],
+                pooled[f"{which}_seeds"],
+                pooled["seeds"],
+            )
+        ]
+        counts = zip(
+            pooled[f"{which}_shpg_lower"], pooled[f"{which}_hopg_lower"], pooled[f"{which}_tie"]
+        )
         out[f"{which}: seeds SHPG / HOPG / tie"] = [f"{a} / {b} / {c}" for a, b, c in counts]
     return out
 
@@ -640,22 +801,42 @@ def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
     checkpoint, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and the lower-variance
     side, with learned and with oracle critics, and whether Sec. 3.3's claim and its explanation
     hold (:func:`gradvar.measure.verdict.sec33`; "–": open)."""
-    cols = ["env", "agent", "seed", "checkpoint (env steps)", "critics",
-            "learned: Var[SHPG]/Var[HOPG]", "learned: lower variance",
-            "oracle: Var[SHPG]/Var[HOPG]", "oracle: lower variance", "Sec. 3.3 claim holds",
-            "Sec. 3.3 explanation holds"]
+    cols = [
+        "env",
+        "agent",
+        "seed",
+        "checkpoint (env steps)",
+        "critics",
+        "learned: Var[SHPG]/Var[HOPG]",
+        "learned: lower variance",
+        "oracle: Var[SHPG]/Var[HOPG]",
+        "oracle: lower variance",
+        "Sec. 3.3 claim holds",
+        "Sec. 3.3 explanation holds",
+    ]
     if verdicts.empty:
         return pd.DataFrame(columns=cols)
-    out = pd.DataFrame({
-        "env": verdicts["env"], "agent": verdicts["agent"], "seed": verdicts["seed"],
-        "checkpoint (env steps)": verdicts["checkpoint_steps"], "critics": verdicts["critics"]})
+    out = pd.DataFrame(
+        {
+            "env": verdicts["env"],
+            "agent": verdicts["agent"],
+            "seed": verdicts["seed"],
+            "checkpoint (env steps)": verdicts["checkpoint_steps"],
+            "critics": verdicts["critics"],
+        }
+    )
     for which in ("learned", "oracle"):
         out[f"{which}: Var[SHPG]/Var[HOPG]"] = [
-            _ratio_text(v, lo, hi) for v, lo, hi in zip(
-                verdicts[f"{which}_variance_ratio"], verdicts[f"{which}_variance_ratio_lo"],
-                verdicts[f"{which}_variance_ratio_hi"])]
+            _ratio_text(v, lo, hi)
+            for v, lo, hi in zip(
+                verdicts[f"{which}_variance_ratio"],
+                verdicts[f"{which}_variance_ratio_lo"],
+                verdicts[f"{which}_variance_ratio_hi"],
+            )
+        ]
         out[f"{which}: lower variance"] = verdicts[f"{which}_lower_variance"].fillna("–")
     for what in ("claim", "explanation"):
-        out[f"Sec. 3.3 {what} holds"] = verdicts[f"sec33_{what}_holds"].map(
-            {True: "yes", False: "no"}).fillna("–")
+        out[f"Sec. 3.3 {what} holds"] = (
+            verdicts[f"sec33_{what}_holds"].map({True: "yes", False: "no"}).fillna("–")
+        )
     return out[cols]

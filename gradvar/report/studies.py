@@ -14,15 +14,16 @@ import ast
 import json
 import shutil
 import tempfile
-from importlib import resources
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import pandas as pd
 
-from envs.errors import GradvarError
 from agents.io import atomic_write_text
+from envs.errors import GradvarError
 from gradvar.report import results as gr
 
 #: The notebooks, shipped as package data of the ``studies`` package.
@@ -91,8 +92,10 @@ def _load(path: Path) -> Study:
 def list_studies() -> list[Study]:
     """Every study notebook, sorted by name."""
     if not STUDIES_DIR.is_dir():
-        raise StudyError(f"no study notebooks at {STUDIES_DIR}: the installed package lacks "
-                         "its studies (reinstall gradvar)")
+        raise StudyError(
+            f"no study notebooks at {STUDIES_DIR}: the installed package lacks "
+            "its studies (reinstall gradvar)"
+        )
     rank = {name: i for i, name in enumerate(_NEEDS)}  # the order of _NEEDS
     paths = sorted(STUDIES_DIR.glob("*.ipynb"), key=lambda p: (rank.get(p.stem, len(rank)), p.stem))
     return [_load(p) for p in paths]
@@ -120,8 +123,10 @@ def _coerce(study: Study, param: Parameter, text: str) -> Any:
             value = text
     except ValueError:
         wants = {"bool": "true or false", "int": "an integer", "float": "a number"}
-        raise StudyError(f"parameter {param.name} of study {study.name} takes "
-                         f"{wants.get(param.type_name, param.type_name)}, got {text!r}") from None
+        raise StudyError(
+            f"parameter {param.name} of study {study.name} takes "
+            f"{wants.get(param.type_name, param.type_name)}, got {text!r}"
+        ) from None
     return value
 
 
@@ -131,26 +136,33 @@ def check_parameters(study: Study, params: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for name, value in params.items():
         if name in RESERVED:
-            raise StudyError(f"{name} is set by `gradvar study run` itself (use --results / "
-                             "--out), not with -p")
+            raise StudyError(
+                f"{name} is set by `gradvar study run` itself (use --results / --out), not with -p"
+            )
         if name not in valid:
-            raise StudyError(f"study {study.name} has no parameter {name!r}; valid: "
-                             f"{', '.join(valid)}")
+            raise StudyError(
+                f"study {study.name} has no parameter {name!r}; valid: {', '.join(valid)}"
+            )
         if isinstance(value, str) and not isinstance(valid[name].default, str):
             value = _coerce(study, valid[name], value)
         if name in CHOICES and value not in CHOICES[name]:
-            raise StudyError(f"parameter {name} of study {study.name} must be one of "
-                             f"{', '.join(CHOICES[name])}, got {value!r}")
+            raise StudyError(
+                f"parameter {name} of study {study.name} must be one of "
+                f"{', '.join(CHOICES[name])}, got {value!r}"
+            )
         out[name] = value
     return out
 
 
 # --- what each study needs ------------------------------------------------------------------------
 
+
 def _need_runs(found: gr.Results) -> None:
     if not found.runs:
-        raise gr.ResultsError(f"no training runs (`gradvar train` dirs: config.json + "
-                              f"metrics.parquet) under {found.root}; it holds {found.describe()}")
+        raise gr.ResultsError(
+            f"no training runs (`gradvar train` dirs: config.json + "
+            f"metrics.parquet) under {found.root}; it holds {found.describe()}"
+        )
 
 
 def _need_measurements_or_gradients(found: gr.Results) -> None:
@@ -159,7 +171,8 @@ def _need_measurements_or_gradients(found: gr.Results) -> None:
         raise gr.ResultsError(
             f"no gradient results under {found.root}: it needs `gradvar measure` outputs "
             f"(verdict.json + summary.parquet) or runs trained with --log-gradients "
-            f"(gradients.parquet); it holds {found.describe()}")
+            f"(gradients.parquet); it holds {found.describe()}"
+        )
 
 
 def _need_critic_errors(found: gr.Results) -> None:
@@ -167,7 +180,8 @@ def _need_critic_errors(found: gr.Results) -> None:
         raise gr.ResultsError(
             f"no critic errors under {found.root}: it needs `gradvar measure` outputs with the "
             f"oracle estimators (decomposition.parquet rows critic_value_mse_h/_hs); it holds "
-            f"{found.describe()}")
+            f"{found.describe()}"
+        )
 
 
 #: Each study's check of its inputs, in the order studies are listed and reported: returns
@@ -179,8 +193,13 @@ _NEEDS: dict[str, Callable[[gr.Results], None]] = {
 }
 
 
-def open_study(name: str, results_dir: str | Path, envs: str | Iterable[str] = "",
-               agents: str | Iterable[str] = "", **params: Any) -> gr.Results:
+def open_study(
+    name: str,
+    results_dir: str | Path,
+    envs: str | Iterable[str] = "",
+    agents: str | Iterable[str] = "",
+    **params: Any,
+) -> gr.Results:
     """The results a study reads, filtered to ``envs`` and ``agents`` ("": all).
 
     Raises :class:`gradvar.report.results.ResultsError` with a message naming what the folder holds
@@ -190,13 +209,16 @@ def open_study(name: str, results_dir: str | Path, envs: str | Iterable[str] = "
     select results are checked here.
     """
     if not str(results_dir):
-        raise gr.ResultsError("results_dir is not set: pass --results DIR (or -p results_dir "
-                              "DIR to papermill)")
+        raise gr.ResultsError(
+            "results_dir is not set: pass --results DIR (or -p results_dir DIR to papermill)"
+        )
     found = gr.discover(results_dir)
     if not found.runs and not found.measurements:
-        raise gr.ResultsError(f"no results under {found.root}: no `gradvar train` runs "
-                              "(config.json + metrics.parquet) and no `gradvar measure` outputs "
-                              "(verdict.json + summary.parquet)")
+        raise gr.ResultsError(
+            f"no results under {found.root}: no `gradvar train` runs "
+            "(config.json + metrics.parquet) and no `gradvar measure` outputs "
+            "(verdict.json + summary.parquet)"
+        )
     found = found.select(envs, agents)
     if name not in _NEEDS:
         raise StudyError(f"unknown study {name!r}; valid: {', '.join(_NEEDS)}")
@@ -216,6 +238,7 @@ def applicable(name: str, results_dir: str | Path, params: dict[str, Any]) -> st
 
 
 # --- running --------------------------------------------------------------------------------------
+
 
 def default_output(results_dir: str | Path, name: str) -> Path:
     """``<results_dir>/studies/<name>``: where `gradvar study run` writes by default."""
@@ -238,12 +261,20 @@ def _check_kernel() -> None:
     try:
         KernelSpecManager().get_kernel_spec(KERNEL)
     except NoSuchKernel:
-        raise StudyError(f"no Jupyter kernel {KERNEL!r}: install ipykernel into this environment "
-                         "(`python -m ipykernel install --sys-prefix`)") from None
+        raise StudyError(
+            f"no Jupyter kernel {KERNEL!r}: install ipykernel into this environment "
+            "(`python -m ipykernel install --sys-prefix`)"
+        ) from None
 
 
-def run_study(name: str, results_dir: str | Path, params: dict[str, Any] | None = None,
-              out: str | Path | None = None, force: bool = False, timeout: int = 600) -> Path:
+def run_study(
+    name: str,
+    results_dir: str | Path,
+    params: dict[str, Any] | None = None,
+    out: str | Path | None = None,
+    force: bool = False,
+    timeout: int = 600,
+) -> Path:
     """Execute study ``name`` on ``results_dir`` through papermill; returns the executed notebook.
 
     The output folder (default :func:`default_output`) gets ``<name>.ipynb`` and the study's
@@ -262,24 +293,33 @@ def run_study(name: str, results_dir: str | Path, params: dict[str, Any] | None 
     target = executed_notebook(out, name)
     open_study(name, results_dir, **values)
     if target.exists() and not force:
-        raise StudyError(f"{out} already holds an executed {name} study; choose another --out or "
-                         "pass --force")
+        raise StudyError(
+            f"{out} already holds an executed {name} study; choose another --out or pass --force"
+        )
     _check_kernel()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp"))
     try:
         pm.execute_notebook(
-            str(study.path), str(executed_notebook(tmp, name)),
+            str(study.path),
+            str(executed_notebook(tmp, name)),
             parameters={**values, "results_dir": str(results_dir), "output_dir": "."},
-            kernel_name=KERNEL, cwd=str(tmp), progress_bar=False, log_output=False,
-            start_timeout=120, execution_timeout=timeout)
+            kernel_name=KERNEL,
+            cwd=str(tmp),
+            progress_bar=False,
+            log_output=False,
+            start_timeout=120,
+            execution_timeout=timeout,
+        )
     except PapermillExecutionError as err:
         failed = out.with_name(out.name + ".failed")
         shutil.rmtree(failed, ignore_errors=True)
         tmp.rename(failed)
-        raise StudyError(f"study {name} failed in cell {err.exec_count}: {err.ename}: "
-                         f"{err.evalue} (the notebook as far as it ran: "
-                         f"{executed_notebook(failed, name)})") from None
+        raise StudyError(
+            f"study {name} failed in cell {err.exec_count}: {err.ename}: "
+            f"{err.evalue} (the notebook as far as it ran: "
+            f"{executed_notebook(failed, name)})"
+        ) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -300,6 +340,7 @@ def _replace_dir(new: Path, out: Path) -> None:
 
 
 # --- helpers the notebooks call -------------------------------------------------------------------
+
 
 def table(frame: pd.DataFrame, output_dir: str, name: str, shown: pd.DataFrame | None = None):
     """Write ``frame`` as ``<output_dir>/tables/<name>.csv`` (not when output_dir is "") and
@@ -329,6 +370,10 @@ def statements(verdicts: pd.DataFrame):
 
     if verdicts.empty:
         return Markdown("No measurements (`gradvar measure`) among these results: no verdict.")
-    return Markdown("\n".join(
-        f"- **{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,} steps** "
-        f"({r.measurement}): {r.statement}" for r in verdicts.itertuples()))
+    return Markdown(
+        "\n".join(
+            f"- **{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,} steps** "
+            f"({r.measurement}): {r.statement}"
+            for r in verdicts.itertuples()
+        )
+    )

@@ -8,13 +8,16 @@ import pandas as pd
 
 
 def print_table(results: dict[str, Any]) -> None:
-    """Per checkpoint: per-unit variance and cosine to g_ref by estimator and M, then the verdict."""
+    """Per checkpoint: per-unit variance and cosine to g_ref by estimator and M, then the
+    verdict."""
     for res in results["results"]:
         meta, summ = res["meta"], res["summary"]
-        print(f"\ncheckpoint at {meta['checkpoint_steps']} env steps: bank "
-              f"{meta['bank_episodes']} episodes (mean length {meta['mean_episode_length']:.1f}, "
-              f"return {meta['bank_return_mean']:.3f}), reference {meta['ref_episodes']} "
-              f"episodes, split-half cosine {meta['ref_split_half_cos']:.3f}")
+        print(
+            f"\ncheckpoint at {meta['checkpoint_steps']} env steps: bank "
+            f"{meta['bank_episodes']} episodes (mean length {meta['mean_episode_length']:.1f}, "
+            f"return {meta['bank_return_mean']:.3f}), reference {meta['ref_episodes']} "
+            f"episodes, split-half cosine {meta['ref_split_half_cos']:.3f}"
+        )
         with pd.option_context("display.width", 160, "display.max_columns", 20):
             var = summ.pivot(index="estimator", columns="batch_size", values="per_episode_variance")
             cos = summ.pivot(index="estimator", columns="batch_size", values="cos_ref_mean")
@@ -24,6 +27,9 @@ def print_table(results: dict[str, Any]) -> None:
             print(cos.to_string(float_format=lambda x: f"{x:.3f}"))
             if len(res["decomposition"]):
                 print("\nvariance decomposition and critic errors")
-                print(res["decomposition"][["term", "value", "lo", "hi"]].to_string(
-                    index=False, float_format=lambda x: f"{x:.4g}"))
+                print(
+                    res["decomposition"][["term", "value", "lo", "hi"]].to_string(
+                        index=False, float_format=lambda x: f"{x:.4g}"
+                    )
+                )
         print("\nverdict: " + res["verdict"]["statement"])

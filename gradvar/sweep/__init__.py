@@ -2,8 +2,9 @@
 
 A :class:`SweepSpec` (a TOML file, or the flags of ``gradvar sweep run``) expands into one
 :class:`Job` per (env, agent, seed index). The jobs run through an executor of
-:mod:`gradvar.sweep.executors` (a local process pool, Ray tasks, or SLURM job arrays through submitit);
-every executor calls :func:`run_job`, which does all the bookkeeping, so they behave alike.
+:mod:`gradvar.sweep.executors` (a local process pool, Ray tasks, or SLURM job arrays through
+submitit); every executor calls :func:`run_job`, which does all the bookkeeping, so they
+behave alike.
 
 Layout of a sweep folder ``DIR``::
 
@@ -45,16 +46,72 @@ of all files (jobs of different agents log different losses).
 
 from gradvar.sweep.dataset import DATASET_KINDS, PARTITIONS, load_dataset
 from gradvar.sweep.executors import EXECUTORS, ExecutorOptions, run_jobs
-from gradvar.sweep.jobs import (MANIFEST, attempts, error_text, is_running, job_dir, job_lock,
-                                manifest_jobs, prepare, read_manifest, record_failure, run_job)
-from gradvar.sweep.spec import (CHECKPOINT_WORDS, Job, MeasureSpec, SweepError, SweepSpec,
-                                env_label, expand, job_seeds, load_spec)
-from gradvar.sweep.status import (STATES, JobStatus, counts, format_status, job_status,
-                                  resolve_sweep_dir, sweep_status)
+from gradvar.sweep.jobs import (
+    MANIFEST,
+    attempts,
+    error_text,
+    is_running,
+    job_dir,
+    job_lock,
+    manifest_jobs,
+    prepare,
+    read_manifest,
+    record_failure,
+    run_job,
+)
+from gradvar.sweep.spec import (
+    CHECKPOINT_WORDS,
+    Job,
+    MeasureSpec,
+    SweepError,
+    SweepSpec,
+    env_label,
+    expand,
+    job_seeds,
+    load_spec,
+)
+from gradvar.sweep.status import (
+    STATES,
+    JobStatus,
+    counts,
+    format_status,
+    job_status,
+    resolve_sweep_dir,
+    sweep_status,
+)
 
-__all__ = ["DATASET_KINDS", "PARTITIONS", "load_dataset", "EXECUTORS", "ExecutorOptions",
-           "run_jobs", "MANIFEST", "attempts", "error_text", "is_running", "job_dir", "job_lock",
-           "manifest_jobs", "prepare", "read_manifest", "record_failure", "run_job",
-           "CHECKPOINT_WORDS", "Job", "MeasureSpec", "SweepError", "SweepSpec", "env_label",
-           "expand", "job_seeds", "load_spec", "STATES", "JobStatus", "counts", "format_status",
-           "job_status", "resolve_sweep_dir", "sweep_status"]
+__all__ = [
+    "DATASET_KINDS",
+    "PARTITIONS",
+    "load_dataset",
+    "EXECUTORS",
+    "ExecutorOptions",
+    "run_jobs",
+    "MANIFEST",
+    "attempts",
+    "error_text",
+    "is_running",
+    "job_dir",
+    "job_lock",
+    "manifest_jobs",
+    "prepare",
+    "read_manifest",
+    "record_failure",
+    "run_job",
+    "CHECKPOINT_WORDS",
+    "Job",
+    "MeasureSpec",
+    "SweepError",
+    "SweepSpec",
+    "env_label",
+    "expand",
+    "job_seeds",
+    "load_spec",
+    "STATES",
+    "JobStatus",
+    "counts",
+    "format_status",
+    "job_status",
+    "resolve_sweep_dir",
+    "sweep_status",
+]

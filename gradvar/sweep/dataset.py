@@ -11,13 +11,10 @@ import pandas as pd
 from agents.io import atomic_write_parquet
 from gradvar.sweep.spec import Job, SweepError, env_label
 
-
 DATASET_KINDS = ("metrics", "measure")
 
 
-
 PARTITIONS = ("env", "agent", "seed")
-
 
 
 def drop_foreign_parts(out: Path, keep: set[str]) -> None:
@@ -26,11 +23,15 @@ def drop_foreign_parts(out: Path, keep: set[str]) -> None:
             part.unlink()
 
 
-
 def _partition(out: Path, kind: str, job: Job) -> Path:
-    return (out / "dataset" / kind / f"env={env_label(job.env)}" / f"agent={job.agent}"
-            / f"seed={job.seed}")
-
+    return (
+        out
+        / "dataset"
+        / kind
+        / f"env={env_label(job.env)}"
+        / f"agent={job.agent}"
+        / f"seed={job.seed}"
+    )
 
 
 def _part_frame(frame: pd.DataFrame, job: Job) -> pd.DataFrame:
@@ -38,7 +39,6 @@ def _part_frame(frame: pd.DataFrame, job: Job) -> pd.DataFrame:
     frame.insert(0, "job_id", job.id)
     frame.insert(1, "seed_index", job.seed_index)
     return frame
-
 
 
 def write_parts(out: Path, job: Job, run: Path, measured: dict[str, Path]) -> None:
@@ -49,10 +49,14 @@ def write_parts(out: Path, job: Job, run: Path, measured: dict[str, Path]) -> No
     metrics = _part_frame(pd.read_parquet(run / "metrics.parquet"), job)
     atomic_write_parquet(_partition(out, "metrics", job) / name, metrics)
     if measured:
-        summary = pd.concat([pd.read_parquet(d / "summary.parquet").assign(checkpoint=token)
-                             for token, d in measured.items()], ignore_index=True)
+        summary = pd.concat(
+            [
+                pd.read_parquet(d / "summary.parquet").assign(checkpoint=token)
+                for token, d in measured.items()
+            ],
+            ignore_index=True,
+        )
         atomic_write_parquet(_partition(out, "measure", job) / name, _part_frame(summary, job))
-
 
 
 def load_dataset(sweep_dir: str | os.PathLike, kind: str = "metrics") -> pd.DataFrame:
@@ -68,15 +72,30 @@ def load_dataset(sweep_dir: str | os.PathLike, kind: str = "metrics") -> pd.Data
         raise SweepError(f"unknown dataset {kind!r}; valid: {', '.join(DATASET_KINDS)}")
     path = Path(sweep_dir) / "dataset" / kind
     if not path.is_dir() or not any(path.rglob("part-*.parquet")):
-        return pd.DataFrame({"env": pd.Series(dtype=str), "agent": pd.Series(dtype=str),
-                             "seed": pd.Series(dtype="int64")})
-    partitioning = ds.partitioning(pa.schema([("env", pa.string()), ("agent", pa.string()),
-                                              ("seed", pa.int64())]), flavor="hive")
+        return pd.DataFrame(
+            {
+                "env": pd.Series(dtype=str),
+                "agent": pd.Series(dtype=str),
+                "seed": pd.Series(dtype="int64"),
+            }
+        )
+    partitioning = ds.partitioning(
+        pa.schema([("env", pa.string()), ("agent", pa.string()), ("seed", pa.int64())]),
+        flavor="hive",
+    )
     probe = ds.dataset(path, format="parquet", partitioning=partitioning)
-    schema = pa.unify_schemas([f.physical_schema for f in probe.get_fragments()]
-                              + [partitioning.schema], promote_options="permissive")
-    frame = ds.dataset(path, format="parquet", partitioning=partitioning,
-                       schema=schema).to_table().to_pandas()
+    schema = pa.unify_schemas(
+        [f.physical_schema for f in probe.get_fragments()] + [partitioning.schema],
+        promote_options="permissive",
+    )
+    frame = (
+        ds.dataset(path, format="parquet", partitioning=partitioning, schema=schema)
+        .to_table()
+        .to_pandas()
+    )
     order = list(PARTITIONS) + [c for c in frame.columns if c not in PARTITIONS]
-    return (frame[order].sort_values(["env", "agent", "seed", "job_id"], kind="stable")
-            .reset_index(drop=True))
+    return (
+        frame[order]
+        .sort_values(["env", "agent", "seed", "job_id"], kind="stable")
+        .reset_index(drop=True)
+    )

@@ -10,37 +10,31 @@ import os
 import socket
 import time
 import traceback
+from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator
-
+from typing import Any
 
 from agents.config import TrainConfig
 from agents.io import atomic_write_text, package_version, source_commit
 from gradvar.sweep.dataset import drop_foreign_parts, write_parts
 from gradvar.sweep.spec import Job, MeasureSpec, SweepError, SweepSpec, expand
 
-
 MANIFEST = "manifest.json"
-
 
 
 MANIFEST_FORMAT = "gradvar-sweep"
 
 
-
 _ERROR_LINES = 40
-
 
 
 def job_dir(sweep_dir: str | os.PathLike, job_id: str) -> Path:
     return Path(sweep_dir) / "jobs" / job_id
 
 
-
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
 
 
 def read_manifest(sweep_dir: str | os.PathLike) -> dict[str, Any]:
@@ -54,10 +48,8 @@ def read_manifest(sweep_dir: str | os.PathLike) -> dict[str, Any]:
     return data
 
 
-
 def manifest_jobs(sweep_dir: str | os.PathLike) -> list[Job]:
     return [Job.from_dict(j) for j in read_manifest(sweep_dir)["jobs"]]
-
 
 
 def prepare(spec: SweepSpec, sweep_dir: str | os.PathLike, force: bool = False) -> list[Job]:
@@ -78,17 +70,30 @@ def prepare(spec: SweepSpec, sweep_dir: str | os.PathLike, force: bool = False) 
         if old is not None and not force:
             new = spec.to_dict()
             differ = sorted(k for k in new if old["spec"].get(k) != new[k])
-            raise SweepError(f"{out} holds a sweep of another spec (differs in: "
-                             f"{', '.join(differ)}); choose another --out, or pass --force to "
-                             "replace its manifest (jobs both specs share are kept)")
+            raise SweepError(
+                f"{out} holds a sweep of another spec (differs in: "
+                f"{', '.join(differ)}); choose another --out, or pass --force to "
+                "replace its manifest (jobs both specs share are kept)"
+            )
         jobs = expand(spec)
         if old is not None:
             drop_foreign_parts(out, {j.id for j in jobs})
-        atomic_write_text(path, json.dumps({
-            "format": MANIFEST_FORMAT, "version": 1, "spec": spec.to_dict(),
-            "spec_digest": spec.digest(), "package_version": package_version(),
-            "source_commit": source_commit(),
-            "created": _now(), "jobs": [j.to_dict() for j in jobs]}, indent=2))
+        atomic_write_text(
+            path,
+            json.dumps(
+                {
+                    "format": MANIFEST_FORMAT,
+                    "version": 1,
+                    "spec": spec.to_dict(),
+                    "spec_digest": spec.digest(),
+                    "package_version": package_version(),
+                    "source_commit": source_commit(),
+                    "created": _now(),
+                    "jobs": [j.to_dict() for j in jobs],
+                },
+                indent=2,
+            ),
+        )
     for job in jobs:
         jdir = job_dir(out, job.id)
         jdir.mkdir(parents=True, exist_ok=True)
@@ -97,7 +102,6 @@ def prepare(spec: SweepSpec, sweep_dir: str | os.PathLike, force: bool = False) 
         if job.error and not (jdir / "error.txt").exists():
             atomic_write_text(jdir / "error.txt", job.error + "\n")
     return jobs
-
 
 
 def _try_flock(fd: int, wait_s: float) -> bool:
@@ -110,7 +114,6 @@ def _try_flock(fd: int, wait_s: float) -> bool:
             if time.monotonic() >= deadline:
                 return False
             time.sleep(0.05)
-
 
 
 @contextlib.contextmanager
@@ -127,7 +130,6 @@ def job_lock(jdir: Path, wait_s: float = 2.0) -> Iterator[bool]:
         os.close(fd)  # closing the last descriptor releases the flock
 
 
-
 def is_running(jdir: Path) -> bool:
     """Whether some process holds the job's lock now."""
     if not (jdir / "lock").exists():
@@ -139,15 +141,14 @@ def is_running(jdir: Path) -> bool:
         os.close(fd)
 
 
-
 def _log_attempt(jdir: Path, event: str, **extra: Any) -> None:
-    line = json.dumps({"event": event, "time": _now(), "host": socket.gethostname(),
-                       "pid": os.getpid(), **extra})
+    line = json.dumps(
+        {"event": event, "time": _now(), "host": socket.gethostname(), "pid": os.getpid(), **extra}
+    )
     with open(jdir / "attempts.jsonl", "a") as fh:
         fh.write(line + "\n")
         fh.flush()
         os.fsync(fh.fileno())
-
 
 
 def attempts(jdir: Path) -> list[dict[str, Any]]:
@@ -163,13 +164,11 @@ def attempts(jdir: Path) -> list[dict[str, Any]]:
     return out
 
 
-
 def error_text(err: BaseException) -> str:
     """``Type: message``, a blank line, then the traceback's tail."""
     lines = "".join(traceback.format_exception(type(err), err, err.__traceback__)).splitlines()
     first = f"{type(err).__name__}: {err}".splitlines()[0] if str(err) else type(err).__name__
     return first + "\n\n" + "\n".join(lines[-_ERROR_LINES:]) + "\n"
-
 
 
 def record_failure(sweep_dir: str | os.PathLike, job: Job, text: str) -> None:
@@ -179,11 +178,13 @@ def record_failure(sweep_dir: str | os.PathLike, job: Job, text: str) -> None:
         atomic_write_text(jdir / "error.txt", text)
 
 
-
 def _outcome(job: Job, outcome: str, start: float, error: str | None = None) -> dict[str, Any]:
-    return {"id": job.id, "outcome": outcome, "error": error,
-            "seconds": time.perf_counter() - start}
-
+    return {
+        "id": job.id,
+        "outcome": outcome,
+        "error": error,
+        "seconds": time.perf_counter() - start,
+    }
 
 
 def run_job(sweep_dir: str | os.PathLike, job: dict[str, Any] | Job) -> dict[str, Any]:
@@ -219,15 +220,13 @@ def run_job(sweep_dir: str | os.PathLike, job: dict[str, Any] | Job) -> dict[str
     return _outcome(job, "done", start)
 
 
-
 def _train_and_measure(out: Path, job: Job, jdir: Path) -> None:
     import agents
     from gradvar.measure import checkpoint_paths, measure
     from gradvar.measure.training_log import training_hooks
 
     cfg = TrainConfig.from_dict(job.config)
-    run = agents.train(cfg, jdir / "run", resume=True, progress=False,
-                       hooks=training_hooks(cfg))
+    run = agents.train(cfg, jdir / "run", resume=True, progress=False, hooks=training_hooks(cfg))
     measured = {}
     if job.measure is not None:
         spec = MeasureSpec.from_dict(job.measure)
@@ -236,7 +235,12 @@ def _train_and_measure(out: Path, job: Job, jdir: Path) -> None:
             mdir = jdir / "measure" / token
             # verdict.json is written last: present means this checkpoint's results are whole
             if not (mdir / "verdict.json").exists():
-                measure(checkpoint_paths(run, token), mc, mdir, force=True,
-                        extra_config={"sweep_job": job.id})
+                measure(
+                    checkpoint_paths(run, token),
+                    mc,
+                    mdir,
+                    force=True,
+                    extra_config={"sweep_job": job.id},
+                )
             measured[token] = mdir
     write_parts(out, job, run, measured)

@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from envs.errors import GradvarError
 import envs
 from agents.config import AGENTS, ConfigError, TrainConfig, read_config_file, resolve
+from envs.errors import GradvarError
 from gradvar.choices import CHECKPOINT_WORDS, is_checkpoint_token, split_list
-from gradvar.measure.critic_fit import CriticFit
 from gradvar.measure import MeasureConfig, MeasureError, defaults_for
+from gradvar.measure.critic_fit import CriticFit
 
 try:
     import tomllib
@@ -26,27 +26,33 @@ except ModuleNotFoundError:  # Python 3.10
 
 
 #: Keys of a sweep TOML file.
-FILE_KEYS = ("envs", "agents", "seeds", "steps", "root_seed", "overrides", "env_overrides",
-             "agent_overrides", "reference", "config", "measure", "out", "executor")
-
+FILE_KEYS = (
+    "envs",
+    "agents",
+    "seeds",
+    "steps",
+    "root_seed",
+    "overrides",
+    "env_overrides",
+    "agent_overrides",
+    "reference",
+    "config",
+    "measure",
+    "out",
+    "executor",
+)
 
 
 #: TrainConfig fields the sweep sets itself for every job.
 RESERVED = ("env", "agent", "seed")
 
 
-
-
-
-
 #: Measurement settings a spec may change (the seed derives from the root seed).
 MEASURE_KEYS = ("checkpoints",) + tuple(f.name for f in fields(MeasureConfig) if f.name != "seed")
 
 
-
 class SweepError(ValueError, GradvarError):
     """A sweep spec or sweep folder that cannot be used as asked."""
-
 
 
 def env_label(env: str) -> str:
@@ -54,15 +60,12 @@ def env_label(env: str) -> str:
     return Path(env).stem if str(env).endswith(".pomdp") else str(env)
 
 
-
 def _canonical_json(data: Any) -> str:
     return json.dumps(data, sort_keys=True, separators=(",", ":"))
 
 
-
 def _digest(data: Any, length: int = 12) -> str:
     return hashlib.sha256(_canonical_json(data).encode()).hexdigest()[:length]
-
 
 
 def _check_config_keys(where: str, table: Any) -> dict[str, Any]:
@@ -75,10 +78,11 @@ def _check_config_keys(where: str, table: Any) -> dict[str, Any]:
         raise ConfigError(f"unknown config key(s) {unknown} in {where}; valid: {', '.join(valid)}")
     reserved = sorted(set(table) & set(RESERVED))
     if reserved:
-        raise SweepError(f"{where} sets {reserved}: the sweep sets env and agent from its lists "
-                         "and derives every seed from root_seed")
+        raise SweepError(
+            f"{where} sets {reserved}: the sweep sets env and agent from its lists "
+            "and derives every seed from root_seed"
+        )
     return dict(table)
-
 
 
 @dataclass(frozen=True)
@@ -91,20 +95,24 @@ class MeasureSpec:
     """MeasureConfig fields to change from the env's defaults; ``fit`` is a table of CriticFit."""
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "MeasureSpec":
+    def from_dict(cls, data: dict[str, Any]) -> MeasureSpec:
         """Parse a ``[measure]`` table, naming the valid keys when one is unknown."""
         if not isinstance(data, dict):
             raise SweepError(f"measure must be a table, got {data!r}")
         unknown = sorted(set(data) - set(MEASURE_KEYS))
         if unknown:
-            raise SweepError(f"unknown measure key(s) {unknown}; valid: {', '.join(MEASURE_KEYS)}"
-                             " (measurement seeds derive from root_seed)")
+            raise SweepError(
+                f"unknown measure key(s) {unknown}; valid: {', '.join(MEASURE_KEYS)}"
+                " (measurement seeds derive from root_seed)"
+            )
         checkpoints = data.get("checkpoints", ["final"])
         checkpoints = split_list(checkpoints)
         bad = [t for t in checkpoints if not is_checkpoint_token(t)]
         if not checkpoints or bad:
-            raise SweepError(f"measure checkpoints must be {', '.join(CHECKPOINT_WORDS)} or env "
-                             f"steps, got {list(checkpoints)}")
+            raise SweepError(
+                f"measure checkpoints must be {', '.join(CHECKPOINT_WORDS)} or env "
+                f"steps, got {list(checkpoints)}"
+            )
         settings = {k: v for k, v in data.items() if k != "checkpoints"}
         fit = settings.get("fit", {})
         valid_fit = [f.name for f in fields(CriticFit)]
@@ -130,7 +138,6 @@ class MeasureSpec:
         if fit:
             mc = replace(mc, fit=replace(mc.fit, **fit))
         return mc.validate()
-
 
 
 @dataclass(frozen=True)
@@ -164,7 +171,7 @@ class SweepSpec:
     """Measurements of every job's checkpoints; None: train only."""
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "SweepSpec":
+    def from_dict(cls, data: dict[str, Any]) -> SweepSpec:
         """Build and check a spec (the keys of a TOML file less ``out`` and ``executor``)."""
         valid = [k for k in FILE_KEYS if k not in ("out", "executor")]
         unknown = sorted(set(data) - set(valid))
@@ -172,7 +179,9 @@ class SweepSpec:
             raise SweepError(f"unknown sweep key(s) {unknown}; valid: {', '.join(FILE_KEYS)}")
         for key in ("envs", "agents"):
             if key not in data:
-                raise SweepError(f"a sweep needs {key} (a list, or --{key} a,b on the command line)")
+                raise SweepError(
+                    f"a sweep needs {key} (a list, or --{key} a,b on the command line)"
+                )
         env_list = _names("envs", data["envs"])
         for env in env_list:
             envs.family(env)  # raises UnknownEnvError naming the valid envs
@@ -184,24 +193,32 @@ class SweepSpec:
         if isinstance(seeds, bool) or not isinstance(seeds, (int, list)):
             raise SweepError(f"seeds must be a count or a list of seed indices, got {seeds!r}")
         seed_list = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
-        if (not seed_list or len(set(seed_list)) != len(seed_list)
-                or any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in seed_list)):
+        if (
+            not seed_list
+            or len(set(seed_list)) != len(seed_list)
+            or any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in seed_list)
+        ):
             raise SweepError(f"seeds must be a count >= 1 or distinct indices >= 0, got {seeds!r}")
         steps = data.get("steps")
-        if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool)
-                                  or steps < 1):
+        if steps is not None and (
+            not isinstance(steps, int) or isinstance(steps, bool) or steps < 1
+        ):
             raise SweepError(f"steps must be an integer >= 1, got {steps!r}")
         root = data.get("root_seed", 0)
         if not isinstance(root, int) or isinstance(root, bool) or root < 0:
             raise SweepError(f"root_seed must be an integer >= 0, got {root!r}")
         overrides: dict[str, Any] = {}
         if data.get("config") is not None:
-            overrides.update(_check_config_keys(f"config file {data['config']}",
-                                                read_config_file(data["config"])))
+            overrides.update(
+                _check_config_keys(
+                    f"config file {data['config']}", read_config_file(data["config"])
+                )
+            )
         overrides.update(_check_config_keys("overrides", data.get("overrides", {})))
         per_env = _per_key("env_overrides", data.get("env_overrides", {}), env_list, "envs")
-        per_agent = _per_key("agent_overrides", data.get("agent_overrides", {}), agent_list,
-                             "agents")
+        per_agent = _per_key(
+            "agent_overrides", data.get("agent_overrides", {}), agent_list, "agents"
+        )
         reference = data.get("reference", False)
         if not isinstance(reference, bool):
             raise SweepError(f"reference must be true or false, got {reference!r}")
@@ -210,20 +227,36 @@ class SweepSpec:
             measure = MeasureSpec.from_dict(data["measure"])
             for env in env_list:
                 measure.config(env, 0)  # every env's measurement must be valid before any runs
-        return cls(env_list, agent_list, seed_list, steps, root, overrides, per_env, per_agent,
-                   reference, measure)
+        return cls(
+            env_list,
+            agent_list,
+            seed_list,
+            steps,
+            root,
+            overrides,
+            per_env,
+            per_agent,
+            reference,
+            measure,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """The canonical form stored in the manifest (a ``config`` file is already merged in)."""
-        return {"envs": list(self.envs), "agents": list(self.agents), "seeds": list(self.seeds),
-                "steps": self.steps, "root_seed": self.root_seed, "overrides": self.overrides,
-                "env_overrides": self.env_overrides, "agent_overrides": self.agent_overrides,
-                "reference": self.reference,
-                "measure": self.measure.to_dict() if self.measure else None}
+        return {
+            "envs": list(self.envs),
+            "agents": list(self.agents),
+            "seeds": list(self.seeds),
+            "steps": self.steps,
+            "root_seed": self.root_seed,
+            "overrides": self.overrides,
+            "env_overrides": self.env_overrides,
+            "agent_overrides": self.agent_overrides,
+            "reference": self.reference,
+            "measure": self.measure.to_dict() if self.measure else None,
+        }
 
     def digest(self) -> str:
         return _digest(self.to_dict())
-
 
 
 def _names(key: str, value: Any) -> tuple[str, ...]:
@@ -236,21 +269,23 @@ def _names(key: str, value: Any) -> tuple[str, ...]:
     return tuple(value)
 
 
-
-def _per_key(where: str, table: Any, allowed: tuple[str, ...], what: str
-             ) -> dict[str, dict[str, Any]]:
+def _per_key(
+    where: str, table: Any, allowed: tuple[str, ...], what: str
+) -> dict[str, dict[str, Any]]:
     if not isinstance(table, dict):
         raise SweepError(f"{where} must be a table of tables, got {table!r}")
     stray = sorted(set(table) - set(allowed))
     if stray:
-        raise SweepError(f"{where} names {stray}, which are not in the sweep's {what}: "
-                         f"{', '.join(allowed)}")
+        raise SweepError(
+            f"{where} names {stray}, which are not in the sweep's {what}: {', '.join(allowed)}"
+        )
     return {k: _check_config_keys(f"{where}.{k}", v) for k, v in table.items()}
 
 
-
-def load_spec(path: str | os.PathLike | None = None, changes: dict[str, Any] | None = None,
-              ) -> tuple[SweepSpec, Path | None, dict[str, Any]]:
+def load_spec(
+    path: str | os.PathLike | None = None,
+    changes: dict[str, Any] | None = None,
+) -> tuple[SweepSpec, Path | None, dict[str, Any]]:
     """A spec from a TOML file and/or ``changes`` (the command line's flags, which win).
 
     ``changes`` may hold any spec key; its ``overrides`` and ``measure`` tables are merged into
@@ -266,15 +301,18 @@ def load_spec(path: str | os.PathLike | None = None, changes: dict[str, Any] | N
             raise SweepError(f"{path} is not valid TOML: {err}") from None
         unknown = sorted(set(data) - set(FILE_KEYS))
         if unknown:
-            raise SweepError(f"unknown sweep key(s) {unknown} in {path}; valid: "
-                             f"{', '.join(FILE_KEYS)}")
+            raise SweepError(
+                f"unknown sweep key(s) {unknown} in {path}; valid: {', '.join(FILE_KEYS)}"
+            )
     out = data.pop("out", None)
     executor = data.pop("executor", {})
     if not isinstance(executor, dict):
         raise SweepError(f"executor must be a table, got {executor!r}")
-    return (SweepSpec.from_dict(_merge(data, changes or {})),
-            Path(out) if out is not None else None, executor)
-
+    return (
+        SweepSpec.from_dict(_merge(data, changes or {})),
+        Path(out) if out is not None else None,
+        executor,
+    )
 
 
 def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
@@ -288,13 +326,11 @@ def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
-
 def job_seeds(root_seed: int, env: str, agent: str, index: int) -> tuple[int, int]:
     """(train seed, measurement seed) of one job, 32-bit, from (root seed, env, agent, index)."""
     name = np.frombuffer(hashlib.sha256(f"{env}\0{agent}".encode()).digest()[:16], np.uint32)
     words = np.random.SeedSequence([root_seed, *name.tolist(), index]).generate_state(2)
     return int(words[0]), int(words[1])
-
 
 
 @dataclass(frozen=True)
@@ -329,9 +365,8 @@ class Job:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "Job":
+    def from_dict(cls, data: dict[str, Any]) -> Job:
         return cls(**data)
-
 
 
 def expand(spec: SweepSpec) -> list[Job]:
@@ -347,24 +382,46 @@ def expand(spec: SweepSpec) -> list[Job]:
         for agent in spec.agents:
             for index in spec.seeds:
                 seed, measure_seed = job_seeds(spec.root_seed, env, agent, index)
-                overrides = {**({"steps": spec.steps} if spec.steps is not None else {}),
-                             **spec.overrides, **spec.env_overrides.get(env, {}),
-                             **spec.agent_overrides.get(agent, {})}
+                overrides = {
+                    **({"steps": spec.steps} if spec.steps is not None else {}),
+                    **spec.overrides,
+                    **spec.env_overrides.get(env, {}),
+                    **spec.agent_overrides.get(agent, {}),
+                }
                 measure = spec.measure.to_dict() if spec.measure else None
-                key = {"env": env, "agent": agent, "seed_index": index, "seed": seed,
-                       "measure_seed": measure_seed, "overrides": overrides,
-                       "reference": spec.reference, "measure": measure}
+                key = {
+                    "env": env,
+                    "agent": agent,
+                    "seed_index": index,
+                    "seed": seed,
+                    "measure_seed": measure_seed,
+                    "overrides": overrides,
+                    "reference": spec.reference,
+                    "measure": measure,
+                }
                 config, error = None, None
                 try:
-                    cfg = resolve(env, agent, {**overrides, "seed": seed},
-                                  reference=spec.reference)
+                    cfg = resolve(env, agent, {**overrides, "seed": seed}, reference=spec.reference)
                     config = cfg.to_dict()
                     config = json.loads(json.dumps(config))  # tuples as lists, as in the manifest
                 except ConfigError as err:
                     error = f"ConfigError: {err}"
                     first_error = first_error or err
-                jobs.append(Job(_digest(key), env, agent, index, seed, measure_seed, overrides,
-                                spec.reference, measure, config, error))
+                jobs.append(
+                    Job(
+                        _digest(key),
+                        env,
+                        agent,
+                        index,
+                        seed,
+                        measure_seed,
+                        overrides,
+                        spec.reference,
+                        measure,
+                        config,
+                        error,
+                    )
+                )
     seeds = [j.seed for j in jobs]
     if len(set(seeds)) != len(seeds):  # about 1e-5 for a 240-job grid; never silently shared
         raise SweepError("two jobs drew the same seed from this root_seed; choose another")

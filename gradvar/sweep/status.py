@@ -14,9 +14,7 @@ import pandas as pd
 from gradvar.sweep.jobs import attempts, is_running, job_dir, manifest_jobs
 from gradvar.sweep.spec import Job, SweepError, env_label, load_spec
 
-
 STATES = ("done", "running", "failed", "pending")
-
 
 
 @dataclass
@@ -34,7 +32,6 @@ class JobStatus:
     """First line of error.txt for failed jobs."""
 
 
-
 def _steps_done(run: Path) -> int:
     done = run / "DONE"
     if done.exists():
@@ -49,7 +46,6 @@ def _steps_done(run: Path) -> int:
             steps = pd.read_parquet(data, columns=["env_steps"])["env_steps"]
             return int(steps.max()) if len(steps) else 0
     return 0
-
 
 
 def job_status(sweep_dir: str | os.PathLike, job: Job) -> JobStatus:
@@ -71,35 +67,45 @@ def job_status(sweep_dir: str | os.PathLike, job: Job) -> JobStatus:
     return JobStatus(job, state, min(_steps_done(jdir / "run"), job.budget), starts, error)
 
 
-
 def sweep_status(sweep_dir: str | os.PathLike) -> list[JobStatus]:
     """Every job of the sweep in ``sweep_dir`` with its state."""
     return [job_status(sweep_dir, job) for job in manifest_jobs(sweep_dir)]
-
 
 
 def counts(statuses: list[JobStatus]) -> dict[str, int]:
     return {s: sum(st.state == s for st in statuses) for s in STATES}
 
 
-
-def format_status(sweep_dir: str | os.PathLike, statuses: list[JobStatus],
-                  bar_width: int = 30) -> str:
+def format_status(
+    sweep_dir: str | os.PathLike, statuses: list[JobStatus], bar_width: int = 30
+) -> str:
     """The status table: counts, an env-step progress bar, one line per job, failed jobs' errors."""
     n = counts(statuses)
     total = sum(s.job.budget for s in statuses)
     done = sum(s.env_steps for s in statuses)
     frac = done / total if total else 1.0
     fill = round(frac * bar_width)
-    lines = [f"sweep {sweep_dir}: {len(statuses)} jobs: "
-             + ", ".join(f"{n[s]} {s}" for s in STATES),
-             f"[{'#' * fill}{'.' * (bar_width - fill)}] {frac:4.0%} of {total:,} env steps", ""]
+    lines = [
+        f"sweep {sweep_dir}: {len(statuses)} jobs: " + ", ".join(f"{n[s]} {s}" for s in STATES),
+        f"[{'#' * fill}{'.' * (bar_width - fill)}] {frac:4.0%} of {total:,} env steps",
+        "",
+    ]
     rows = [("id", "env", "agent", "seed", "state", "env steps", "tries", "error")]
     for s in statuses:
         steps = f"{s.env_steps:,}/{s.job.budget:,}" if s.job.budget else "-"
         err = s.error or ""
-        rows.append((s.job.id, env_label(s.job.env), s.job.agent, str(s.job.seed_index), s.state,
-                     steps, str(s.attempts), err if len(err) <= 60 else err[:57] + "..."))
+        rows.append(
+            (
+                s.job.id,
+                env_label(s.job.env),
+                s.job.agent,
+                str(s.job.seed_index),
+                s.state,
+                steps,
+                str(s.attempts),
+                err if len(err) <= 60 else err[:57] + "...",
+            )
+        )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
     for r in rows:
         lines.append(("  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[-1]).rstrip())
@@ -108,7 +114,6 @@ def format_status(sweep_dir: str | os.PathLike, statuses: list[JobStatus],
         lines += ["", "failed jobs (full traceback in jobs/<id>/error.txt):"]
         lines += [f"  {s.job.id} ({s.job.label}): {s.error}" for s in failed]
     return "\n".join(lines).rstrip()
-
 
 
 def resolve_sweep_dir(target: str | os.PathLike) -> Path:

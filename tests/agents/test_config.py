@@ -8,25 +8,48 @@ def test_reference_runs_the_reference_hyper_parameters_and_quirks():
     assert shipped.max_grad_norm == 0.5 and shipped.actor_lr == 1e-3  # the tuned config
     ref = resolve("cleaner", "asym-ac", reference=True)
     defaults = TrainConfig(env="cleaner", agent="asym-ac")
-    for name in ("actor_lr", "critic_lr", "actor_eps", "critic_eps", "entropy_start",
-                 "entropy_end", "entropy_steps", "q_estimator", "max_grad_norm", "gamma",
-                 "target_update_steps", "max_episode_steps"):
+    for name in (
+        "actor_lr",
+        "critic_lr",
+        "actor_eps",
+        "critic_eps",
+        "entropy_start",
+        "entropy_end",
+        "entropy_steps",
+        "q_estimator",
+        "max_grad_norm",
+        "gamma",
+        "target_update_steps",
+        "max_episode_steps",
+    ):
         assert getattr(ref, name) == getattr(defaults, name), name
     assert ref.steps == REFERENCE_STEPS and ref.max_grad_norm is None
     # the quirks, over explicit overrides too
     assert (ref.bootstrap_truncation, ref.seed_before_init, ref.episodes_per_update) == (
-        False, False, 1)
-    assert resolve("cleaner", "asym-ac", {"episodes_per_update": 4},
-                   reference=True).episodes_per_update == 1
-    assert resolve("cleaner", "asym-ac", {"time_in_state": True},
-                   reference=True).time_in_state is False
+        False,
+        False,
+        1,
+    )
+    assert (
+        resolve(
+            "cleaner", "asym-ac", {"episodes_per_update": 4}, reference=True
+        ).episodes_per_update
+        == 1
+    )
+    assert (
+        resolve("cleaner", "asym-ac", {"time_in_state": True}, reference=True).time_in_state
+        is False
+    )
     # nothing of the per-env config is kept: the reference cuts episodes at 1000 steps, not at
     # the shipped 100 (Heaven-Hell) or 200 (Car-Flag); overrides still apply
     for env in ("heavenhell-3", "car-flag", "shopping-5"):
         assert resolve(env, "asym-ac").max_episode_steps in (100, 200)
         assert resolve(env, "asym-ac", reference=True).max_episode_steps == 1000, env
-    hh = resolve("heavenhell-3", "asym-ac-ais", {"steps": 1000, "actor_lr": 3e-4,
-                                                  "max_episode_steps": 100}, reference=True)
+    hh = resolve(
+        "heavenhell-3",
+        "asym-ac-ais",
+        {"steps": 1000, "actor_lr": 3e-4, "max_episode_steps": 100},
+        reference=True,
+    )
     assert hh.max_episode_steps == 100 and hh.steps == 1000 and hh.actor_lr == 3e-4
     assert hh.entropy_end == 0.1 and hh.detach_ais_targets is False  # the AIS script's
-

@@ -18,13 +18,22 @@ from agents.rollout import EpisodeBatch, sample_episodes
 def _batch(cfg, agent, seed=0) -> EpisodeBatch:
     env = agents.make_env(cfg, cfg.episodes_per_update, seed=seed)
     gen = torch.Generator().manual_seed(seed)
-    return sample_episodes(env, agent.policy_step, agent.initial_hidden(cfg.episodes_per_update),
-                           gen)
+    return sample_episodes(
+        env, agent.policy_step, agent.initial_hidden(cfg.episodes_per_update), gen
+    )
 
 
 def _tiny(agent_name, **changes):
-    base = dict(episodes_per_update=12, hidden_size=16, embed_size=8, head_sizes=(32,),
-                ais_hidden=16, max_episode_steps=40, q_estimator="td0", gamma=0.9)
+    base = dict(
+        episodes_per_update=12,
+        hidden_size=16,
+        embed_size=8,
+        head_sizes=(32,),
+        ais_hidden=16,
+        max_episode_steps=40,
+        q_estimator="td0",
+        gamma=0.9,
+    )
     cfg = resolve("heavenhell-3", agent_name, {**base, **changes})
     torch.manual_seed(0)
     return cfg, agents.build_agent(cfg)
@@ -57,12 +66,11 @@ def test_critic_and_actor_losses_by_hand(bootstrap):
             nxt = 0.0 if last and not cut else float(v[b, t + 1])
             crit += (float(v[b, t]) - (r + g * nxt_tgt)) ** 2
             adv = r + g * nxt - float(v[b, t])
-            act += g ** t * adv * -float(logp[b, t]) - w * float(ent[b, t])
+            act += g**t * adv * -float(logp[b, t]) - w * float(ent[b, t])
         critic_terms.append(crit)
         actor_terms.append(act)
     metrics = a2c.update(learner, batch, cfg, w)
-    assert metrics["critic_loss"] == pytest.approx(sum(critic_terms) / len(critic_terms),
-                                                   rel=1e-5)
+    assert metrics["critic_loss"] == pytest.approx(sum(critic_terms) / len(critic_terms), rel=1e-5)
     assert metrics["actor_loss"] == pytest.approx(sum(actor_terms) / len(actor_terms), rel=1e-5)
 
 
@@ -88,8 +96,9 @@ def test_detached_ais_targets_change_the_gradient_not_the_loss():
         batch = _batch(cfg, agent)
         z = agent.features(batch)
         phi_s = agent.critic.state_encoder(batch.states)
-        losses = agent.ais.losses(z, agent.actor_encoder.phi_a(batch.actions), phi_s,
-                                  batch.rewards, batch.lengths, detach)
+        losses = agent.ais.losses(
+            z, agent.actor_encoder.phi_a(batch.actions), phi_s, batch.rewards, batch.lengths, detach
+        )
         losses["total"].sum().backward()
         totals[detach] = float(losses["total"].sum().detach())
         grads[detach] = agent.critic.state_encoder.weight.grad.clone()

@@ -29,14 +29,18 @@ def test_td0_and_mc_by_hand():
     r, v, n, term = batch()
     nv = next_values(v, n, term, True)
     td0 = q_estimates(r, nv, n, G, "td0")
-    expect = torch.tensor([[1 + G * 0.6, 2 + G * 0.7, 3.0], [1 + G * 0.2, 1 + G * 0.3, 0], [5, 0, 0]])
+    expect = torch.tensor(
+        [[1 + G * 0.6, 2 + G * 0.7, 3.0], [1 + G * 0.2, 1 + G * 0.3, 0], [5, 0, 0]]
+    )
     assert torch.allclose(td0, expect)
     mc = q_estimates(r, nv, n, G, "mc")
-    expect_mc = torch.tensor([
-        [1 + G * 2 + G * G * 3, 2 + G * 3, 3],
-        [1 + G * 1 + G * G * 0.3, 1 + G * 0.3, 0],  # the cut bootstraps V(x_2) = 0.3
-        [5, 0, 0],
-    ])
+    expect_mc = torch.tensor(
+        [
+            [1 + G * 2 + G * G * 3, 2 + G * 3, 3],
+            [1 + G * 1 + G * G * 0.3, 1 + G * 0.3, 0],  # the cut bootstraps V(x_2) = 0.3
+            [5, 0, 0],
+        ]
+    )
     assert torch.allclose(mc, expect_mc)
 
 
@@ -60,11 +64,13 @@ def test_td_n_by_hand():
     r, v, n, term = batch()
     nv = next_values(v, n, term, True)
     out = n_step_returns(r, nv, n, G, 2)
-    expect = torch.tensor([
-        [1 + G * 2 + G * G * 0.7, 2 + G * 3 + 0.0, 3.0],
-        [1 + G * 1 + G * G * 0.3, 1 + G * 0.3, 0.0],
-        [5.0, 0.0, 0.0],
-    ])
+    expect = torch.tensor(
+        [
+            [1 + G * 2 + G * G * 0.7, 2 + G * 3 + 0.0, 3.0],
+            [1 + G * 1 + G * G * 0.3, 1 + G * 0.3, 0.0],
+            [5.0, 0.0, 0.0],
+        ]
+    )
     assert torch.allclose(out, expect)
     # n larger than the episode: the Monte-Carlo return; n = 1: td0
     assert torch.allclose(n_step_returns(r, nv, n, G, 10), q_estimates(r, nv, n, G, "mc"))

@@ -9,8 +9,12 @@ import agents
 from agents.config import resolve
 from agents.rollout import as_tensor, sample_episodes
 
-FAMILIES = [("heavenhell-3", "asym-ac"), ("heavenhell-3", "sym-ac-ais"), ("cleaner", "asym-ac"),
-            ("car-flag", "asym-ac-ais")]
+FAMILIES = [
+    ("heavenhell-3", "asym-ac"),
+    ("heavenhell-3", "sym-ac-ais"),
+    ("cleaner", "asym-ac"),
+    ("car-flag", "asym-ac-ais"),
+]
 
 
 @pytest.mark.parametrize("env_name,agent_name", FAMILIES)

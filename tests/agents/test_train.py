@@ -25,9 +25,18 @@ TIMING = ["wall_time", "steps_per_second"]
 
 
 def tiny(env="heavenhell-3", agent="asym-ac", **kw) -> TrainConfig:
-    small = dict(steps=600, episodes_per_update=4, hidden_size=16, embed_size=8, head_sizes=(32,),
-                 ais_hidden=16, max_episode_steps=50, checkpoint_every=2, eval_episodes=4,
-                 seed=3)
+    small = dict(
+        steps=600,
+        episodes_per_update=4,
+        hidden_size=16,
+        embed_size=8,
+        head_sizes=(32,),
+        ais_hidden=16,
+        max_episode_steps=50,
+        checkpoint_every=2,
+        eval_episodes=4,
+        seed=3,
+    )
     small.update(kw)
     return resolve(env, agent, small)
 
@@ -46,8 +55,18 @@ def test_every_agent_trains_and_writes_its_outputs(tmp_path, agent):
     train_rows = frame[frame.kind == "train"]
     assert train_rows["env_steps"].is_monotonic_increasing
     assert train_rows["env_steps"].iloc[-1] >= 600
-    for col in ("update", "episodes", "return_mean", "length_mean", "actor_loss", "critic_loss",
-                "shadow_loss", "entropy", "actor_grad_norm", "entropy_weight"):
+    for col in (
+        "update",
+        "episodes",
+        "return_mean",
+        "length_mean",
+        "actor_loss",
+        "critic_loss",
+        "shadow_loss",
+        "entropy",
+        "actor_grad_norm",
+        "entropy_weight",
+    ):
         assert train_rows[col].notna().all(), col
     if agent.endswith("-ais"):
         assert train_rows["ais_loss_total"].notna().all()
@@ -76,8 +95,16 @@ def test_same_seed_same_run(tmp_path):
 
 def test_one_step_episodes_give_no_nan(tmp_path):
     # Shopping with the item at the start cell ends after one buy; force length-1 cuts too
-    run = agents.train(tiny("shopping-5", "asym-ac-ais", max_episode_steps=1,
-                            bootstrap_truncation=True, detach_ais_targets=False), tmp_path / "r")
+    run = agents.train(
+        tiny(
+            "shopping-5",
+            "asym-ac-ais",
+            max_episode_steps=1,
+            bootstrap_truncation=True,
+            detach_ais_targets=False,
+        ),
+        tmp_path / "r",
+    )
     frame = metrics(run)
     numeric = frame[frame.kind == "train"].select_dtypes("number")
     numeric = numeric[[c for c in numeric.columns if not c.startswith("eval_")]]
@@ -86,10 +113,29 @@ def test_one_step_episodes_give_no_nan(tmp_path):
 
 
 def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
-    args = ["train", "--env", "heavenhell-3", "--agent", "asym-ac", "--steps", "30000", "--seed", "1",
-            "--set", "episodes_per_update=4", "--set", "hidden_size=16", "--set", "embed_size=8",
-            "--set", "head_sizes=[32]", "--set", "max_episode_steps=50",
-            "--set", "checkpoint_every=5"]
+    args = [
+        "train",
+        "--env",
+        "heavenhell-3",
+        "--agent",
+        "asym-ac",
+        "--steps",
+        "30000",
+        "--seed",
+        "1",
+        "--set",
+        "episodes_per_update=4",
+        "--set",
+        "hidden_size=16",
+        "--set",
+        "embed_size=8",
+        "--set",
+        "head_sizes=[32]",
+        "--set",
+        "max_episode_steps=50",
+        "--set",
+        "checkpoint_every=5",
+    ]
     full = tmp_path / "full"
     assert main(args + ["--out", str(full)]) == 0
     killed = tmp_path / "killed"
@@ -111,8 +157,7 @@ def test_resume_after_sigkill_equals_uninterrupted(tmp_path):
 
 
 @pytest.mark.parametrize("seconds", [0.0, math.inf], ids=["file-every-checkpoint", "file-once"])
-def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, seconds,
-                                                    crash_on_write):
+def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, seconds, crash_on_write):
     # 0: metrics.parquet is rewritten with every checkpoint, and the kill leaves it ahead of
     # latest.pt; inf: only the first checkpoint writes it, the rows since travel in latest.pt
     monkeypatch.setattr(importlib.import_module("agents.rowlog"), "WRITE_SECONDS", seconds)
@@ -169,7 +214,9 @@ def test_refuses_to_overwrite_and_names_the_choices(tmp_path, capsys):
     run = agents.train(tiny(), tmp_path / "r")
     with pytest.raises(agents.RunExistsError, match="finished run"):
         agents.train(tiny(), run)
-    assert main(["train", "--env", "heaven", "--agent", "asym-ac", "--out", str(tmp_path / "x")]) == 2
+    assert (
+        main(["train", "--env", "heaven", "--agent", "asym-ac", "--out", str(tmp_path / "x")]) == 2
+    )
     err = capsys.readouterr().err
     assert "unknown env 'heaven'" in err and "heavenhell-3" in err and "cleaner" in err
     with pytest.raises(ConfigError, match="unknown config key"):
@@ -195,7 +242,8 @@ def test_corrupt_and_foreign_checkpoints_get_clear_errors(tmp_path):
 
 
 def test_entropy_weight_and_target_sync_count_the_batch_first(tmp_path, monkeypatch):
-    # spec/agents.md, A2C update: count the batch's steps, then the entropy weight and the sync
+    # docs/training.md, the A2C update: count the batch's steps, then the entropy weight and
+    # the sync
     cfg = tiny(steps=3000, entropy_steps=2000, target_update_steps=500)
     events = []  # "sync", and the step count after each update's batch, in order
 

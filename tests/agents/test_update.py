@@ -31,16 +31,24 @@ def looped_lambda_returns(rewards, next_vals, lengths, gamma, lam):
 
 def tiny(env_name: str, agent_name: str, num_batches: int, **changes):
     """(cfg, agent, batches): a small agent (torch seed 0) and batches its policy sampled."""
-    base = dict(episodes_per_update=2, hidden_size=16, embed_size=8, head_sizes=(32,),
-                ais_hidden=16, max_episode_steps=20)
+    base = dict(
+        episodes_per_update=2,
+        hidden_size=16,
+        embed_size=8,
+        head_sizes=(32,),
+        ais_hidden=16,
+        max_episode_steps=20,
+    )
     cfg = resolve(env_name, agent_name, {**base, **changes})
     torch.manual_seed(0)
     agent = agents.build_agent(cfg)
     n = cfg.episodes_per_update
     env = agents.make_env(cfg, n, seed=0)
     gen = torch.Generator().manual_seed(0)
-    batches = [sample_episodes(env, agent.policy_step, agent.initial_hidden(n), gen)
-               for _ in range(num_batches)]
+    batches = [
+        sample_episodes(env, agent.policy_step, agent.initial_hidden(n), gen)
+        for _ in range(num_batches)
+    ]
     return cfg, agent, batches
 
 
@@ -54,12 +62,20 @@ def concatenated(net, parts, constant):
     return net(torch.cat(parts, dim=-1))
 
 
-@pytest.mark.parametrize("env_name,agent_name", [("heavenhell-3", "asym-ac"),
-                                                 ("heavenhell-3", "asym-ac-ais"),
-                                                 ("cleaner", "asym-ac-ais")])
+@pytest.mark.parametrize(
+    "env_name,agent_name",
+    [("heavenhell-3", "asym-ac"), ("heavenhell-3", "asym-ac-ais"), ("cleaner", "asym-ac-ais")],
+)
 def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
-    cfg, agent, batches = tiny(env_name, agent_name, 8, episodes_per_update=3,
-                               max_episode_steps=30, q_estimator="td-lambda", shadow_critic=True)
+    cfg, agent, batches = tiny(
+        env_name,
+        agent_name,
+        8,
+        episodes_per_update=3,
+        max_episode_steps=30,
+        q_estimator="td-lambda",
+        shadow_critic=True,
+    )
     if env_name == "cleaner":  # its episodes all run to the cap: pad them with shorter ones
         shorter = tiny(env_name, agent_name, 8, episodes_per_update=2, max_episode_steps=17)[2]
         batches = [EpisodeBatch.concat([b, c]) for b, c in zip(batches, shorter)]
@@ -79,8 +95,9 @@ def test_fast_update_equals_autograd_update(monkeypatch, env_name, agent_name):
     for module in (agents.agent, agents.critics, agents.ais):
         monkeypatch.setattr(module, "on_positions", every_position, raising=False)
         monkeypatch.setattr(module, "apply_to_parts", concatenated, raising=False)
-    monkeypatch.setattr(torch.optim, "Adam",
-                        lambda params, fused=None, **kw: adam(params, foreach=False, **kw))
+    monkeypatch.setattr(
+        torch.optim, "Adam", lambda params, fused=None, **kw: adam(params, foreach=False, **kw)
+    )
     plain = train(copy.deepcopy(agent))
     for name in fast:
         moved = (plain[name] - start[name]).abs().max()
@@ -94,9 +111,11 @@ def test_max_grad_norm_clips_every_step_and_logs_the_norm_before():
     learner = a2c.Learner.build(agent, cfg)
     steps = []  # (optimiser, gradient norm it stepped with)
     for name, opt in learner.optimisers().items():
+
         def record(opt, args, kwargs, name=name):
             grads = [p.grad for g in opt.param_groups for p in g["params"] if p.grad is not None]
             steps.append((name, float(torch.stack([g.norm() for g in grads]).norm())))
+
         opt.register_step_pre_hook(record)
     metrics = a2c.update(learner, batch, cfg, 0.1)
     assert [n for n, _ in steps] == ["ais", "critic", "actor"]

@@ -30,10 +30,14 @@ TIGER = POMDPS / "tiger.pomdp"
 
 BUILTIN = envs.names()
 TIGER_PARAM = pytest.param(
-    str(TIGER), id="tiger.pomdp",
-    marks=pytest.mark.skipif(not TIGER.is_file(),
-                             reason=f"reference model {TIGER} is not available (the shared/ "
-                                    f"folder next to the repository holds it)"))
+    str(TIGER),
+    id="tiger.pomdp",
+    marks=pytest.mark.skipif(
+        not TIGER.is_file(),
+        reason=f"reference model {TIGER} is not available (the shared/ "
+        f"folder next to the repository holds it)",
+    ),
+)
 ALL = [*BUILTIN, TIGER_PARAM]
 #: The envs whose episodes only end by the step limit or by chance (not Cleaner's fixed 200).
 NO_NATURAL_END = [name for name in BUILTIN if name != "cleaner"] + [TIGER_PARAM]
@@ -51,6 +55,7 @@ def is_tiger(name: str) -> bool:
 
 # --- helpers ---------------------------------------------------------------------------------
 
+
 def support_index(support: np.ndarray, state: np.ndarray) -> int:
     """The position of ``state`` among the candidate states ``support`` (exactly one match)."""
     support, state = np.asarray(support), np.asarray(state)
@@ -60,8 +65,9 @@ def support_index(support: np.ndarray, state: np.ndarray) -> int:
     return int(matches[0])
 
 
-def check_state_and_belief(env, info: dict, belief: bool, state_key: str = "state",
-                           belief_key: str = "belief") -> None:
+def check_state_and_belief(
+    env, info: dict, belief: bool, state_key: str = "state", belief_key: str = "belief"
+) -> None:
     """The checks of one SingleEnv info dict (``state_key`` may name ``final_state``)."""
     state = info[state_key]
     assert env.state_space.contains(state), f"{state!r} is not in {env.state_space}"
@@ -91,14 +97,14 @@ def random_single_episode(env, rng: np.random.Generator, seed: int | None = None
 def single_episodes(name: str, count: int, seed: int, max_steps) -> tuple[np.ndarray, np.ndarray]:
     env = envs.make(name, max_steps=max_steps)
     rng = np.random.default_rng(seed + 1)
-    results = [random_single_episode(env, rng, seed=seed if i == 0 else None)
-               for i in range(count)]
+    results = [random_single_episode(env, rng, seed=seed if i == 0 else None) for i in range(count)]
     returns, lengths = zip(*results)
     return np.array(returns), np.array(lengths)
 
 
-def batched_first_episodes(name: str, num_envs: int, seed: int,
-                           max_steps) -> tuple[np.ndarray, np.ndarray]:
+def batched_first_episodes(
+    name: str, num_envs: int, seed: int, max_steps
+) -> tuple[np.ndarray, np.ndarray]:
     """(returns, lengths) of every copy's first episode under uniformly random actions.
 
     With same-step autoreset the reward of the step that ends an episode belongs to that episode,
@@ -157,6 +163,7 @@ def two_sample_pvalue(a: np.ndarray, b: np.ndarray) -> float:
 
 # --- gymnasium checker and registration ----------------------------------------------------
 
+
 @pytest.mark.parametrize("belief", [False, True], ids=["belief_off", "belief_on"])
 @pytest.mark.parametrize("name", ALL)
 def test_gymnasium_env_checker(name, belief):
@@ -170,8 +177,9 @@ def test_gymnasium_env_checker(name, belief):
 def test_gym_ids_cover_every_builtin_name():
     assert sorted(envs.GYM_IDS) == sorted(BUILTIN)
     assert len(set(envs.GYM_IDS.values())) == len(BUILTIN)
-    assert all(gym_id.startswith("gradvar/") and gym_id.endswith("-v0")
-               for gym_id in envs.GYM_IDS.values())
+    assert all(
+        gym_id.startswith("gradvar/") and gym_id.endswith("-v0") for gym_id in envs.GYM_IDS.values()
+    )
 
 
 @pytest.mark.parametrize("name", BUILTIN)
@@ -223,8 +231,13 @@ def test_gymnasium_make_passes_the_env_checker(name, belief):
 
 #: An action that keeps each capped env going forever: HH's N stops at the junction, Shopping's
 #: query, Car-Flag's zero force leaves the car at rest.
-IDLE_ACTION = {"heavenhell-3": 0, "heavenhell-4": 0, "shopping-5": 0, "shopping-6": 0,
-               "car-flag": 3}
+IDLE_ACTION = {
+    "heavenhell-3": 0,
+    "heavenhell-4": 0,
+    "shopping-5": 0,
+    "shopping-6": 0,
+    "car-flag": 3,
+}
 
 
 @pytest.mark.parametrize("name", sorted(IDLE_ACTION))
@@ -246,8 +259,9 @@ def test_gymnasium_time_limit_truncates_at_the_registered_cap(name):
 def test_gymnasium_make_cleaner_has_no_cap_and_ends_at_its_horizon():
     env = gym.make("gradvar/Cleaner-v0")
     assert env.spec.max_episode_steps is None
-    assert not any(isinstance(layer, gym.wrappers.TimeLimit)
-                   for layer in (env, env.env, env.env.env))
+    assert not any(
+        isinstance(layer, gym.wrappers.TimeLimit) for layer in (env, env.env, env.env.env)
+    )
     env.reset(seed=0)
     horizon = envs.REGISTRY["cleaner"].horizon
     flags = [env.step(0)[2:4] for _ in range(horizon)]
@@ -271,8 +285,10 @@ def test_gymnasium_make_vec_gives_the_batched_env(name):
     np.testing.assert_array_equal(obs, obs2)
     np.testing.assert_array_equal(info["state"], info2["state"])
     assert obs.shape[0] == info["state"].shape[0] == 8
-    assert_same(record(vec, random_actions(vec, 30, seed=0)),
-                record(direct, random_actions(direct, 30, seed=0)))
+    assert_same(
+        record(vec, random_actions(vec, 30, seed=0)),
+        record(direct, random_actions(direct, 30, seed=0)),
+    )
 
 
 def test_gymnasium_make_vec_passes_limits_and_options():
@@ -290,6 +306,7 @@ def test_gymnasium_make_vec_passes_limits_and_options():
 
 
 # --- hidden state and belief ------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("belief", [False, True], ids=["belief_off", "belief_on"])
 @pytest.mark.parametrize("name", ALL)
@@ -339,7 +356,8 @@ def test_state_and_belief_at_every_step_of_batched_env(name):
     finals = 0
     for _ in range(90):
         _, _, terminated, truncated, info = env.step(
-            rng.integers(env.single_action_space.n, size=n))
+            rng.integers(env.single_action_space.n, size=n)
+        )
         assert env.state_space.contains(info["state"])
         check(info["state"], info["belief"], range(n))
         if "_final" in info:
@@ -350,6 +368,7 @@ def test_state_and_belief_at_every_step_of_batched_env(name):
 
 
 # --- step limits ------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", NO_NATURAL_END)
 def test_max_steps_truncates_and_never_terminates(name):
@@ -383,9 +402,13 @@ def test_default_limit_is_the_reference_1000_steps(name):
 
 
 def test_cleaner_terminates_at_200_whatever_the_limit():
-    for max_steps, ends_at, how in [("default", 200, "terminated"), (None, 200, "terminated"),
-                                   (300, 200, "terminated"), (200, 200, "terminated"),
-                                   (5, 5, "truncated")]:
+    for max_steps, ends_at, how in [
+        ("default", 200, "terminated"),
+        (None, 200, "terminated"),
+        (300, 200, "terminated"),
+        (200, 200, "terminated"),
+        (5, 5, "truncated"),
+    ]:
         kwargs = {} if max_steps == "default" else {"max_steps": max_steps}
         env = envs.make("cleaner", **kwargs)
         env.reset(seed=0)
@@ -404,6 +427,7 @@ def test_cleaner_terminates_at_200_whatever_the_limit():
 
 
 # --- errors -----------------------------------------------------------------------------------
+
 
 def test_unknown_name_lists_every_valid_name():
     for build in (lambda: envs.make("nope"), lambda: envs.make_batched("nope", 4)):
@@ -450,8 +474,14 @@ def test_bad_limits_and_sizes_are_rejected(bad):
 #: Step caps for the random-policy comparison (the same on both sides): random walks in HH,
 #: Shopping and Car-Flag take hundreds of steps, so a cap keeps the test fast while leaving
 #: plenty of natural ends. Cleaner ends at 200 anyway; Tiger ends after a few steps.
-CAPS = {"heavenhell-3": 150, "heavenhell-4": 150, "shopping-5": 100, "shopping-6": 100,
-        "car-flag": 150, "cleaner": None}
+CAPS = {
+    "heavenhell-3": 150,
+    "heavenhell-4": 150,
+    "shopping-5": 100,
+    "shopping-6": 100,
+    "car-flag": 150,
+    "cleaner": None,
+}
 SINGLE_EPISODES = {"cleaner": 200}  # 200 steps each; 400 for the others
 
 
@@ -459,26 +489,34 @@ SINGLE_EPISODES = {"cleaner": 200}  # 200 steps each; 400 for the others
 def test_batched_and_single_give_the_same_episode_distributions(name):
     cap = CAPS.get(name, "default")
     batched_returns, batched_lengths = batched_first_episodes(name, 256, seed=10, max_steps=cap)
-    single_returns, single_lengths = single_episodes(name, SINGLE_EPISODES.get(name, 400),
-                                                     seed=20, max_steps=cap)
+    single_returns, single_lengths = single_episodes(
+        name, SINGLE_EPISODES.get(name, 400), seed=20, max_steps=cap
+    )
     if name == "cleaner":
         assert (batched_lengths == 200).all() and (single_lengths == 200).all()
     else:
         # The comparison has something to compare: episodes end both ways (or, for Tiger, have
         # several lengths).
         assert np.unique(single_lengths).size > 3
-    for what, a, b in [("returns", batched_returns, single_returns),
-                       ("lengths", batched_lengths, single_lengths)]:
+    for what, a, b in [
+        ("returns", batched_returns, single_returns),
+        ("lengths", batched_lengths, single_lengths),
+    ]:
         p = two_sample_pvalue(a, b)
-        assert p > ALPHA, (f"{name}: batched and single episode {what} differ (p = {p:.2g}; "
-                           f"means {a.mean():.3f} vs {b.mean():.3f})")
+        assert p > ALPHA, (
+            f"{name}: batched and single episode {what} differ (p = {p:.2g}; "
+            f"means {a.mean():.3f} vs {b.mean():.3f})"
+        )
 
 
-@pytest.mark.parametrize("name, cap, other_cap, what", [
-    ("heavenhell-3", 150, 120, "lengths"),
-    ("shopping-5", 100, 70, "returns"),
-    ("car-flag", 150, 100, "returns"),
-])
+@pytest.mark.parametrize(
+    "name, cap, other_cap, what",
+    [
+        ("heavenhell-3", 150, 120, "lengths"),
+        ("shopping-5", 100, 70, "returns"),
+        ("car-flag", 150, 100, "returns"),
+    ],
+)
 def test_the_distribution_comparison_detects_a_real_difference(name, cap, other_cap, what):
     batched = batched_first_episodes(name, 256, seed=10, max_steps=cap)
     single = single_episodes(name, 400, seed=20, max_steps=other_cap)
@@ -497,13 +535,21 @@ def test_two_sample_pvalue_pools_rare_values():
 
 # --- batched env: seeding, clone, set_state ---------------------------------------------------
 
+
 def record(env, actions: np.ndarray) -> list[tuple]:
     """Every output of ``env.step`` over ``actions`` (one row of actions per step)."""
     out = []
     for row in actions:
         obs, rewards, terminated, truncated, info = env.step(row)
-        out.append((obs, rewards, terminated, truncated,
-                    {k: np.asarray(v).copy() for k, v in info.items()}))
+        out.append(
+            (
+                obs,
+                rewards,
+                terminated,
+                truncated,
+                {k: np.asarray(v).copy() for k, v in info.items()},
+            )
+        )
     return out
 
 
@@ -518,8 +564,9 @@ def assert_same(run_a: list[tuple], run_b: list[tuple]) -> None:
 
 
 def random_actions(env, steps: int, seed: int) -> np.ndarray:
-    return np.random.default_rng(seed).integers(env.single_action_space.n,
-                                                size=(steps, env.num_envs))
+    return np.random.default_rng(seed).integers(
+        env.single_action_space.n, size=(steps, env.num_envs)
+    )
 
 
 #: A short cap so that 50 steps include autoresets (and hence the final_* entries).
@@ -585,8 +632,16 @@ def test_single_clone_continues_identically(name):
         out = []
         for a in actions:
             obs, r, term, trunc, info = e.step(a)
-            out.append((np.asarray(obs).tolist(), r, term, trunc,
-                        np.asarray(info["state"]).tolist(), np.asarray(info["belief"]).tolist()))
+            out.append(
+                (
+                    np.asarray(obs).tolist(),
+                    r,
+                    term,
+                    trunc,
+                    np.asarray(info["state"]).tolist(),
+                    np.asarray(info["belief"]).tolist(),
+                )
+            )
             if term or trunc:
                 break
         outputs.append(out)
@@ -629,7 +684,8 @@ def test_set_state_then_replay_follows_the_source_env(name):
 
 @pytest.mark.parametrize("n", [3, 4])
 def test_heavenhell_set_state_into_the_terminal_cells(n):
-    # The spec's table: HH-3 s6 +1, s9 -1, s20 -1, s23 +1; HH-4 s8 +1, s12 -1, s26 -1, s30 +1.
+    # Heaven-Hell's rewards by state: HH-3 s6 +1, s9 -1, s20 -1, s23 +1;
+    # HH-4 s8 +1, s12 -1, s26 -1, s30 +1.
     cells = 4 * n + 2
     terminals = np.array([2 * n, 3 * n, cells + 2 * n, cells + 3 * n])
     assert terminals.tolist() == {3: [6, 9, 20, 23], 4: [8, 12, 26, 30]}[n]
@@ -671,17 +727,31 @@ def test_shopping_set_state_follows_the_model():
     env.reset(seed=0)
     env.set_state(index(0, 0, 4, 1))
     obs, reward, terminated, _, info = env.step(query)
-    assert (obs, reward, terminated, int(info["state"])) == (n * n + 4 * n + 1, -2.0, False,
-                                                             index(0, 0, 4, 1))
+    assert (obs, reward, terminated, int(info["state"])) == (
+        n * n + 4 * n + 1,
+        -2.0,
+        False,
+        index(0, 0, 4, 1),
+    )
     obs, reward, terminated, _, info = env.step(right)
-    assert (obs, reward, terminated, int(info["state"])) == (1 * n + 0, -1.0, False,
-                                                             index(1, 0, 4, 1))
+    assert (obs, reward, terminated, int(info["state"])) == (
+        1 * n + 0,
+        -1.0,
+        False,
+        index(1, 0, 4, 1),
+    )
     assert env.step(buy)[1:3] == (-5.0, False)
 
 
-@pytest.mark.parametrize("x, v, heaven, reward", [(0.98, 0.03, 1.0, 1.0), (0.98, 0.03, -1.0, -1.0),
-                                                  (-0.98, -0.03, 1.0, -1.0),
-                                                  (-0.98, -0.03, -1.0, 1.0)])
+@pytest.mark.parametrize(
+    "x, v, heaven, reward",
+    [
+        (0.98, 0.03, 1.0, 1.0),
+        (0.98, 0.03, -1.0, -1.0),
+        (-0.98, -0.03, 1.0, -1.0),
+        (-0.98, -0.03, -1.0, 1.0),
+    ],
+)
 def test_carflag_set_state_follows_the_model(x, v, heaven, reward):
     env = envs.make("car-flag", belief=True)
     env.reset(seed=0)

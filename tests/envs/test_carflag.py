@@ -83,8 +83,10 @@ def test_ends_pay_plus_or_minus_one(heaven, end):
     assert step_one(core, STAY) == (0.0, False)
 
 
-@pytest.mark.parametrize("x, shown", [(0.2999, False), (0.3, True), (0.5, True), (0.7, True),
-                                      (0.7001, False), (-0.5, False)])
+@pytest.mark.parametrize(
+    "x, shown",
+    [(0.2999, False), (0.3, True), (0.5, True), (0.7, True), (0.7001, False), (-0.5, False)],
+)
 def test_direction_only_in_the_band(x, shown):
     for heaven in (-1, 1):
         core = one_copy(x, 0.0, heaven)
@@ -123,7 +125,8 @@ def test_rollouts_direction_band_terminal_rewards_and_bounds():
         at_end = np.abs(final_state[:, 0]) >= 1.0
         np.testing.assert_array_equal(terminated, at_end)
         np.testing.assert_array_equal(
-            rewards, np.where(at_end, np.sign(final_state[:, 0]) * final_state[:, 2], 0.0))
+            rewards, np.where(at_end, np.sign(final_state[:, 0]) * final_state[:, 2], 0.0)
+        )
         ends += terminated.sum()
     assert ends > n
 
@@ -157,7 +160,7 @@ def test_scripted_policy_matches_the_measured_lengths():
         seed += 1
     assert 33 <= min(lengths[1]) and max(lengths[1]) <= 40
     assert 67 <= min(lengths[-1]) and max(lengths[-1]) <= 101
-    # The spec measured the side being seen around step 19.
+    # In the reference code the side is first seen around step 19.
     assert 15 <= np.mean(seen) <= 23
 
 
@@ -246,7 +249,7 @@ def test_batched_steps_equal_single_cores():
     singles = []
     for i in range(n):
         single = CarFlagCore(1, belief=True)
-        single.set_states(np.array([0]), start[i:i + 1], np.array([0]))
+        single.set_states(np.array([0]), start[i : i + 1], np.array([0]))
         singles.append(single)
     rng = np.random.default_rng(1)
     bias = rng.choice([LEFT, RIGHT], size=n)
@@ -254,7 +257,7 @@ def test_batched_steps_equal_single_cores():
         actions = np.where(rng.random(n) < 0.7, bias, rng.integers(0, 7, size=n))
         rewards, terminated = batched.step(actions, rng)
         for i, single in enumerate(singles):
-            r, t = single.step(actions[i:i + 1], rng)
+            r, t = single.step(actions[i : i + 1], rng)
             assert r[0] == rewards[i] and t[0] == terminated[i]
             np.testing.assert_array_equal(single.obs[0], batched.obs[i])
             np.testing.assert_array_equal(single.states()[0], batched.states()[i])

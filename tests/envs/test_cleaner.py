@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 from envs.cleaner import WALLS, CleanerCore
 from envs.core import BatchedEnv, SingleEnv
 
-# The map as the spec gives it (measured from the reference), top row first.
+# The map as the reference code has it, top row first.
 SPEC_MAP = """
 #############
 #.#.....#...#
@@ -41,7 +41,8 @@ def windows(obs: np.ndarray) -> np.ndarray:
 
 
 def reference_obs(dirt: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    """The observation written out cell by cell, straight from the spec's wording."""
+    """The observation written out cell by cell, straight from the env's definition
+    (docs/envs.md)."""
     out = []
     for robot in range(2):
         r, c = pos[robot]
@@ -194,7 +195,7 @@ def test_return_is_at_most_71_and_reachable():
     assert terminated.all()
     dirty_left = info["final_state"].reshape(n, 169, 5)[:, :, 2].sum(axis=1)
     np.testing.assert_array_equal(returns, 71 - dirty_left)
-    # The spec measured 26 cells in one uniformly random episode.
+    # One uniformly random episode of the reference code cleaned 26 cells.
     assert returns.max() <= 71 and 15 <= returns.mean() <= 30
 
 
@@ -208,8 +209,9 @@ def test_obs_and_state_match_the_spec_encoding_along_random_rollouts():
         core = env.core
         for i in range(n):
             np.testing.assert_array_equal(obs[i], reference_obs(core.dirt[i], core.pos[i]))
-            np.testing.assert_array_equal(info["state"][i],
-                                          reference_state(core.dirt[i], core.pos[i]))
+            np.testing.assert_array_equal(
+                info["state"][i], reference_state(core.dirt[i], core.pos[i])
+            )
 
 
 def test_time_in_state():

@@ -21,11 +21,18 @@ def test_user_errors_keep_value_error_and_add_gradvar_error(error):
     assert issubclass(error, ValueError)  # `except ValueError` callers keep working
 
 
-@pytest.mark.parametrize("fail, words", [
-    (lambda: envs.make("nope"), ["unknown env 'nope'", "heavenhell-3", "cleaner", ".pomdp"]),
-    (lambda: parse_pomdp("states: 2\nactions: 1\nobservations: 1\nstart: 0.5 0.4\n", "m.pomdp"),
-     ["m.pomdp, line 4", "start distribution sums to 0.9"]),
-])
+@pytest.mark.parametrize(
+    "fail, words",
+    [
+        (lambda: envs.make("nope"), ["unknown env 'nope'", "heavenhell-3", "cleaner", ".pomdp"]),
+        (
+            lambda: parse_pomdp(
+                "states: 2\nactions: 1\nobservations: 1\nstart: 0.5 0.4\n", "m.pomdp"
+            ),
+            ["m.pomdp, line 4", "start distribution sums to 0.9"],
+        ),
+    ],
+)
 def test_raised_errors_are_caught_as_gradvar_errors_on_one_line(fail, words):
     with pytest.raises(GradvarError) as caught:
         fail()

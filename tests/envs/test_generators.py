@@ -19,15 +19,22 @@ REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" 
 def reference(name: str) -> TabularModel:
     path = REFERENCE / f"{name}.pomdp"
     if not path.is_file():
-        pytest.skip(f"reference model {path} is not available (the shared/ folder next to the "
-                    f"repository holds it)")
+        pytest.skip(
+            f"reference model {path} is not available (the shared/ folder next to the "
+            f"repository holds it)"
+        )
     return load_pomdp(path)
 
 
-@pytest.mark.parametrize("build, n, name", [
-    (heavenhell, 3, "heavenhell_3"), (heavenhell, 4, "heavenhell_4"),
-    (shopping, 5, "shopping_5.v1"), (shopping, 6, "shopping_6.v1"),
-])
+@pytest.mark.parametrize(
+    "build, n, name",
+    [
+        (heavenhell, 3, "heavenhell_3"),
+        (heavenhell, 4, "heavenhell_4"),
+        (shopping, 5, "shopping_5.v1"),
+        (shopping, 6, "shopping_6.v1"),
+    ],
+)
 def test_generator_equals_reference_file(build, n, name):
     generated, parsed = build(n), reference(name)
     assert generated.differences(parsed, atol=0.0) == []
@@ -37,9 +44,13 @@ def test_generator_equals_reference_file(build, n, name):
     assert generated.discount == parsed.discount
     # The comparison sees single-entry changes (here: one reward made s'-specific).
     R = generated.R
-    tweaked = TabularModel(generated.T, generated.O,
-                           type(R)(R.base, {(0, 1, 2): R.base[0, 1] + 1.0}), generated.start,
-                           generated.reset)
+    tweaked = TabularModel(
+        generated.T,
+        generated.O,
+        type(R)(R.base, {(0, 1, 2): R.base[0, 1] + 1.0}),
+        generated.start,
+        generated.reset,
+    )
     assert len(tweaked.differences(parsed)) == 1
 
 
@@ -71,10 +82,10 @@ def test_heavenhell_structure_for_any_n(n):
 @pytest.mark.parametrize("n", [1, 2, 4, 7])
 def test_shopping_structure_for_any_n(n):
     model = shopping(n)
-    S = n ** 4
+    S = n**4
     assert (model.num_states, model.num_actions, model.num_observations) == (S, 6, 2 * n * n)
     np.testing.assert_allclose(model.start[: n * n], 1.0 / (n * n))
-    assert model.start[n * n:].sum() == 0.0
+    assert model.start[n * n :].sum() == 0.0
     assert np.flatnonzero(model.reset[5]).tolist() == list(range(0, S, n * n + 1))
     assert not model.reset[:5].any()
     # From agent (0, 0) with the item at (n-1, n-1): right clamps at the wall, up moves y.
@@ -85,8 +96,9 @@ def test_shopping_structure_for_any_n(n):
     assert s == ((n - 1) * n) * n * n + item  # agent at (n-1, 0)
     assert model.observation(0, s).argmax() == n * n + item  # query shows the item
     assert model.observation(3, s).argmax() == (n - 1) * n  # a move shows the agent
-    assert set(model.R.distinct_values().tolist()) == ({-5.0, -2.0, -1.0, 10.0} if n > 1
-                                                       else {-2.0, -1.0, 10.0})
+    assert set(model.R.distinct_values().tolist()) == (
+        {-5.0, -2.0, -1.0, 10.0} if n > 1 else {-2.0, -1.0, 10.0}
+    )
 
 
 @pytest.mark.parametrize("build", [heavenhell, shopping])

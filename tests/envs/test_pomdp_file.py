@@ -12,8 +12,13 @@ import pytest
 
 import envs
 from envs import pomdp_file
-from envs.pomdp_file import (ROUNDING_TOL, PomdpFormatError, PomdpRoundingWarning, load_pomdp,
-                             parse_pomdp)
+from envs.pomdp_file import (
+    ROUNDING_TOL,
+    PomdpFormatError,
+    PomdpRoundingWarning,
+    load_pomdp,
+    parse_pomdp,
+)
 from envs.tabular import ROW_SUM_TOL, TabularModel
 
 REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "pomdps"
@@ -23,8 +28,10 @@ REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" 
 def reference(name: str) -> TabularModel:
     path = REFERENCE / f"{name}.pomdp"
     if not path.is_file():
-        pytest.skip(f"reference model {path} is not available (the shared/ folder next to the "
-                    f"repository holds it)")
+        pytest.skip(
+            f"reference model {path} is not available (the shared/ folder next to the "
+            f"repository holds it)"
+        )
     return load_pomdp(path)
 
 
@@ -57,7 +64,7 @@ def test_benchmark_files_match_the_spec(name):
         assert set(np.flatnonzero(model.reset.any(axis=0)).tolist()) == terminal
         assert model.reset[:, sorted(terminal)].all()
     else:  # Shopping: only buy on the item, states 26k (n=5) / 37k (n=6)
-        n = int(round(S ** 0.25))
+        n = int(round(S**0.25))
         assert model.action_names == ["query", "left", "right", "up", "down", "buy"]
         assert not model.reset[:5].any()
         assert np.flatnonzero(model.reset[5]).tolist() == list(range(0, S, n * n + 1))
@@ -147,7 +154,9 @@ def test_start_forms():
 
 
 def test_transition_forms_apply_in_file_order():
-    model = parse_pomdp(HEADER + """
+    model = parse_pomdp(
+        HEADER
+        + """
 start: a
 T: go identity
 T: go : a : b-1 1.0        # override one row: a -> b-1 (keeps the identity entry a -> a)
@@ -160,7 +169,8 @@ T: stay : b-1 : * 0.0      # blank the row, then fill it
 T: stay : b-1 : c 1
 T: * : c reset
 O: * uniform
-""")
+"""
+    )
     T = model.dense_transitions()
     np.testing.assert_array_equal(T[0], [[0, 1, 0], [0, 1, 0], [1, 0, 0]])  # reset row = start
     np.testing.assert_allclose(T[1], [[1 / 3] * 3, [0, 0, 1], [1, 0, 0]])
@@ -168,7 +178,9 @@ O: * uniform
 
 
 def test_transition_matrix_and_later_blanket_entries():
-    model = parse_pomdp(HEADER + """
+    model = parse_pomdp(
+        HEADER
+        + """
 T: go : a : c 1.0
 T: go
 0 1 0
@@ -179,14 +191,17 @@ T: stay : 1 : 1 1.0
 T: stay : 1 : 0 0.0
 T: stay : 1 : 2 0.0
 O: * uniform
-""")
+"""
+    )
     T = model.dense_transitions()
     np.testing.assert_array_equal(T[0], np.roll(np.eye(3), 1, axis=1))  # matrix replaced the entry
     np.testing.assert_allclose(T[1], [[1 / 3] * 3, [0, 1, 0], [1 / 3] * 3])
 
 
 def test_observation_forms():
-    model = parse_pomdp(HEADER + """
+    model = parse_pomdp(
+        HEADER
+        + """
 T: * identity
 O: go
 1 0
@@ -197,13 +212,16 @@ O: stay : c 0.9 0.1
 O: stay : a : 0 1.0
 O: stay : a : 1 0.0
 O: * : b-1 : * 0.5
-""")
+"""
+    )
     np.testing.assert_allclose(model.O[0], [[1, 0], [0.5, 0.5], [0.5, 0.5]])
     np.testing.assert_allclose(model.O[1], [[1, 0], [0.5, 0.5], [0.9, 0.1]])
 
 
 def test_reward_forms_apply_in_file_order():
-    model = parse_pomdp(HEADER + """
+    model = parse_pomdp(
+        HEADER
+        + """
 T: * identity
 O: * uniform
 R: * : * : * : * -1
@@ -219,7 +237,8 @@ R: stay : b-1
 8 9
 8 9
 8 9
-""")
+"""
+    )
     R = model.dense_rewards()
     assert (R[0, 0] == 5).all() and (R[0, 2] == -1).all()
     np.testing.assert_array_equal(R[0, 1], [[2, -1], [2, -1], [2, 7]])
@@ -241,45 +260,75 @@ def test_load_pomdp_reads_a_file(tmp_path):
 GOOD_BODY = "T: * identity\nO: * uniform\n"
 
 
-@pytest.mark.parametrize("text, line, problem", [
-    ("states: 2\nvalues: cost\nactions: 1\nobservations: 1\n" + GOOD_BODY, 2,
-     "values: cost is not supported"),
-    (HEADER + "start: d\n" + GOOD_BODY, 7, "unknown state name 'd'"),
-    (HEADER + "start include: a x\n" + GOOD_BODY, 7, "unknown state name 'x'"),
-    (HEADER + "start: 0.5 0.5\n" + GOOD_BODY, 7,
-     "wrong number of entries for the start distribution: expected 3, got 2"),
-    (HEADER + "start: 0.5 0.4 0.0\n" + GOOD_BODY, 7, "start distribution sums to 0.9"),
-    (HEADER + GOOD_BODY + "T: go : a\n 0.5 0.5\n", 9,
-     "wrong number of entries for a row of T (3 states): expected 3, got 2"),
-    (HEADER + GOOD_BODY + "O: go\n1 0\n0 1\n", 9,
-     "wrong number of entries for a 3 x 2 O matrix: expected 6, got 4"),
-    (HEADER + GOOD_BODY + "T: go : a : b-1 0.9\n", 9,
-     "row of T for action 'go' state 'a' sums to 1.9, not 1"),
-    (HEADER + GOOD_BODY + "O: stay : c : 0 0.2\n", 9,
-     "row of O for action 'stay' next state 'c' sums to 0.7, not 1"),
-    (HEADER + GOOD_BODY + "T: go : a : a 1.5\n", 9, "probability 1.5 is outside [0, 1]"),
-    (HEADER + GOOD_BODY + "T: walk : a : a 1\n", 9, "unknown action name 'walk'"),
-    (HEADER + GOOD_BODY + "O: go : a : 2 1\n", 9, "observation index 2 out of range"),
-    (HEADER + GOOD_BODY + "R: go : a : * : * %\n", 9, "unexpected text '%'"),
-    (HEADER + GOOD_BODY + "R: go : a : * : * 1 2\n", 9,
-     "wrong number of entries for R: a : s : s' : o (one value): expected 1, got 2"),
-    (HEADER + GOOD_BODY + "R: go 1\n", 9, "R entry needs at least an action and a state"),
-    (HEADER + GOOD_BODY + "T: go : a\n", 9, "T entry has no values"),
-    (HEADER + GOOD_BODY + "T: go reset\n", 9, "reset needs an action and a state"),
-    (HEADER.replace("discount: 0.9", "discount: 1.5") + GOOD_BODY, 6,
-     "discount 1.5 is outside [0, 1]"),
-    (HEADER + GOOD_BODY + "states: 4\n", 9, "'states' must come before start:"),
-    (HEADER + GOOD_BODY + "start: a\n", 9, "start must come before the T/O/R entries"),
-    ("states 3\n", 1, "expected ':' after 'states'"),
-    ("states: a b a\n", 1, "state name 'a' is declared twice"),
-    ("actions: reset\n", 1, "action name 'reset' is a reserved word"),
-    ("states: 2\nactions: 2\nT: * identity\n", 3, "observations: must be declared before 'T'"),
-    ("junk here\n" + HEADER, 1, "expected a statement"),
-    (HEADER + "junk here\n", 6, "discount: needs exactly one number"),  # values run on
-    (HEADER + "T: * identity\n", 7, "row of O for action 'go' next state 'a' sums to 0, not 1"),
-    (HEADER + "T: go identity\nO: * uniform\n\n", 8,  # never written: the last line
-     "row of T for action 'stay' state 'a' sums to 0, not 1"),
-])
+@pytest.mark.parametrize(
+    "text, line, problem",
+    [
+        (
+            "states: 2\nvalues: cost\nactions: 1\nobservations: 1\n" + GOOD_BODY,
+            2,
+            "values: cost is not supported",
+        ),
+        (HEADER + "start: d\n" + GOOD_BODY, 7, "unknown state name 'd'"),
+        (HEADER + "start include: a x\n" + GOOD_BODY, 7, "unknown state name 'x'"),
+        (
+            HEADER + "start: 0.5 0.5\n" + GOOD_BODY,
+            7,
+            "wrong number of entries for the start distribution: expected 3, got 2",
+        ),
+        (HEADER + "start: 0.5 0.4 0.0\n" + GOOD_BODY, 7, "start distribution sums to 0.9"),
+        (
+            HEADER + GOOD_BODY + "T: go : a\n 0.5 0.5\n",
+            9,
+            "wrong number of entries for a row of T (3 states): expected 3, got 2",
+        ),
+        (
+            HEADER + GOOD_BODY + "O: go\n1 0\n0 1\n",
+            9,
+            "wrong number of entries for a 3 x 2 O matrix: expected 6, got 4",
+        ),
+        (
+            HEADER + GOOD_BODY + "T: go : a : b-1 0.9\n",
+            9,
+            "row of T for action 'go' state 'a' sums to 1.9, not 1",
+        ),
+        (
+            HEADER + GOOD_BODY + "O: stay : c : 0 0.2\n",
+            9,
+            "row of O for action 'stay' next state 'c' sums to 0.7, not 1",
+        ),
+        (HEADER + GOOD_BODY + "T: go : a : a 1.5\n", 9, "probability 1.5 is outside [0, 1]"),
+        (HEADER + GOOD_BODY + "T: walk : a : a 1\n", 9, "unknown action name 'walk'"),
+        (HEADER + GOOD_BODY + "O: go : a : 2 1\n", 9, "observation index 2 out of range"),
+        (HEADER + GOOD_BODY + "R: go : a : * : * %\n", 9, "unexpected text '%'"),
+        (
+            HEADER + GOOD_BODY + "R: go : a : * : * 1 2\n",
+            9,
+            "wrong number of entries for R: a : s : s' : o (one value): expected 1, got 2",
+        ),
+        (HEADER + GOOD_BODY + "R: go 1\n", 9, "R entry needs at least an action and a state"),
+        (HEADER + GOOD_BODY + "T: go : a\n", 9, "T entry has no values"),
+        (HEADER + GOOD_BODY + "T: go reset\n", 9, "reset needs an action and a state"),
+        (
+            HEADER.replace("discount: 0.9", "discount: 1.5") + GOOD_BODY,
+            6,
+            "discount 1.5 is outside [0, 1]",
+        ),
+        (HEADER + GOOD_BODY + "states: 4\n", 9, "'states' must come before start:"),
+        (HEADER + GOOD_BODY + "start: a\n", 9, "start must come before the T/O/R entries"),
+        ("states 3\n", 1, "expected ':' after 'states'"),
+        ("states: a b a\n", 1, "state name 'a' is declared twice"),
+        ("actions: reset\n", 1, "action name 'reset' is a reserved word"),
+        ("states: 2\nactions: 2\nT: * identity\n", 3, "observations: must be declared before 'T'"),
+        ("junk here\n" + HEADER, 1, "expected a statement"),
+        (HEADER + "junk here\n", 6, "discount: needs exactly one number"),  # values run on
+        (HEADER + "T: * identity\n", 7, "row of O for action 'go' next state 'a' sums to 0, not 1"),
+        (
+            HEADER + "T: go identity\nO: * uniform\n\n",
+            8,  # never written: the last line
+            "row of T for action 'stay' state 'a' sums to 0, not 1",
+        ),
+    ],
+)
 def test_errors_name_file_line_and_problem(tmp_path, text, line, problem):
     path = write(tmp_path, text, "broken.pomdp")
     with pytest.raises(PomdpFormatError) as caught:
@@ -343,22 +392,29 @@ def test_rounded_probabilities_are_renormalised_with_a_warning_naming_the_line(t
     messages = rounding_warnings(record)
     assert len(messages) == 3  # start, T, O: one warning each
     start, T_row, O_row = messages
-    assert start.startswith(f"tiger6.pomdp, line {START_LINE}: start distribution sums to "
-                            f"1.000005; renormalised to 1")
-    assert T_row.startswith(f"tiger6.pomdp, line {T_ROW_LINE}: row of T for action 'listen' "
-                            f"state 'tiger-left' sums to 1.000005; renormalised to 1")
+    assert start.startswith(
+        f"tiger6.pomdp, line {START_LINE}: start distribution sums to 1.000005; renormalised to 1"
+    )
+    assert T_row.startswith(
+        f"tiger6.pomdp, line {T_ROW_LINE}: row of T for action 'listen' "
+        f"state 'tiger-left' sums to 1.000005; renormalised to 1"
+    )
     # Three O rows are off (open-left's second, both of open-right's): the first is named.
-    assert O_row.startswith(f"tiger6.pomdp, line {O_ROW_LINE}: row of O for action 'open-left' "
-                            f"next state 'tiger-right' sums to 1.000001; renormalised to 1, as "
-                            f"were 2 more rows of O")
+    assert O_row.startswith(
+        f"tiger6.pomdp, line {O_ROW_LINE}: row of O for action 'open-left' "
+        f"next state 'tiger-right' sums to 1.000001; renormalised to 1, as "
+        f"were 2 more rows of O"
+    )
     assert all("\n" not in m and "0.0001" in m for m in messages)
 
     # Renormalised means divided by the row's sum: the ratios are the file's.
     np.testing.assert_allclose(model.start, np.array([0.500005, 0.5]) / 1.000005, rtol=1e-15)
-    np.testing.assert_allclose(model.transition(0, 0), np.array([0.999993, 0.000012]) / 1.000005,
-                               rtol=1e-15)
-    np.testing.assert_allclose(model.observation(1, 1), np.array([0.333334, 0.333334, 0.333333])
-                               / 1.000001, rtol=1e-15)
+    np.testing.assert_allclose(
+        model.transition(0, 0), np.array([0.999993, 0.000012]) / 1.000005, rtol=1e-15
+    )
+    np.testing.assert_allclose(
+        model.observation(1, 1), np.array([0.333334, 0.333334, 0.333333]) / 1.000001, rtol=1e-15
+    )
     np.testing.assert_allclose(model.observation(2, 0), np.full(3, 1 / 3), rtol=1e-15)
     # The reset rows hold the renormalised start, and every row now sums to 1 tightly.
     np.testing.assert_array_equal(model.transition(0, 1), model.start)
@@ -382,31 +438,57 @@ def test_a_rounded_file_runs_as_an_env(tmp_path):
 def test_files_that_sum_to_one_load_without_a_warning(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        parse_pomdp(ROUNDED_TIGER.replace("0.500005", "0.5").replace("0.999993", "0.999988")
-                    .replace("0.333334\n0.333334 0.333334 0.333333", "0.333334\n"
-                             "0.333334 0.333333 0.333333")
-                    .replace("O: open-right : * : obs-left 0.333334", "O: open-right uniform")
-                    .replace("O: open-right : * : obs-right 0.333334\n", "")
-                    .replace("O: open-right : * : obs-none 0.333334\n", ""))
+        parse_pomdp(
+            ROUNDED_TIGER.replace("0.500005", "0.5")
+            .replace("0.999993", "0.999988")
+            .replace("0.333334\n0.333334 0.333334 0.333333", "0.333334\n0.333334 0.333333 0.333333")
+            .replace("O: open-right : * : obs-left 0.333334", "O: open-right uniform")
+            .replace("O: open-right : * : obs-right 0.333334\n", "")
+            .replace("O: open-right : * : obs-none 0.333334\n", "")
+        )
         if REFERENCE.is_dir():
             for name in ("tiger", "4x3", "heavenhell_3"):
                 reference.__wrapped__(name)
 
 
-@pytest.mark.parametrize("old, new, line, problem", [
-    ("start: 0.500005 0.5", "start: 0.5002 0.5", START_LINE,
-     "start distribution sums to 1.0002, not 1"),
-    ("start: 0.500005 0.5", "start: 0.4998 0.5", START_LINE,
-     "start distribution sums to 0.9998, not 1"),
-    ("0.999993 0.000012", "0.999993 0.000212", T_ROW_LINE,
-     "row of T for action 'listen' state 'tiger-left' sums to 1.000205, not 1"),
-    ("0.333334 0.333334 0.333333", "0.333434 0.333334 0.333333", O_ROW_LINE,
-     "row of O for action 'open-left' next state 'tiger-right' sums to 1.000101, not 1"),
-    ("obs-none 0.333334", "obs-none 0.333434", O_ENTRY_LINE,
-     "row of O for action 'open-right' next state 'tiger-left' sums to 1.000102, not 1"),
-])
-def test_sums_beyond_the_tolerance_are_still_refused_without_a_warning(tmp_path, old, new, line,
-                                                                      problem):
+@pytest.mark.parametrize(
+    "old, new, line, problem",
+    [
+        (
+            "start: 0.500005 0.5",
+            "start: 0.5002 0.5",
+            START_LINE,
+            "start distribution sums to 1.0002, not 1",
+        ),
+        (
+            "start: 0.500005 0.5",
+            "start: 0.4998 0.5",
+            START_LINE,
+            "start distribution sums to 0.9998, not 1",
+        ),
+        (
+            "0.999993 0.000012",
+            "0.999993 0.000212",
+            T_ROW_LINE,
+            "row of T for action 'listen' state 'tiger-left' sums to 1.000205, not 1",
+        ),
+        (
+            "0.333334 0.333334 0.333333",
+            "0.333434 0.333334 0.333333",
+            O_ROW_LINE,
+            "row of O for action 'open-left' next state 'tiger-right' sums to 1.000101, not 1",
+        ),
+        (
+            "obs-none 0.333334",
+            "obs-none 0.333434",
+            O_ENTRY_LINE,
+            "row of O for action 'open-right' next state 'tiger-left' sums to 1.000102, not 1",
+        ),
+    ],
+)
+def test_sums_beyond_the_tolerance_are_still_refused_without_a_warning(
+    tmp_path, old, new, line, problem
+):
     assert ROUNDED_TIGER.count(old) == 1
     path = write(tmp_path, ROUNDED_TIGER.replace(old, new), "tiger6.pomdp")
     with warnings.catch_warnings(record=True) as record:

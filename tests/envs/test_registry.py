@@ -20,11 +20,21 @@ OLD_GYM_IDS = {
     "cleaner": "gradvar/Cleaner-v0",
 }
 OLD_OPTIMAL_RETURNS = {
-    "heavenhell-3": 1.0, "heavenhell-4": 1.0, "shopping-5": 4.0, "shopping-6": 3.0,
-    "car-flag": 1.0, "cleaner": 71.0,
+    "heavenhell-3": 1.0,
+    "heavenhell-4": 1.0,
+    "shopping-5": 4.0,
+    "shopping-6": 3.0,
+    "car-flag": 1.0,
+    "cleaner": 71.0,
 }
-OLD_FAMILIES = {"heavenhell-3": "tabular", "heavenhell-4": "tabular", "shopping-5": "tabular",
-                "shopping-6": "tabular", "car-flag": "car-flag", "cleaner": "cleaner"}
+OLD_FAMILIES = {
+    "heavenhell-3": "tabular",
+    "heavenhell-4": "tabular",
+    "shopping-5": "tabular",
+    "shopping-6": "tabular",
+    "car-flag": "car-flag",
+    "cleaner": "cleaner",
+}
 
 
 def test_views_equal_the_old_dicts_in_value_type_and_order():
@@ -78,17 +88,24 @@ def test_a_pomdp_path_gets_an_entry_without_builtin_facts(tmp_path):
     for name in (str(path), Path(path)):
         entry = lookup(name)
         assert (entry.family, entry.gym_id, entry.optimal_return, entry.horizon) == (
-            "tabular", None, None, None)
+            "tabular",
+            None,
+            None,
+            None,
+        )
         assert entry.max_episode_steps == 1000 and entry.name == str(path)
         assert envs.family(name) == "tabular"
     assert envs.make(str(path)).max_steps == 1000
 
 
-@pytest.mark.parametrize("bad, words", [
-    ("nope", ["unknown env 'nope'", *OLD_GYM_IDS, ".pomdp"]),
-    ("missing.pomdp", ["no such .pomdp file: 'missing.pomdp'"]),
-    (3, ["env name must be a string or path, got 3"]),
-])
+@pytest.mark.parametrize(
+    "bad, words",
+    [
+        ("nope", ["unknown env 'nope'", *OLD_GYM_IDS, ".pomdp"]),
+        ("missing.pomdp", ["no such .pomdp file: 'missing.pomdp'"]),
+        (3, ["env name must be a string or path, got 3"]),
+    ],
+)
 def test_lookup_and_family_refuse_unknown_names(bad, words):
     for call in (lookup, envs.family):
         with pytest.raises(envs.UnknownEnvError) as caught:

@@ -27,8 +27,10 @@ REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" 
 def reference(name: str) -> TabularModel:
     path = REFERENCE / f"{name}.pomdp"
     if not path.is_file():
-        pytest.skip(f"reference model {path} is not available (the shared/ folder next to the "
-                    f"repository holds it)")
+        pytest.skip(
+            f"reference model {path} is not available (the shared/ folder next to the "
+            f"repository holds it)"
+        )
     return load_pomdp(path)
 
 
@@ -44,11 +46,11 @@ def random_model(seed: int, S: int = 3, A: int = 2, O: int = 3, zeros: bool = Tr
         return p / p.sum(axis=-1, keepdims=True)
 
     reset = rng.random((A, S)) < 0.2
-    return TabularModel(rows(A, S, S), rows(A, S, O), rng.normal(size=(A, S, S, O)), rows(S),
-                        reset)
+    return TabularModel(rows(A, S, S), rows(A, S, O), rng.normal(size=(A, S, S, O)), rows(S), reset)
 
 
 # --- TabularModel and RewardTable ---------------------------------------------------------
+
 
 def test_accessors_agree_with_dense_arrays():
     model = random_model(0)
@@ -58,8 +60,9 @@ def test_accessors_agree_with_dense_arrays():
         assert model.observation(a, t)[o] == model.O[a, t, o]
         assert model.reward(s, a, t, o) == R[a, s, t, o]
         assert model.terminal(s, a) == model.reset[a, s]
-    s, a, t, o = (np.array(x) for x in zip(*itertools.product(range(3), range(2), range(3),
-                                                              range(3))))
+    s, a, t, o = (
+        np.array(x) for x in zip(*itertools.product(range(3), range(2), range(3), range(3)))
+    )
     np.testing.assert_array_equal(model.rewards(s, a, t, o), R[a, s, t, o])
     np.testing.assert_array_equal(model.terminals(s, a), model.reset[a, s])
 
@@ -93,8 +96,12 @@ def test_differences_find_every_single_entry_change():
     O2[0, 1] = np.roll(O2[0, 1], 1)
     reset2 = model.reset.copy()
     reset2[1, 1] ^= True
-    for other in (changed(transitions=T2), changed(observations=O2), changed(reset=reset2),
-                  changed(start=np.roll(model.start, 1))):
+    for other in (
+        changed(transitions=T2),
+        changed(observations=O2),
+        changed(reset=reset2),
+        changed(start=np.roll(model.start, 1)),
+    ):
         assert len(model.differences(other)) == 1 and not model.allclose(other)
     for index in [(0, 0, 0, 0), (1, 2, 2, 2), (1, 1, 0, 2)]:
         R2 = R.copy()
@@ -153,8 +160,13 @@ def test_samplers_follow_the_probabilities():
 
 # --- the Bayes filter ---------------------------------------------------------------------
 
-def brute_force_belief(model: TabularModel, actions: list[int], observations: list[int],
-                       continued: list[bool] | None = None) -> np.ndarray:
+
+def brute_force_belief(
+    model: TabularModel,
+    actions: list[int],
+    observations: list[int],
+    continued: list[bool] | None = None,
+) -> np.ndarray:
     """P(s_t | a_0, o_1, ..., a_{t-1}, o_t, and which steps did not end the episode)
     by summing over every state sequence."""
     T, O = model.dense_transitions(), model.O
@@ -185,9 +197,12 @@ def test_belief_filter_matches_enumeration(seed):
         observations.append(core.obs.copy())
         continued.append(~terminated)
         for n in range(copies):
-            expected = brute_force_belief(model, [x[n] for x in actions],
-                                          [x[n] for x in observations],
-                                          [bool(x[n]) for x in continued])
+            expected = brute_force_belief(
+                model,
+                [x[n] for x in actions],
+                [x[n] for x in observations],
+                [bool(x[n]) for x in continued],
+            )
             np.testing.assert_allclose(core.beliefs()[n], expected, rtol=1e-10, atol=1e-14)
     last = [x[0] for x in actions], [x[0] for x in observations], [bool(x[0]) for x in continued]
     b = model.start
@@ -201,14 +216,15 @@ def test_belief_update_on_tiger_and_impossible_observations():
     b = tiger.belief_update(tiger.start, 0, 0)  # listen, hear left
     np.testing.assert_allclose(b, [0.85, 0.15])
     b = tiger.belief_update(b, 0, 0)
-    np.testing.assert_allclose(b, [0.85 ** 2, 0.15 ** 2] / np.sum([0.85 ** 2, 0.15 ** 2]))
+    np.testing.assert_allclose(b, [0.85**2, 0.15**2] / np.sum([0.85**2, 0.15**2]))
     # open ends the episode: its reset row is the start distribution
     np.testing.assert_allclose(tiger.belief_update(b, 1, 1, continued=False), [0.5, 0.5])
     with pytest.raises(ValueError, match="ends the episode in every state"):
         tiger.belief_update(b, 1, 1)
     hh = reference("heavenhell_3")
-    with pytest.raises(ValueError,
-                       match=r"observation 'left' has zero probability after action 'N'"):
+    with pytest.raises(
+        ValueError, match=r"observation 'left' has zero probability after action 'N'"
+    ):
         hh.belief_update(hh.start, 0, 13)
 
 
@@ -226,12 +242,14 @@ def test_true_state_stays_in_the_belief_support(name):
         if "_final" in info:
             done = info["_final"]
             assert (info["final_belief"][done, info["final_state"][done]] > 0).all()
-            np.testing.assert_array_equal(info["belief"][done],
-                                          np.tile(model.start, (done.sum(), 1)))
+            np.testing.assert_array_equal(
+                info["belief"][done], np.tile(model.start, (done.sum(), 1))
+            )
             assert (obs[done] == model.num_observations).all()
 
 
 # --- TabularCore through the gymnasium wrappers -------------------------------------------
+
 
 @pytest.mark.parametrize("belief", [False, True])
 def test_single_env_passes_gymnasium_checker(belief):
@@ -277,8 +295,9 @@ class Episode:
         return obs
 
 
-@pytest.mark.parametrize("source, n", [("heavenhell_3", 3), ("heavenhell_4", 4), ("gen", 2),
-                                       ("gen", 5)])
+@pytest.mark.parametrize(
+    "source, n", [("heavenhell_3", 3), ("heavenhell_4", 4), ("gen", 2), ("gen", 5)]
+)
 def test_heavenhell_scripted_optimal_play(source, n):
     model = heavenhell(n) if source == "gen" else reference(source)
     env = SingleEnv(TabularCore(model, 1), max_steps=1000)
@@ -305,16 +324,21 @@ def test_truncation_at_max_steps():
         assert r == 0.0 and not terminated and truncated == (step == 4)
 
 
-@pytest.mark.parametrize("source, n, mean, discounted", [
-    ("shopping_5.v1", 5, 4.0, 3.6300), ("shopping_6.v1", 6, 3.0, 2.5933), ("gen", 3, 6.0, None),
-])
+@pytest.mark.parametrize(
+    "source, n, mean, discounted",
+    [
+        ("shopping_5.v1", 5, 4.0, 3.6300),
+        ("shopping_6.v1", 6, 3.0, 2.5933),
+        ("gen", 3, 6.0, None),
+    ],
+)
 def test_shopping_query_first_policy(source, n, mean, discounted):
     model = shopping(n) if source == "gen" else reference(source)
     env = SingleEnv(TabularCore(model, 1), max_steps=1000)
     query, right, up, buy = 0, 2, 3, 5
     returns, discounted_returns, lengths = [], [], []
     for item in range(n * n):  # every start state, each with probability 1 / n^2
-        assert model.start[item] == pytest.approx(1 / n ** 2)
+        assert model.start[item] == pytest.approx(1 / n**2)
         env.reset(seed=0)
         env.set_state(item)
         obs, r, terminated, _, _ = env.step(query)
@@ -329,7 +353,7 @@ def test_shopping_query_first_policy(source, n, mean, discounted):
         assert terminated and r == 10.0
         rewards.append(r)
         returns.append(sum(rewards))
-        discounted_returns.append(sum(0.99 ** t * x for t, x in enumerate(rewards)))
+        discounted_returns.append(sum(0.99**t * x for t, x in enumerate(rewards)))
         lengths.append(len(rewards))
     assert np.mean(returns) == pytest.approx(mean)
     assert np.mean(lengths) == pytest.approx(n + 1)

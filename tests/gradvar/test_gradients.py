@@ -41,14 +41,21 @@ def _bank(env: str, agent: str = "asym-ac", caps=(25, 1, 8), n: int = 6, **over)
     parts = []
     for j, cap in enumerate(caps):
         c = cfg.replace(max_episode_steps=cap)
-        parts.append(sample_episodes(make_env(c, n, seed=j), ag.policy_step, ag.initial_hidden(n),
-                                     torch.Generator().manual_seed(j)))
+        parts.append(
+            sample_episodes(
+                make_env(c, n, seed=j),
+                ag.policy_step,
+                ag.initial_hidden(n),
+                torch.Generator().manual_seed(j),
+            )
+        )
     return ag, EpisodeBatch.concat(parts)
 
 
 def _weights(batch: EpisodeBatch, num: int = 3, seed: int = 0) -> torch.Tensor:
-    return torch.randn(num, batch.batch_size, batch.horizon,
-                       generator=torch.Generator().manual_seed(seed))
+    return torch.randn(
+        num, batch.batch_size, batch.horizon, generator=torch.Generator().manual_seed(seed)
+    )
 
 
 def _engine(agent, batch, weights, **kw) -> torch.Tensor:
@@ -144,8 +151,11 @@ def _garbage_padding(batch: EpisodeBatch, w: torch.Tensor, seed: int = 0):
     gen = torch.Generator().manual_seed(seed)
     pad = ~batch.mask.bool()
     w_bad = w.clone()
-    w_bad[:, pad] = torch.tensor([math.nan, 1e30, -7.0]).repeat(
-        int(pad.sum()) * w.shape[0] // 3 + 1)[: int(pad.sum()) * w.shape[0]].view(w.shape[0], -1)
+    w_bad[:, pad] = (
+        torch.tensor([math.nan, 1e30, -7.0])
+        .repeat(int(pad.sum()) * w.shape[0] // 3 + 1)[: int(pad.sum()) * w.shape[0]]
+        .view(w.shape[0], -1)
+    )
     actions = batch.actions.clone()
     actions[pad] = torch.randint(batch.num_actions, (int(pad.sum()),), generator=gen)
     obs = batch.obs.clone()
@@ -213,8 +223,10 @@ def test_chunk_size_does_not_change_results(tabular, tabular_naive):
     for chunk in (1, 4, 11, None):
         # the same up to float32 rounding (a chunk's horizon and order change the summation)
         assert _rel_err(_engine(agent, batch, w, chunk=chunk), base) < 1e-6
-    reused = torch.cat([g.clone() for g in per_episode_gradients(agent, batch, w, chunk=4,
-                                                                 reuse_buffer=True)], dim=1)
+    reused = torch.cat(
+        [g.clone() for g in per_episode_gradients(agent, batch, w, chunk=4, reuse_buffer=True)],
+        dim=1,
+    )
     assert _rel_err(reused, base) < 1e-6
     shapes = [tuple(g.shape) for g in per_episode_gradients(agent, batch, w, chunk=7)]
     P = num_params(agent)
@@ -245,7 +257,7 @@ def test_weight_shape_is_checked(tabular):
 
 def _fake_chunks(E=2, N=23, P=5, chunk=4, seed=0):
     g = torch.randn(E, N, P, generator=torch.Generator().manual_seed(seed))
-    return g, [g[:, i: i + chunk] for i in range(0, N, chunk)]
+    return g, [g[:, i : i + chunk] for i in range(0, N, chunk)]
 
 
 @pytest.mark.parametrize("chunk", [1, 4, 23])
@@ -259,7 +271,7 @@ def test_minibatch_means_equal_explicit_means(chunk):
     for m in sizes:
         k = g.shape[1] // m
         draws = torch.cat(got[m], dim=1)
-        explicit = torch.stack([g[:, j * m: (j + 1) * m].mean(dim=1) for j in range(k)], dim=1)
+        explicit = torch.stack([g[:, j * m : (j + 1) * m].mean(dim=1) for j in range(k)], dim=1)
         assert draws.shape == explicit.shape == (2, k, 5)
         assert torch.allclose(draws, explicit, atol=1e-6)
 
@@ -268,8 +280,9 @@ def test_minibatch_estimates_feeds_sinks():
     g, chunks = _fake_chunks(E=3, N=20, P=7, chunk=3)
     names = ["mc", "hopg", "shpg"]
     g_ref = g.mean(dim=1)
-    streams = {(name, m): StreamingEstimates(g_ref[e], m)
-               for e, name in enumerate(names) for m in (1, 4)}
+    streams = {
+        (name, m): StreamingEstimates(g_ref[e], m) for e, name in enumerate(names) for m in (1, 4)
+    }
     seen = []
     sinks = {**streams, ("shpg", 3): lambda draws: seen.append(draws.clone())}
     res = minibatch_estimates(chunks, [1, 3, 4, 6], sinks, estimators=names)
@@ -281,8 +294,7 @@ def test_minibatch_estimates_feeds_sinks():
             explicit = g[e].view(20 // m, m, 7).mean(dim=1)
             assert s.n_draws == 20 // m
             assert torch.allclose(s.mean, explicit.double().mean(dim=0), atol=1e-6)
-            assert s.sq_norms == pytest.approx(explicit.double().square().sum(1).numpy(),
-                                               rel=1e-5)
+            assert s.sq_norms == pytest.approx(explicit.double().square().sum(1).numpy(), rel=1e-5)
     explicit3 = g[2, :18].view(6, 3, 7).mean(dim=1)
     assert torch.allclose(torch.cat(seen), explicit3, atol=1e-6)
 

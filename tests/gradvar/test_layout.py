@@ -17,9 +17,18 @@ from gradvar.report.results import ResultsError
 from gradvar.report.studies import StudyError
 from gradvar.sweep import SweepError
 
-USER_ERRORS = [agents.ConfigError, agents.CheckpointError, agents.RunExistsError,
-               envs.UnknownEnvError, envs.PomdpFormatError, MeasureError, SweepError,
-               ResultsError, StudyError, ReportError]
+USER_ERRORS = [
+    agents.ConfigError,
+    agents.CheckpointError,
+    agents.RunExistsError,
+    envs.UnknownEnvError,
+    envs.PomdpFormatError,
+    MeasureError,
+    SweepError,
+    ResultsError,
+    StudyError,
+    ReportError,
+]
 
 
 @pytest.mark.parametrize("error", USER_ERRORS, ids=lambda e: e.__name__)
@@ -50,8 +59,10 @@ def test_the_cli_keeps_the_traceback_of_a_bug(monkeypatch):
 
 
 def test_agents_and_envs_never_import_gradvar():
-    code = ("import sys, agents, agents.train, agents.a2c, agents.checkpoint, envs; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'gradvar'))")
+    code = (
+        "import sys, agents, agents.train, agents.a2c, agents.checkpoint, envs; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'gradvar'))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
@@ -64,10 +75,13 @@ def test_old_module_paths_are_the_new_modules_with_a_warning():
         warnings.simplefilter("always")
         import gradvar.stats as old
     assert old is new
-    assert any(issubclass(w.category, DeprecationWarning) and "gradvar.measure.stats" in
-               str(w.message) for w in caught)
+    assert any(
+        issubclass(w.category, DeprecationWarning) and "gradvar.measure.stats" in str(w.message)
+        for w in caught
+    )
     sys.modules.pop("gradvar.executors", None)
     with pytest.warns(DeprecationWarning, match="gradvar.sweep.executors"):
         from gradvar.executors import ExecutorOptions
     from gradvar.sweep.executors import ExecutorOptions as moved
+
     assert ExecutorOptions is moved

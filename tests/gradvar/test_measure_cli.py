@@ -10,26 +10,64 @@ import agents
 from agents.config import resolve
 from gradvar.cli import main
 
-TINY = ["--batch-sizes", "1,2", "--draws", "8", "--ref-episodes", "40", "--oracle-rollouts", "2",
-        "--fit-updates", "3"]
-SUMMARY_COLUMNS = {"checkpoint_steps", "estimator", "batch_size", "trace_cov",
-                   "per_episode_variance", "cos_ref_mean", "cos_ref_lo", "cos_ref_hi",
-                   "pairwise_cos", "rel_error", "bias_rel", "bias_rel_se", "noise_scale"}
+TINY = [
+    "--batch-sizes",
+    "1,2",
+    "--draws",
+    "8",
+    "--ref-episodes",
+    "40",
+    "--oracle-rollouts",
+    "2",
+    "--fit-updates",
+    "3",
+]
+SUMMARY_COLUMNS = {
+    "checkpoint_steps",
+    "estimator",
+    "batch_size",
+    "trace_cov",
+    "per_episode_variance",
+    "cos_ref_mean",
+    "cos_ref_lo",
+    "cos_ref_hi",
+    "pairwise_cos",
+    "rel_error",
+    "bias_rel",
+    "bias_rel_se",
+    "noise_scale",
+}
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "hh3"
-    cfg = resolve("heavenhell-3", "asym-ac", dict(
-        steps=300, episodes_per_update=4, hidden_size=16, embed_size=8, head_sizes=(32,),
-        max_episode_steps=30, checkpoint_every=2, eval_episodes=4, shadow_critic=True))
+    cfg = resolve(
+        "heavenhell-3",
+        "asym-ac",
+        dict(
+            steps=300,
+            episodes_per_update=4,
+            hidden_size=16,
+            embed_size=8,
+            head_sizes=(32,),
+            max_episode_steps=30,
+            checkpoint_every=2,
+            eval_episodes=4,
+            shadow_critic=True,
+        ),
+    )
     return agents.train(cfg, out)
 
 
 def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
     out = tmp_path / "m"
-    assert main(["measure", "--run", str(run), "--checkpoints", "start,final", "--out", str(out),
-                 *TINY]) == 0
+    assert (
+        main(
+            ["measure", "--run", str(run), "--checkpoints", "start,final", "--out", str(out), *TINY]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "per-unit variance" in printed and "verdict:" in printed
     summary = pd.read_parquet(out / "summary.parquet")
@@ -39,16 +77,27 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
     kept = [s for s, _ in agents.list_checkpoints(run)]
     assert set(summary.checkpoint_steps) == {kept[0], kept[-1]}
     estimates = pd.read_parquet(out / "estimates.parquet")
-    one = summary[(summary.estimator == "mc") & (summary.batch_size == 1)
-                  & (summary.checkpoint_steps == kept[-1])].iloc[0]
-    rows = estimates[(estimates.estimator == "mc") & (estimates.batch_size == 1)
-                     & (estimates.checkpoint_steps == kept[-1])]
+    one = summary[
+        (summary.estimator == "mc")
+        & (summary.batch_size == 1)
+        & (summary.checkpoint_steps == kept[-1])
+    ].iloc[0]
+    rows = estimates[
+        (estimates.estimator == "mc")
+        & (estimates.batch_size == 1)
+        & (estimates.checkpoint_steps == kept[-1])
+    ]
     assert len(rows) == one["n_draws"] == 16
     assert rows["cos_ref"].mean() == pytest.approx(one["cos_ref_mean"])
     decomposition = pd.read_parquet(out / "decomposition.parquet")
-    assert {"oracle_variance_gap", "state_sampling_term", "hopg_critic_error",
-            "shpg_critic_error", "critic_value_mse_h", "critic_value_mse_hs"} <= set(
-        decomposition.term)
+    assert {
+        "oracle_variance_gap",
+        "state_sampling_term",
+        "hopg_critic_error",
+        "shpg_critic_error",
+        "critic_value_mse_h",
+        "critic_value_mse_hs",
+    } <= set(decomposition.term)
     verdict = json.loads((out / "verdict.json").read_text())
     assert len(verdict["checkpoints"]) == 2
     for v in verdict["checkpoints"]:
@@ -61,17 +110,45 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
 
 def test_refuses_to_overwrite_and_rejects_bad_requests(run, tmp_path, capsys):
     out = tmp_path / "m"
-    assert main(["measure", "--run", str(run), "--out", str(out), *TINY,
-                 "--estimators", "mc,hopg"]) == 0
+    assert (
+        main(["measure", "--run", str(run), "--out", str(out), *TINY, "--estimators", "mc,hopg"])
+        == 0
+    )
     capsys.readouterr()
     assert main(["measure", "--run", str(run), "--out", str(out), *TINY]) == 2
     assert "already holds finished measurement results" in capsys.readouterr().err
-    assert main(["measure", "--run", str(run), "--out", str(tmp_path / "x"), *TINY,
-                 "--estimators", "mc,gae"]) == 2
+    assert (
+        main(
+            [
+                "measure",
+                "--run",
+                str(run),
+                "--out",
+                str(tmp_path / "x"),
+                *TINY,
+                "--estimators",
+                "mc,gae",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "unknown estimator(s) ['gae']" in err and "shpg-oracle" in err
-    assert main(["measure", "--run", str(run), "--out", str(tmp_path / "y"), *TINY,
-                 "--checkpoints", "123"]) == 2
+    assert (
+        main(
+            [
+                "measure",
+                "--run",
+                str(run),
+                "--out",
+                str(tmp_path / "y"),
+                *TINY,
+                "--checkpoints",
+                "123",
+            ]
+        )
+        == 2
+    )
     assert "no checkpoint at 123 steps" in capsys.readouterr().err
     assert main(["measure", "--out", str(tmp_path / "z")]) == 2
     assert "give --env" in capsys.readouterr().err
@@ -79,9 +156,27 @@ def test_refuses_to_overwrite_and_rejects_bad_requests(run, tmp_path, capsys):
 
 def test_transition_units_and_advantage_form(run, tmp_path):
     out = tmp_path / "t"
-    assert main(["measure", "--run", str(run), "--out", str(out), *TINY,
-                 "--unit", "transitions", "--form", "advantage", "--critics", "run",
-                 "--estimators", "mc,hopg,shpg,hopg-oracle,shpg-oracle"]) == 0
+    assert (
+        main(
+            [
+                "measure",
+                "--run",
+                str(run),
+                "--out",
+                str(out),
+                *TINY,
+                "--unit",
+                "transitions",
+                "--form",
+                "advantage",
+                "--critics",
+                "run",
+                "--estimators",
+                "mc,hopg,shpg,hopg-oracle,shpg-oracle",
+            ]
+        )
+        == 0
+    )
     summary = pd.read_parquet(out / "summary.parquet")
     assert set(summary.unit) == {"transitions"} and set(summary.form) == {"advantage"}
     assert summary.per_episode_variance.notna().all()
@@ -116,6 +211,20 @@ def test_the_readme_main_command(tmp_path, monkeypatch, capsys):
 def test_q_estimator_option_records_what_the_measurement_used(run, tmp_path, given, stored):
     out = tmp_path / "m"
     extra = [] if given is None else ["--q-estimator", given]
-    assert main(["measure", "--run", str(run), "--checkpoints", "final", "--out", str(out),
-                 *TINY, *extra]) == 0
+    assert (
+        main(
+            [
+                "measure",
+                "--run",
+                str(run),
+                "--checkpoints",
+                "final",
+                "--out",
+                str(out),
+                *TINY,
+                *extra,
+            ]
+        )
+        == 0
+    )
     assert json.loads((out / "config.json").read_text())["measure"]["q_estimator"] == stored

@@ -82,10 +82,21 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def tiny_agent(env: str, cap: int | None, seed: int = 0, kind: str = "asym-ac",
-               **overrides) -> agents.LoadedAgent:
-    cfg = resolve(env, kind, dict(hidden_size=16, embed_size=8, head_sizes=(32,),
-                                       max_episode_steps=cap, seed=seed, **overrides))
+def tiny_agent(
+    env: str, cap: int | None, seed: int = 0, kind: str = "asym-ac", **overrides
+) -> agents.LoadedAgent:
+    cfg = resolve(
+        env,
+        kind,
+        dict(
+            hidden_size=16,
+            embed_size=8,
+            head_sizes=(32,),
+            max_episode_steps=cap,
+            seed=seed,
+            **overrides,
+        ),
+    )
     torch.manual_seed(seed)
     agent = build_agent(cfg)
     agent.eval()
@@ -103,8 +114,18 @@ def write(tmp_path: Path, text: str, name: str) -> str:
 def check_masked(values: OracleValues, batch) -> None:
     B, T = batch.batch_size, batch.horizon
     pad = batch.mask == 0
-    for name in ("q_state", "q_hist", "v_state", "v_hist", "q_var_state", "q_state_se",
-                 "q_hist_se", "v_state_se", "v_hist_se", "q_var_state_noise"):
+    for name in (
+        "q_state",
+        "q_hist",
+        "v_state",
+        "v_hist",
+        "q_var_state",
+        "q_state_se",
+        "q_hist_se",
+        "v_state_se",
+        "v_hist_se",
+        "q_var_state_noise",
+    ):
         x = getattr(values, name)
         assert x.shape == (B, T) and x.dtype == torch.float64, name
         assert (x[pad] == 0).all(), name
@@ -145,8 +166,11 @@ class Enumerator:
                 f1 = f2 = 0.0
                 if not ends:
                     logits, h2 = self.agent.policy_step(
-                        torch.tensor([a]), torch.tensor([int(o)]),
-                        torch.tensor([r], dtype=torch.float32), h)
+                        torch.tensor([a]),
+                        torch.tensor([int(o)]),
+                        torch.tensor([r], dtype=torch.float32),
+                        h,
+                    )
                     pi = torch.softmax(logits, -1)[0].double().numpy()
                     for a2 in range(len(pi)):
                         n1, n2 = self.q(int(s2), t + 1, h2, a2)
@@ -165,8 +189,11 @@ def exact_values(enum: Enumerator, values: OracleValues, features: torch.Tensor,
     """Exact (Qtilde, Var) and (Vtilde, Var) of a single return at every point of ``values``."""
     out = {"q": [], "v": []}
     with torch.no_grad():
-        for i, t, s in zip(values.points.episode.tolist(), values.points.step.tolist(),
-                           values.points.support_index.tolist()):
+        for i, t, s in zip(
+            values.points.episode.tolist(),
+            values.points.step.tolist(),
+            values.points.support_index.tolist(),
+        ):
             h = features[i, t][None]
             out["q"].append(enum.q(s, t, h, int(batch.actions[i, t])))
             out["v"].append(enum.v(s, t, h))
@@ -243,8 +270,11 @@ def test_mc_values_match_exact_enumeration(tiger):
     assert true.sum() == batch.num_steps
     i, t = pts.episode[true], pts.step[true]
     np.testing.assert_array_equal(batch.states[i, t], pts.support_index[true])
-    for table, point_values in ((values.q_state, pts.q), (values.v_state, pts.v),
-                                (values.q_state_se, pts.q_se)):
+    for table, point_values in (
+        (values.q_state, pts.q),
+        (values.v_state, pts.v),
+        (values.q_state_se, pts.q_se),
+    ):
         assert torch.equal(table[i, t], point_values[true])
     check_masked(values, batch)
 

@@ -10,7 +10,7 @@ import envs
 from agents import LoadedAgent, build_agent
 from agents.config import resolve
 from gradvar.measure.estimators import WeightInputs, weights
-from gradvar.measure.gradients import actor_params, per_episode_gradients, minibatch_estimates
+from gradvar.measure.gradients import actor_params, minibatch_estimates, per_episode_gradients
 from gradvar.measure.oracle import oracle_values
 from gradvar.measure.stats import StreamingEstimates
 
@@ -59,8 +59,18 @@ R: move : a : * : * -0.2
 def frozen(tmp_path: Path, text: str, name: str, seed: int = 0) -> LoadedAgent:
     path = tmp_path / f"{name}.pomdp"
     path.write_text(text)
-    cfg = resolve(str(path), "asym-ac", dict(hidden_size=8, embed_size=4, head_sizes=(16,),
-                                             max_episode_steps=H, gamma=GAMMA, seed=seed))
+    cfg = resolve(
+        str(path),
+        "asym-ac",
+        dict(
+            hidden_size=8,
+            embed_size=4,
+            head_sizes=(16,),
+            max_episode_steps=H,
+            gamma=GAMMA,
+            seed=seed,
+        ),
+    )
     torch.manual_seed(seed)
     agent = build_agent(cfg)
     agent.eval()
@@ -91,14 +101,19 @@ def exact_gradient(loaded: LoadedAgent) -> torch.Tensor:
     for t in range(H):
         children = []
         for prev_a, obs, alpha, pi_prod in nodes:
-            x = agent.actor_encoder(torch.tensor([prev_a]), torch.tensor([obs]),
-                                    torch.zeros(1, len(obs)))
+            x = agent.actor_encoder(
+                torch.tensor([prev_a]), torch.tensor([obs]), torch.zeros(1, len(obs))
+            )
             pi = torch.softmax(agent.policy(x[0, -1]), -1)
             for a in range(A):
-                J = J + GAMMA ** t * pi_prod * pi[a] * float(alpha @ r_bar[:, a])
+                J = J + GAMMA**t * pi_prod * pi[a] * float(alpha @ r_bar[:, a])
                 alive = alpha * np.array([0.0 if model.terminal(s, a) else 1.0 for s in range(S)])
-                pred = np.array([sum(alive[s] * model.transition(s, a)[s2] for s in range(S))
-                                 for s2 in range(S)])
+                pred = np.array(
+                    [
+                        sum(alive[s] * model.transition(s, a)[s2] for s in range(S))
+                        for s2 in range(S)
+                    ]
+                )
                 for o in range(O):
                     nxt = pred * np.array([model.observation(a, s2)[o] for s2 in range(S)])
                     if nxt.sum() > 0:
@@ -112,11 +127,15 @@ def exact_gradient(loaded: LoadedAgent) -> torch.Tensor:
 
 def stream(loaded, bank, names, inputs, sizes=(1,), g_ref=None, form="q"):
     w = weights(names, inputs, form)
-    g_ref = torch.ones(sum(p.numel() for p in actor_params(loaded.agent).values())) \
-        if g_ref is None else g_ref
+    g_ref = (
+        torch.ones(sum(p.numel() for p in actor_params(loaded.agent).values()))
+        if g_ref is None
+        else g_ref
+    )
     sinks = {(e, m): StreamingEstimates(g_ref, m) for e in names for m in sizes}
-    minibatch_estimates(per_episode_gradients(loaded.agent, bank, w), list(sizes), sinks,
-                        estimators=names)
+    minibatch_estimates(
+        per_episode_gradients(loaded.agent, bank, w), list(sizes), sinks, estimators=names
+    )
     return sinks
 
 
@@ -131,16 +150,14 @@ def noisy(tmp_path_factory):
 def projections(loaded, bank, names, w, direction):
     """Per-episode <g_i, d> for a unit direction d, for each weighting."""
     sinks = {(e, 1): StreamingEstimates(direction, 1) for e in names}
-    minibatch_estimates(per_episode_gradients(loaded.agent, bank, w), [1], sinks,
-                        estimators=names)
+    minibatch_estimates(per_episode_gradients(loaded.agent, bank, w), [1], sinks, estimators=names)
     return {e: s.cos_ref_values * np.sqrt(s.sq_norms) for (e, _), s in sinks.items()}
 
 
 def z_scores(loaded, bank, names, w, g, seed=0):
     """z of the bank mean against the exact gradient, along g and two random directions."""
     gen = torch.Generator().manual_seed(seed)
-    dirs = [g / g.norm()] + [torch.randn(g.shape, generator=gen, dtype=g.dtype)
-                             for _ in range(2)]
+    dirs = [g / g.norm()] + [torch.randn(g.shape, generator=gen, dtype=g.dtype) for _ in range(2)]
     out = {e: [] for e in names}
     for d in dirs:
         d = d / d.norm()
@@ -162,7 +179,8 @@ def test_unbiased_estimators_match_the_enumerated_gradient(noisy):
     # the reference gradient (the bank mean) points along the exact one
     sinks = stream(loaded, bank, ("hopg-oracle",), inputs, g_ref=g)
     cos = float(sinks[("hopg-oracle", 1)].mean @ g) / (
-        float(sinks[("hopg-oracle", 1)].mean.norm()) * float(g.norm()))
+        float(sinks[("hopg-oracle", 1)].mean.norm()) * float(g.norm())
+    )
     assert cos > 0.5
     # and the test can fail: the myopic weight psi_t = r_t (no future rewards) is biased
     w_bad = (GAMMA ** torch.arange(bank.horizon) * bank.rewards * bank.mask)[None]
@@ -197,12 +215,12 @@ def test_oracle_variance_gap_equals_the_state_sampling_term(noisy, form):
     t = np.concatenate([np.arange(n) for n in bank.lengths.numpy()])
     sub = bank.select(torch.from_numpy(ep))
     one = torch.zeros(len(names), len(ep), sub.horizon)
-    one[:, torch.arange(len(ep)), torch.from_numpy(t)] = w[:, torch.from_numpy(ep),
-                                                           torch.from_numpy(t)]
+    one[:, torch.arange(len(ep)), torch.from_numpy(t)] = w[
+        :, torch.from_numpy(ep), torch.from_numpy(t)
+    ]
     g_ref = torch.ones(sum(p.numel() for p in actor_params(loaded.agent).values()))
     sinks = {(e, 1): StreamingEstimates(g_ref, 1) for e in names}
-    minibatch_estimates(per_episode_gradients(loaded.agent, sub, one), [1], sinks,
-                        estimators=names)
+    minibatch_estimates(per_episode_gradients(loaded.agent, sub, one), [1], sinks, estimators=names)
     var_h, var_s = sinks[("hopg-oracle", 1)].trace_cov, sinks[("shpg-oracle", 1)].trace_cov
     term = sinks[("state-sampling", 1)].sq_norms
     gap = var_s - var_h
@@ -244,14 +262,20 @@ def test_transition_bank_with_the_real_sampler_keeps_episodes_in_proportion_to_l
 def test_reference_noise_is_measured_when_its_estimator_is_not_asked_for(noisy, tmp_path):
     """tr Cov(g_ref) comes from the reference estimator's per-episode variance, streamed even
     when that estimator is left out of --estimators (it was 0 then)."""
-    from gradvar.measure.critic_fit import CriticFit
     from gradvar.measure import MeasureConfig, measure_checkpoint
+    from gradvar.measure.critic_fit import CriticFit
 
     loaded, _, _ = noisy
     covs = {}
     for ests in (("mc", "hopg"), ("hopg",)):
-        mc = MeasureConfig(batch_sizes=(1, 2), draws=16, ref_episodes=400, estimators=ests,
-                           fit=CriticFit(updates=5), n_boot=50)
+        mc = MeasureConfig(
+            batch_sizes=(1, 2),
+            draws=16,
+            ref_episodes=400,
+            estimators=ests,
+            fit=CriticFit(updates=5),
+            n_boot=50,
+        )
         summary = measure_checkpoint(loaded, mc)["summary"]
         assert set(summary["estimator"]) == set(ests)
         covs[ests] = summary[summary["estimator"] == "hopg"]["ref_trace_cov"].iloc[0]
@@ -262,16 +286,24 @@ def test_reference_noise_is_measured_when_its_estimator_is_not_asked_for(noisy, 
 def test_transition_unit_reports_the_policys_return_and_length(noisy):
     """The transition bank keeps long episodes more often; the reported policy return and
     episode length are those of i.i.d. episodes."""
-    from gradvar.measure.critic_fit import CriticFit
     from gradvar.measure import MeasureConfig, measure_checkpoint
+    from gradvar.measure.critic_fit import CriticFit
 
     loaded, bank, _ = noisy
-    mc = MeasureConfig(batch_sizes=(1,), draws=16, ref_episodes=3000, estimators=("mc",),
-                       unit="transitions", fit=CriticFit(updates=5), n_boot=50)
+    mc = MeasureConfig(
+        batch_sizes=(1,),
+        draws=16,
+        ref_episodes=3000,
+        estimators=("mc",),
+        unit="transitions",
+        fit=CriticFit(updates=5),
+        n_boot=50,
+    )
     meta = measure_checkpoint(loaded, mc)["meta"]
     returns = bank.returns().numpy()
     se = returns.std() * np.sqrt(1 / len(returns) + 1 / 3000)
     assert meta["bank_return_mean"] == pytest.approx(returns.mean(), abs=4 * se)
     length_se = bank.lengths.double().std().item() * np.sqrt(1 / len(returns) + 1 / 3000)
-    assert meta["mean_episode_length"] == pytest.approx(bank.lengths.double().mean().item(),
-                                                        abs=4 * length_se)
+    assert meta["mean_episode_length"] == pytest.approx(
+        bank.lengths.double().mean().item(), abs=4 * length_se
+    )

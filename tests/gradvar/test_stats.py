@@ -395,13 +395,13 @@ def test_input_validation():
 
 def test_log_t_interval_is_a_t_interval_on_logs():
     # logs 0, 1, 2: mean 1, sd 1, n 3; t(0.975, 2) = 4.302652729911275 (tables)
-    est = log_t_interval([1.0, math.e, math.e ** 2])
+    est = log_t_interval([1.0, math.e, math.e**2])
     half = 4.302652729911275 / math.sqrt(3)
     assert est.estimate == pytest.approx(math.e)
     assert (est.lo, est.hi) == pytest.approx((math.exp(1 - half), math.exp(1 + half)))
     assert log_t_interval([2.0, 2.0]) == pytest.approx((2.0, 2.0, 2.0))
     # skewed in log, so neither the median (1) nor the arithmetic mean passes for it
-    assert log_t_interval([1.0, 1.0, math.e ** 3]).estimate == pytest.approx(math.e)
+    assert log_t_interval([1.0, 1.0, math.e**3]).estimate == pytest.approx(math.e)
     one = log_t_interval([3.0])
     assert one.estimate == pytest.approx(3.0) and math.isnan(one.lo) and math.isnan(one.hi)
     assert all(math.isnan(x) for x in log_t_interval([1.0, 0.0]))  # a ratio is positive

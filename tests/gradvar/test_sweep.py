@@ -19,16 +19,49 @@ import pytest
 from agents.config import ConfigError
 from envs import UnknownEnvError
 from gradvar.cli import main
-from gradvar.sweep import (SweepError, attempts, expand, is_running, job_dir, job_lock,
-                           load_dataset, load_spec, manifest_jobs, prepare, sweep_status)
+from gradvar.sweep import (
+    SweepError,
+    attempts,
+    expand,
+    is_running,
+    job_dir,
+    job_lock,
+    load_dataset,
+    load_spec,
+    manifest_jobs,
+    prepare,
+    sweep_status,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMING = ["wall_time", "steps_per_second"]
-TINY = ["--set", "episodes_per_update=2", "--set", "hidden_size=16", "--set", "embed_size=8",
-        "--set", "head_sizes=[32]", "--set", "max_episode_steps=20", "--set", "checkpoint_every=1",
-        "--set", "eval_episodes=2"]
-GRID = ["--envs", "heavenhell-3,cleaner", "--agents", "asym-ac,sym-ac", "--seeds", "2",
-        "--steps", "400", *TINY]
+TINY = [
+    "--set",
+    "episodes_per_update=2",
+    "--set",
+    "hidden_size=16",
+    "--set",
+    "embed_size=8",
+    "--set",
+    "head_sizes=[32]",
+    "--set",
+    "max_episode_steps=20",
+    "--set",
+    "checkpoint_every=1",
+    "--set",
+    "eval_episodes=2",
+]
+GRID = [
+    "--envs",
+    "heavenhell-3,cleaner",
+    "--agents",
+    "asym-ac,sym-ac",
+    "--seeds",
+    "2",
+    "--steps",
+    "400",
+    *TINY,
+]
 
 
 def sweep_args(out: Path, *extra: str) -> list[str]:
@@ -91,8 +124,12 @@ def test_local_sweep_layout_and_dataset(reference, capsys):
 def test_sigkill_midway_then_rerun_runs_every_job_exactly_once(reference, tmp_path):
     out = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "gradvar.cli", *sweep_args(out, "--workers", "2")]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        cmd,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     interrupted = None
     deadline = time.time() + 180
     try:
@@ -104,8 +141,13 @@ def test_sigkill_midway_then_rerun_runs_every_job_exactly_once(reference, tmp_pa
             time.sleep(0.005)
             if not any((d / "DONE").exists() for d in dirs):
                 continue
-            midway = [j for d, j in dirs.items() if (d / "run" / "checkpoints" / "latest.pt")
-                      .exists() and not (d / "run" / "DONE").exists() and is_running(d)]
+            midway = [
+                j
+                for d, j in dirs.items()
+                if (d / "run" / "checkpoints" / "latest.pt").exists()
+                and not (d / "run" / "DONE").exists()
+                and is_running(d)
+            ]
             if midway:
                 interrupted = midway[0]
     finally:
@@ -130,9 +172,25 @@ def test_sigkill_midway_then_rerun_runs_every_job_exactly_once(reference, tmp_pa
 def test_workers_die_with_a_driver_killed_alone(tmp_path):
     """SIGKILL to the sweep process only (not its group): its pool workers must not go on."""
     out = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "gradvar.cli", "sweep", "--envs", "heavenhell-3",
-           "--agents", "asym-ac", "--seeds", "2", "--steps", "10000000", *TINY,
-           "--out", str(out), "--workers", "2"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "gradvar.cli",
+        "sweep",
+        "--envs",
+        "heavenhell-3",
+        "--agents",
+        "asym-ac",
+        "--seeds",
+        "2",
+        "--steps",
+        "10000000",
+        *TINY,
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+    ]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL)
     try:
         deadline = time.time() + 120
@@ -168,8 +226,9 @@ def test_ray_executor_on_a_local_ray_cluster(reference, tmp_path):
 def test_submitit_local_executor(reference, tmp_path):
     pytest.importorskip("submitit")
     out = tmp_path / "sweep"
-    assert main(sweep_args(out, "--executor", "slurm", "--submitit-cluster", "local",
-                           "--wait")) == 0
+    assert (
+        main(sweep_args(out, "--executor", "slurm", "--submitit-cluster", "local", "--wait")) == 0
+    )
     check_complete(out)
     assert any((out / "slurm").glob("*_log.out"))
     pd.testing.assert_frame_equal(rows(out), rows(reference))
@@ -219,8 +278,10 @@ def test_failing_jobs_are_reported_and_do_not_stop_the_others(tmp_path, capsys):
     ok = states[("cleaner", "asym-ac")]
     assert ok.state == "done"
     broken = states[("heavenhell-3", "asym-ac")]
-    assert broken.state == "failed" and "Traceback" in (
-        job_dir(out, broken.job.id) / "error.txt").read_text()
+    assert (
+        broken.state == "failed"
+        and "Traceback" in (job_dir(out, broken.job.id) / "error.txt").read_text()
+    )
     # the measurements of the finished job, one checkpoint column value per measured checkpoint
     measure = load_dataset(out, "measure")
     assert set(measure.job_id) == {ok.job.id} and set(measure.checkpoint) == {"mid", "final"}
@@ -239,24 +300,33 @@ def test_failing_jobs_are_reported_and_do_not_stop_the_others(tmp_path, capsys):
 
 
 def test_ids_and_seeds_are_deterministic_distinct_and_stable_as_the_grid_grows(tmp_path):
-    spec, _, _ = load_spec(changes={"envs": ["heavenhell-3", "cleaner"],
-                                    "agents": ["asym-ac", "sym-ac"], "seeds": 3, "steps": 100})
+    spec, _, _ = load_spec(
+        changes={
+            "envs": ["heavenhell-3", "cleaner"],
+            "agents": ["asym-ac", "sym-ac"],
+            "seeds": 3,
+            "steps": 100,
+        }
+    )
     jobs = expand(spec)
     assert len(jobs) == 12 and expand(spec) == jobs
     assert len({j.id for j in jobs}) == 12 and len({j.seed for j in jobs}) == 12
     assert len({j.measure_seed for j in jobs} | {j.seed for j in jobs}) == 24
-    assert all(0 <= j.seed < 2 ** 32 for j in jobs)
+    assert all(0 <= j.seed < 2**32 for j in jobs)
     assert all(j.config["seed"] == j.seed for j in jobs)
     more, _, _ = load_spec(changes={**spec.to_dict(), "seeds": 5})
-    assert {j.id: j.seed for j in jobs} == {j.id: j.seed for j in expand(more)
-                                            if j.id in {k.id for k in jobs}}
+    assert {j.id: j.seed for j in jobs} == {
+        j.id: j.seed for j in expand(more) if j.id in {k.id for k in jobs}
+    }
     other_root, _, _ = load_spec(changes={**spec.to_dict(), "root_seed": 1})
     assert not {j.seed for j in jobs} & {j.seed for j in expand(other_root)}
     changed, _, _ = load_spec(changes={**spec.to_dict(), "overrides": {"critic_lr": 3e-4}})
     assert not {j.id for j in jobs} & {j.id for j in expand(changed)}
     paper, out, executor = load_spec(ROOT / "sweeps" / "paper.toml")
     grid = expand(paper)
-    assert len(grid) == 360 and len({j.seed for j in grid}) == 360 and not any(j.error for j in grid)
+    assert (
+        len(grid) == 360 and len({j.seed for j in grid}) == 360 and not any(j.error for j in grid)
+    )
     assert out == Path("runs/paper") and executor == {"kind": "local"}
 
 
@@ -274,8 +344,11 @@ def test_bad_specs_get_clear_errors(tmp_path, capsys):
         load_spec(changes={**base, "envs": ["heaven"]})
     with pytest.raises(SweepError, match=r"unknown agent\(s\) \['ac'\]; valid: sym-ac"):
         load_spec(changes={**base, "agents": ["ac"]})
-    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['lr'\] in overrides; "
-                                          r"valid: env, agent"):
+    with pytest.raises(
+        ConfigError,
+        match=r"unknown config key\(s\) \['lr'\] in overrides; "
+        r"valid: env, agent",
+    ):
         load_spec(changes={**base, "overrides": {"lr": 1e-3}})
     with pytest.raises(SweepError, match="derives every seed from root_seed"):
         load_spec(changes={**base, "overrides": {"seed": 3}})
@@ -296,11 +369,15 @@ def test_bad_specs_get_clear_errors(tmp_path, capsys):
     d = tmp_path / "d"
     one = {"envs": ["cleaner"], "agents": ["asym-ac"]}
     prepare(load_spec(changes=one)[0], d)
-    stale = d / "dataset" / "metrics" / "env=cleaner" / "agent=asym-ac" / "seed=1" / "part-x.parquet"
+    stale = (
+        d / "dataset" / "metrics" / "env=cleaner" / "agent=asym-ac" / "seed=1" / "part-x.parquet"
+    )
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"")
-    assert main(["sweep", "--envs", "cleaner", "--agents", "asym-ac", "--steps", "7",
-                 "--out", str(d)]) == 2
+    assert (
+        main(["sweep", "--envs", "cleaner", "--agents", "asym-ac", "--steps", "7", "--out", str(d)])
+        == 2
+    )
     assert "holds a sweep of another spec (differs in: steps)" in capsys.readouterr().err
     prepare(load_spec(changes={**one, "steps": 7})[0], d, force=True)
     assert json.loads((d / "manifest.json").read_text())["spec"]["steps"] == 7

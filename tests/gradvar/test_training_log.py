@@ -19,20 +19,37 @@ import torch
 import agents
 from agents import checkpoint as ckpt
 from agents.config import resolve
-from agents.train import build_agent, make_env
 from agents.rollout import sample_episodes
+from agents.train import build_agent, make_env
 from gradvar.cli import main
 from gradvar.measure.stats import cosine
-from gradvar.measure.training_log import COLUMNS, GradientLogger, reference_gradient, update_gradients
+from gradvar.measure.training_log import (
+    COLUMNS,
+    GradientLogger,
+    reference_gradient,
+    update_gradients,
+)
 
 torch.set_num_threads(1)
 
 TIMING = ["wall_time", "steps_per_second"]
 K = 2
-TINY = dict(steps=800, episodes_per_update=4, hidden_size=16, embed_size=8, head_sizes=(32,),
-            ais_hidden=16, max_episode_steps=40, checkpoint_every=3, eval_episodes=4,
-            shadow_critic=True, log_gradients=True, log_gradients_ref_every=K,
-            log_gradients_ref_episodes=16, q_estimator="td0")  # td0: the hand check below
+TINY = dict(
+    steps=800,
+    episodes_per_update=4,
+    hidden_size=16,
+    embed_size=8,
+    head_sizes=(32,),
+    ais_hidden=16,
+    max_episode_steps=40,
+    checkpoint_every=3,
+    eval_episodes=4,
+    shadow_critic=True,
+    log_gradients=True,
+    log_gradients_ref_every=K,
+    log_gradients_ref_episodes=16,
+    q_estimator="td0",
+)  # td0: the hand check below
 SEED = 0
 
 
@@ -41,11 +58,31 @@ def tiny(agent: str):
 
 
 def cli_args(agent: str, out: Path, log: bool = True) -> list[str]:
-    args = ["train", "--env", "heavenhell-3", "--agent", agent, "--seed", str(SEED),
-            "--steps", str(TINY["steps"]), "--out", str(out)]
-    for key in ("episodes_per_update", "hidden_size", "embed_size", "head_sizes", "ais_hidden",
-                "max_episode_steps", "checkpoint_every", "eval_episodes",
-                "log_gradients_ref_episodes", "q_estimator"):
+    args = [
+        "train",
+        "--env",
+        "heavenhell-3",
+        "--agent",
+        agent,
+        "--seed",
+        str(SEED),
+        "--steps",
+        str(TINY["steps"]),
+        "--out",
+        str(out),
+    ]
+    for key in (
+        "episodes_per_update",
+        "hidden_size",
+        "embed_size",
+        "head_sizes",
+        "ais_hidden",
+        "max_episode_steps",
+        "checkpoint_every",
+        "eval_episodes",
+        "log_gradients_ref_episodes",
+        "q_estimator",
+    ):
         value = list(TINY[key]) if key == "head_sizes" else TINY[key]
         args += ["--set", f"{key}={json.dumps(value)}"]
     if log:
@@ -64,6 +101,7 @@ def runs(tmp_path_factory):
             assert main(cli_args(agent, out, log)) == 0
             done[agent, log] = out
         return done[agent, log]
+
     return run
 
 
@@ -117,8 +155,10 @@ def test_logging_changes_nothing_of_the_training(runs, agent):
     pd.testing.assert_frame_equal(metrics(logged), metrics(plain))
     kept_a, kept_b = agents.list_checkpoints(logged), agents.list_checkpoints(plain)
     assert [s for s, _ in kept_a] == [s for s, _ in kept_b]
-    for (_, pa), (_, pb) in zip(kept_a + [(0, logged / "checkpoints" / "latest.pt")],
-                                kept_b + [(0, plain / "checkpoints" / "latest.pt")]):
+    for (_, pa), (_, pb) in zip(
+        kept_a + [(0, logged / "checkpoints" / "latest.pt")],
+        kept_b + [(0, plain / "checkpoints" / "latest.pt")],
+    ):
         a, b = ckpt.load(pa), ckpt.load(pb)
         assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
         assert torch.equal(a["action_rng"], b["action_rng"]) and a["env_rng"] == b["env_rng"]
@@ -144,7 +184,7 @@ def mc_weights(batch, gamma):
         g = 0.0
         for t in range(int(batch.lengths[i]) - 1, -1, -1):
             g = float(batch.rewards[i, t]) + gamma * g
-            w[i, t] = gamma ** t * g
+            w[i, t] = gamma**t * g
     return w
 
 
@@ -156,8 +196,9 @@ def plain_grad(agent, batch, w):
     logp, _ = agent.log_probs(batch)
     ((w * -logp) * batch.mask).sum(1).mean().backward()
     params = list(agent.actor_encoder.parameters()) + list(agent.policy.parameters())
-    flat = torch.cat([(torch.zeros_like(p) if p.grad is None else p.grad).reshape(-1)
-                      for p in params]).clone()
+    flat = torch.cat(
+        [(torch.zeros_like(p) if p.grad is None else p.grad).reshape(-1) for p in params]
+    ).clone()
     agent.zero_grad(set_to_none=True)
     return flat
 
@@ -188,11 +229,15 @@ def test_logged_values_match_plain_autograd_from_checkpoints(runs, agent):
         with torch.no_grad():
             feats = net.actor_encoder(batch.prev_actions, batch.obs, batch.prev_rewards)
             crit_features = feats if net.critic.history is None else None
-            v = {net.critic.kind: net.critic(batch, crit_features),
-                 net.shadow.kind: net.shadow(batch)}
+            v = {
+                net.critic.kind: net.critic(batch, crit_features),
+                net.shadow.kind: net.shadow(batch),
+            }
         disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
-        hand = {name: plain_grad(net, batch, disc * td0_advantages(batch, v[kind], cfg.gamma))
-                for name, kind in (("hopg", "h"), ("shpg", "hs"))}
+        hand = {
+            name: plain_grad(net, batch, disc * td0_advantages(batch, v[kind], cfg.gamma))
+            for name, kind in (("hopg", "h"), ("shpg", "hs"))
+        }
         assert row["agent_critic"] == net.critic.kind == ("h" if agent == "sym-ac" else "hs")
         assert row["hopg_norm"] == pytest.approx(float(hand["hopg"].norm()), rel=1e-4)
         assert row["shpg_norm"] == pytest.approx(float(hand["shpg"].norm()), rel=1e-4)
@@ -222,8 +267,9 @@ def test_logged_values_match_plain_autograd_from_checkpoints(runs, agent):
 
 
 @pytest.mark.parametrize("seconds", [0.0, math.inf], ids=["file-every-checkpoint", "file-once"])
-def test_resume_after_a_crash_gives_the_uninterrupted_log(runs, tmp_path, crash_on_write,
-                                                          monkeypatch, seconds):
+def test_resume_after_a_crash_gives_the_uninterrupted_log(
+    runs, tmp_path, crash_on_write, monkeypatch, seconds
+):
     # 0: gradients.parquet is rewritten with every checkpoint and the crash leaves it ahead of
     # latest.pt; inf: only the first checkpoint writes it, the newer rows travel in latest.pt
     monkeypatch.setattr(importlib.import_module("agents.rowlog"), "WRITE_SECONDS", seconds)

@@ -1,4 +1,5 @@
-"""The Sec. 3.3 rules of the verdict (gradvar.measure.verdict.sec33) and the sentence each case gets.
+"""The Sec. 3.3 rules of the verdict (gradvar.measure.verdict.sec33) and the sentence each case
+gets.
 
 Pins: a non-significant or undetermined learned comparison leaves the claim open (it is not a
 negative finding); the explanation is judged only where the claim holds, fails when exact
@@ -13,19 +14,22 @@ from gradvar.measure.verdict import SEC33_SENTENCES, sec33
 SIDES = ("shpg", "hopg", "tie", "undetermined", None)
 
 
-@pytest.mark.parametrize(("learned", "oracle", "claim", "explanation"), [
-    ("shpg", "hopg", True, False),
-    ("shpg", "tie", True, False),
-    ("shpg", "shpg", True, True),
-    ("shpg", "undetermined", True, None),
-    ("shpg", None, True, None),
-    ("hopg", "hopg", False, None),
-    ("hopg", "tie", False, None),
-    ("tie", "hopg", None, None),
-    ("tie", "tie", None, None),
-    ("undetermined", "hopg", None, None),
-    (None, "hopg", None, None),
-])
+@pytest.mark.parametrize(
+    ("learned", "oracle", "claim", "explanation"),
+    [
+        ("shpg", "hopg", True, False),
+        ("shpg", "tie", True, False),
+        ("shpg", "shpg", True, True),
+        ("shpg", "undetermined", True, None),
+        ("shpg", None, True, None),
+        ("hopg", "hopg", False, None),
+        ("hopg", "tie", False, None),
+        ("tie", "hopg", None, None),
+        ("tie", "tie", None, None),
+        ("undetermined", "hopg", None, None),
+        (None, "hopg", None, None),
+    ],
+)
 def test_sec33_rules(learned, oracle, claim, explanation):
     assert sec33(learned, oracle) == (claim, explanation)
 

@@ -22,16 +22,50 @@ ENV = "heavenhell-3"
 AGENTS = ("asym-ac", "sym-ac")
 SEEDS = (0, 1)
 STUDIES = ("learning_curves", "gradient_variance", "critic_learning")
-TRAIN = {"episodes_per_update": 4, "hidden_size": 16, "embed_size": 8, "head_sizes": [32],
-         "max_episode_steps": 30, "checkpoint_every": 4, "eval_episodes": 4, "eval_every": 200,
-         "log_gradients_ref_episodes": 8}
-MEASURE = ["--checkpoints", "start,final", "--batch-sizes", "1,2", "--draws", "8",
-           "--ref-episodes", "40", "--oracle-rollouts", "2", "--fit-updates", "3"]
+TRAIN = {
+    "episodes_per_update": 4,
+    "hidden_size": 16,
+    "embed_size": 8,
+    "head_sizes": [32],
+    "max_episode_steps": 30,
+    "checkpoint_every": 4,
+    "eval_episodes": 4,
+    "eval_every": 200,
+    "log_gradients_ref_episodes": 8,
+}
+MEASURE = [
+    "--checkpoints",
+    "start,final",
+    "--batch-sizes",
+    "1,2",
+    "--draws",
+    "8",
+    "--ref-episodes",
+    "40",
+    "--oracle-rollouts",
+    "2",
+    "--fit-updates",
+    "3",
+]
 
 
 def train_args(agent: str, seed: int, out: Path, steps: int = 600) -> list[str]:
-    args = ["train", "--env", ENV, "--agent", agent, "--seed", str(seed), "--steps", str(steps),
-            "--out", str(out), "--log-gradients", "--log-gradients-every", "2"]
+    args = [
+        "train",
+        "--env",
+        ENV,
+        "--agent",
+        agent,
+        "--seed",
+        str(seed),
+        "--steps",
+        str(steps),
+        "--out",
+        str(out),
+        "--log-gradients",
+        "--log-gradients-every",
+        "2",
+    ]
     for key, value in TRAIN.items():
         args += ["--set", f"{key}={json.dumps(value)}"]
     return args
@@ -44,8 +78,19 @@ def results_dir(tmp_path_factory) -> Path:
         for seed in SEEDS:
             assert main(train_args(agent, seed, root / ENV / agent / f"seed{seed}")) == 0
     run = root / ENV / "asym-ac" / "seed0"
-    assert main(["measure", "--run", str(run), "--out", str(root / "measure" / "asym-ac-seed0"),
-                 *MEASURE]) == 0
+    assert (
+        main(
+            [
+                "measure",
+                "--run",
+                str(run),
+                "--out",
+                str(root / "measure" / "asym-ac-seed0"),
+                *MEASURE,
+            ]
+        )
+        == 0
+    )
     return root
 
 

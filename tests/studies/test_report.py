@@ -10,12 +10,18 @@ import pandas as pd
 import pytest
 
 from agents.io import package_version
-from gradvar.report import ReportError, studies
 from gradvar.cli import main
+from gradvar.report import ReportError, studies
 
 CHROMIUM = Path("/usr/bin/chromium")
-BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--no-first-run"]
+BROWSER_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +40,10 @@ def test_the_report_holds_everything_and_fetches_nothing(report, results_dir, ex
     assert not re.search(r"<script[^>]*\bsrc=", page)  # no require.js, MathJax, ...
     assert not re.search(r"(src|href)=[\"']?(https?:)?//", page)
     # figures inline: one PNG per figure of the executed studies
-    shown = sum(len(re.findall(r'"image/png"', (d / f"{d.name}.ipynb").read_text()))
-                for d in executed.values())
+    shown = sum(
+        len(re.findall(r'"image/png"', (d / f"{d.name}.ipynb").read_text()))
+        for d in executed.values()
+    )
     assert page.count('src="data:image/png;base64,') == shown
     # the table of contents points at ids that exist
     targets = re.findall(r"href=[\"']#([^\"']+)[\"']", page)
@@ -57,16 +65,20 @@ def test_refusals_and_bad_input(report, results_dir, tmp_path, capsys):
     empty.mkdir()
     assert main(["report", str(empty), "-o", str(tmp_path / "r.html")]) == 2
     assert "nothing to report under" in capsys.readouterr().err
-    assert main(["report", str(results_dir), "-o", str(tmp_path / "r.html"), "-p", "envs",
-                 "cleaner"]) == 2
+    assert (
+        main(["report", str(results_dir), "-o", str(tmp_path / "r.html"), "-p", "envs", "cleaner"])
+        == 2
+    )
     assert "no results for env(s) cleaner" in capsys.readouterr().err
-    assert main(["report", str(results_dir), "-o", str(tmp_path / "r.html"), "-p", "bins",
-                 "3"]) == 2
+    assert (
+        main(["report", str(results_dir), "-o", str(tmp_path / "r.html"), "-p", "bins", "3"]) == 2
+    )
     assert "no chosen study has parameter(s) bins; valid: agents, band" in capsys.readouterr().err
 
 
 def test_report_runs_missing_studies_and_reruns_changed_ones_only_with_force(
-        results_dir, layout, tmp_path, capsys):
+    results_dir, layout, tmp_path, capsys
+):
     fresh = tmp_path / "fresh"
     shutil.copytree(results_dir / layout.env, fresh / layout.env)  # runs only, no studies
     out = tmp_path / "lc.html"
@@ -75,8 +87,26 @@ def test_report_runs_missing_studies_and_reruns_changed_ones_only_with_force(
     assert "band='sd'" in out.read_text()
     capsys.readouterr()
     other = tmp_path / "lc-ci95.html"
-    args = ["report", str(fresh), "-o", str(other), "--study", "learning_curves", "-p", "band",
-            "ci95", "-p", "agents", "sym-ac", "-p", "source", "eval_greedy", "-p", "points", "20"]
+    args = [
+        "report",
+        str(fresh),
+        "-o",
+        str(other),
+        "--study",
+        "learning_curves",
+        "-p",
+        "band",
+        "ci95",
+        "-p",
+        "agents",
+        "sym-ac",
+        "-p",
+        "source",
+        "eval_greedy",
+        "-p",
+        "points",
+        "20",
+    ]
     assert main(args) == 2
     assert "was executed with other parameters" in capsys.readouterr().err
     assert not other.exists()
@@ -87,8 +117,10 @@ def test_report_runs_missing_studies_and_reruns_changed_ones_only_with_force(
     assert params["points"] == 20 and params["source"] == "eval_greedy"
     table = pd.read_csv(executed / "tables" / "final_returns.csv")
     assert table["variant"].tolist() == ["sym-ac"]
-    assert main(["report", str(fresh), "-o", str(tmp_path / "x.html"), "--study",
-                 "critic_learning"]) == 2
+    assert (
+        main(["report", str(fresh), "-o", str(tmp_path / "x.html"), "--study", "critic_learning"])
+        == 2
+    )
     assert "study critic_learning: no critic errors" in capsys.readouterr().err
 
 
@@ -104,8 +136,9 @@ WIDER_THAN_THE_PAGE = """els => {
 }"""
 
 
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed "
-                                                   "(.ci/run installs it)")
+@pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="Debian's chromium is not installed (.ci/run installs it)"
+)
 def test_the_report_in_a_headless_browser(report, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api")
     console, failed, requests = [], [], []
@@ -119,7 +152,8 @@ def test_the_report_in_a_headless_browser(report, tmp_path):
             page.on("request", lambda r: requests.append(r.url))
             page.goto(report.as_uri(), wait_until="load")
             decoded = page.eval_on_selector_all(
-                "img", "els => els.map(e => e.complete && e.naturalWidth > 0)")
+                "img", "els => els.map(e => e.complete && e.naturalWidth > 0)"
+            )
             verdict_rows = page.locator("#verdict-table tbody tr").count()
             heading = page.locator("h1").first.inner_text()
             page_width = page.evaluate("document.documentElement.clientWidth")
@@ -144,6 +178,7 @@ def test_compacted_figures_keep_their_pixels_within_the_palette_and_shrink(tmp_p
     import io
 
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
@@ -167,8 +202,10 @@ def test_compacted_figures_keep_their_pixels_within_the_palette_and_shrink(tmp_p
     scaled = np.asarray(before.convert("RGB").resize(after.size), dtype=float)
     assert np.abs(np.asarray(after.convert("RGB"), dtype=float) - scaled).mean() < 8
 
-    page = ("<html><head><style>.gv-header { old: rule; }</style></head><body><img src="
-            f'"data:image/png;base64,{base64.b64encode(raw.getvalue()).decode()}"></body></html>')
+    page = (
+        "<html><head><style>.gv-header { old: rule; }</style></head><body><img src="
+        f'"data:image/png;base64,{base64.b64encode(raw.getvalue()).decode()}"></body></html>'
+    )
     path = tmp_path / "old.html"
     path.write_text(page)
     refresh_file(path)

@@ -18,8 +18,8 @@ import papermill as pm
 import pytest
 from papermill.exceptions import PapermillExecutionError
 
-from gradvar.report import studies
 from gradvar.cli import main
+from gradvar.report import studies
 
 
 def outputs(notebook: Path) -> list[dict]:
@@ -56,8 +56,9 @@ def test_learning_curves_table_is_the_runs_final_returns(results_dir, executed, 
     for agent in layout.agents:
         greedy, sampled, steps = [], [], []
         for seed in layout.seeds:
-            m = pd.read_parquet(results_dir / layout.env / agent / f"seed{seed}"
-                                / "metrics.parquet")
+            m = pd.read_parquet(
+                results_dir / layout.env / agent / f"seed{seed}" / "metrics.parquet"
+            )
             last = m[m["kind"] == "eval"].iloc[-1]
             greedy.append(last["eval_return_greedy"])
             sampled.append(last["eval_return_sampled"])
@@ -82,9 +83,11 @@ def test_gradient_variance_tables_are_the_measurement(results_dir, executed):
     for row, v in zip(table.itertuples(), verdict):
         for which in ("learned", "oracle"):
             assert getattr(row, f"{which}_variance_ratio") == pytest.approx(
-                v[which]["variance_ratio_shpg_over_hopg"])
+                v[which]["variance_ratio_shpg_over_hopg"]
+            )
             assert getattr(row, f"{which}_variance_ratio_lo") == pytest.approx(
-                v[which]["variance_ratio_lo"])
+                v[which]["variance_ratio_lo"]
+            )
             assert getattr(row, f"{which}_lower_variance") == v[which]["lower_variance"]
         assert row.statement == v["statement"]
     summary = pd.read_csv(out / "tables" / "summary.csv")
@@ -120,39 +123,49 @@ def test_bad_input_gives_one_clear_line(results_dir, executed, layout, tmp_path,
     empty = tmp_path / "empty"
     empty.mkdir()
     assert "no results under" in err("study", "run", "learning_curves", "--results", str(empty))
-    msg = err("study", "run", "learning_curves", "--results", str(results_dir), "-p", "envs",
-              "cleaner")
+    msg = err(
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "envs", "cleaner"
+    )
     assert "no results for env(s) cleaner" in msg and "heavenhell-3" in msg
     runs_only = tmp_path / "runs"
     shutil.copytree(results_dir / layout.env, runs_only / layout.env)
-    assert "no critic errors" in err("study", "run", "critic_learning", "--results",
-                                     str(runs_only))
-    msg = err("study", "run", "gradient_variance", "--results", str(results_dir), "-p",
-              "checkpoints", "7")
+    assert "no critic errors" in err("study", "run", "critic_learning", "--results", str(runs_only))
+    msg = err(
+        "study", "run", "gradient_variance", "--results", str(results_dir), "-p", "checkpoints", "7"
+    )
     assert "no measured checkpoint(s) at env steps 7; measured: 0," in msg
     msg = err("study", "run", "figure2", "--results", str(results_dir))
     assert "unknown study 'figure2'; valid: learning_curves, gradient_variance" in msg
-    msg = err("study", "run", "learning_curves", "--results", str(results_dir), "-p", "colour",
-              "red")
+    msg = err(
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "colour", "red"
+    )
     assert "has no parameter 'colour'; valid: envs, agents, source, band" in msg
     assert "set by `gradvar study run` itself" in err(
-        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "output_dir", "x")
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "output_dir", "x"
+    )
     assert "takes an integer, got 'many'" in err(
-        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "points", "many")
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "points", "many"
+    )
     assert "must be one of train, eval_greedy, eval_sampled" in err(
-        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "source", "x")
+        "study", "run", "learning_curves", "--results", str(results_dir), "-p", "source", "x"
+    )
     before = (executed["learning_curves"] / "learning_curves.ipynb").stat().st_mtime_ns
     assert "already holds an executed learning_curves study" in err(
-        "study", "run", "learning_curves", "--results", str(results_dir))
+        "study", "run", "learning_curves", "--results", str(results_dir)
+    )
     assert (executed["learning_curves"] / "learning_curves.ipynb").stat().st_mtime_ns == before
 
 
 def test_a_notebook_run_directly_stops_in_its_first_cell_with_the_message(results_dir, tmp_path):
     with pytest.raises(PapermillExecutionError) as caught:
-        pm.execute_notebook(str(studies.STUDIES_DIR / "learning_curves.ipynb"),
-                            str(tmp_path / "out.ipynb"), kernel_name=studies.KERNEL,
-                            parameters={"results_dir": str(results_dir), "envs": "car-flag"},
-                            progress_bar=False, cwd=str(tmp_path))
+        pm.execute_notebook(
+            str(studies.STUDIES_DIR / "learning_curves.ipynb"),
+            str(tmp_path / "out.ipynb"),
+            kernel_name=studies.KERNEL,
+            parameters={"results_dir": str(results_dir), "envs": "car-flag"},
+            progress_bar=False,
+            cwd=str(tmp_path),
+        )
     err = caught.value
     assert err.ename == "ResultsError" and "no results for env(s) car-flag" in err.evalue
     # the short traceback mode: the message alone, no frames of gradvar's code

@@ -9,21 +9,29 @@ live in ``run_job``, so the executors only place work. Ray and submitit are opti
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from gradvar.sweep.jobs import is_running, job_dir
-from gradvar.sweep.spec import Job
-from gradvar.sweep.executors.base import EXECUTORS, SUBMITIT_CLUSTERS, ExecutorOptions, Report, cores
+from gradvar.sweep.executors.base import (
+    EXECUTORS,
+    SUBMITIT_CLUSTERS,
+    ExecutorOptions,
+    Report,
+    cores,
+)
 from gradvar.sweep.executors.local import run_local
 from gradvar.sweep.executors.ray import run_ray
 from gradvar.sweep.executors.slurm import run_slurm
+from gradvar.sweep.jobs import is_running, job_dir
+from gradvar.sweep.spec import Job
 
 __all__ = ["EXECUTORS", "SUBMITIT_CLUSTERS", "ExecutorOptions", "Report", "execute", "run_jobs"]
 
 
-def execute(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
-            ) -> list[dict[str, Any]]:
+def execute(
+    sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
+) -> list[dict[str, Any]]:
     """Run ``jobs`` with the executor ``options.kind``; returns their outcomes."""
     options.validate()
     if options.kind == "local":
@@ -33,8 +41,12 @@ def execute(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: 
     return run_slurm(sweep_dir, jobs, options, report)
 
 
-def run_jobs(sweep_dir: str | os.PathLike, jobs: list[Job], options: Any,
-             report: Callable[[Job, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+def run_jobs(
+    sweep_dir: str | os.PathLike,
+    jobs: list[Job],
+    options: Any,
+    report: Callable[[Job, dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
     """Run every job of a prepared sweep that is not done through the executor ``options``.
 
     ``options`` is a :class:`ExecutorOptions`; ``report`` is called with each

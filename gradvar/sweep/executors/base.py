@@ -5,24 +5,21 @@ from __future__ import annotations
 
 import importlib
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from gradvar.sweep.jobs import error_text, record_failure
 from gradvar.sweep.spec import Job, SweepError
 
-
 EXECUTORS = ("local", "ray", "slurm")
-
 
 
 SUBMITIT_CLUSTERS = ("slurm", "local", "debug")
 
 
-
 Report = Callable[[Job, dict[str, Any]], None]
-
 
 
 def cores() -> int:
@@ -31,7 +28,6 @@ def cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
-
 
 
 @dataclass
@@ -60,19 +56,20 @@ class ExecutorOptions:
     """slurm: wait for the array to finish (local and ray always wait)."""
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ExecutorOptions":
+    def from_dict(cls, data: dict[str, Any]) -> ExecutorOptions:
         valid = [f.name for f in fields(cls)]
         unknown = sorted(set(data) - set(valid))
         if unknown:
             raise SweepError(f"unknown executor key(s) {unknown}; valid: {', '.join(valid)}")
         return cls(**data).validate()
 
-    def validate(self) -> "ExecutorOptions":
+    def validate(self) -> ExecutorOptions:
         if self.kind not in EXECUTORS:
             raise SweepError(f"unknown executor {self.kind!r}; valid: {', '.join(EXECUTORS)}")
         if self.cluster not in SUBMITIT_CLUSTERS:
-            raise SweepError(f"unknown submitit cluster {self.cluster!r}; valid: "
-                             f"{', '.join(SUBMITIT_CLUSTERS)}")
+            raise SweepError(
+                f"unknown submitit cluster {self.cluster!r}; valid: {', '.join(SUBMITIT_CLUSTERS)}"
+            )
         for name in ("workers", "array_parallelism", "cpus_per_task", "time"):
             value = getattr(self, name)
             if value is not None and int(value) < 1:
@@ -80,14 +77,13 @@ class ExecutorOptions:
         return self
 
 
-
 def optional_import(module: str, extra: str):
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise SweepError(f"the {extra} executor needs {module}: pip install \"gradvar[{extra}]\""
-                         ) from None
-
+        raise SweepError(
+            f'the {extra} executor needs {module}: pip install "gradvar[{extra}]"'
+        ) from None
 
 
 def crashed_outcome(sweep_dir: Path, job: Job, err: BaseException) -> dict[str, Any]:
@@ -95,7 +91,6 @@ def crashed_outcome(sweep_dir: Path, job: Job, err: BaseException) -> dict[str, 
     text = f"no result from the executor (did a worker process die?): {error_text(err)}"
     record_failure(sweep_dir, job, text)
     return {"id": job.id, "outcome": "failed", "error": text.splitlines()[0], "seconds": 0.0}
-
 
 
 def init_worker() -> None:

@@ -12,9 +12,10 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+from gradvar.sweep.executors.base import Report, crashed_outcome, init_worker
 from gradvar.sweep.jobs import run_job
 from gradvar.sweep.spec import Job
-from gradvar.sweep.executors.base import Report, crashed_outcome, init_worker
+
 
 def _die_with(parent: int) -> None:
     """Linux: have the kernel SIGTERM this worker when the sweep process dies, however it dies.
@@ -32,21 +33,24 @@ def _die_with(parent: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-
 def _init_pool_worker(parent: int) -> None:
     _die_with(parent)
     init_worker()
 
 
-
-def run_local(sweep_dir: Path, jobs: list[Job], workers: int, report: Report
-              ) -> list[dict[str, Any]]:
+def run_local(
+    sweep_dir: Path, jobs: list[Job], workers: int, report: Report
+) -> list[dict[str, Any]]:
     """A pool of ``workers`` processes on this machine, started with spawn (torch and fork do
     not mix), each with one torch thread."""
     outcomes = []
     context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs))), mp_context=context,
-                               initializer=_init_pool_worker, initargs=(os.getpid(),))
+    pool = ProcessPoolExecutor(
+        max_workers=max(1, min(workers, len(jobs))),
+        mp_context=context,
+        initializer=_init_pool_worker,
+        initargs=(os.getpid(),),
+    )
     try:
         futures = {pool.submit(run_job, str(sweep_dir), job.to_dict()): job for job in jobs}
         for future in as_completed(futures):

@@ -5,12 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from gradvar.sweep.executors.base import (
+    ExecutorOptions,
+    Report,
+    cores,
+    crashed_outcome,
+    optional_import,
+)
 from gradvar.sweep.jobs import run_job
 from gradvar.sweep.spec import Job
-from gradvar.sweep.executors.base import ExecutorOptions, Report, crashed_outcome, optional_import, cores
 
-def run_ray(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
-            ) -> list[dict[str, Any]]:
+
+def run_ray(
+    sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
+) -> list[dict[str, Any]]:
     """One Ray task per job (``num_cpus=cpus_per_task``) on the cluster at ``options.address``,
     or on a Ray instance started here with ``workers`` CPUs. The sweep folder must be on a
     filesystem every node sees, and gradvar installed on every node."""
@@ -24,9 +32,10 @@ def run_ray(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: 
     try:
         # a task whose worker dies is retried: the job resumes from its latest checkpoint
         task = ray.remote(num_cpus=options.cpus_per_task, max_retries=2)(run_job)
-        pending = {task.options(name=f"gradvar-sweep-{job.id}").remote(str(sweep_dir),
-                                                                         job.to_dict()): job
-                   for job in jobs}
+        pending = {
+            task.options(name=f"gradvar-sweep-{job.id}").remote(str(sweep_dir), job.to_dict()): job
+            for job in jobs
+        }
         outcomes = []
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)

@@ -6,9 +6,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+from gradvar.sweep.executors.base import (
+    ExecutorOptions,
+    Report,
+    crashed_outcome,
+    init_worker,
+    optional_import,
+)
 from gradvar.sweep.jobs import run_job
 from gradvar.sweep.spec import Job, SweepError
-from gradvar.sweep.executors.base import ExecutorOptions, Report, crashed_outcome, init_worker, optional_import
+
 
 class SubmititTask:
     """What submitit runs for one job. It has a ``checkpoint`` method, so when SLURM preempts
@@ -28,9 +35,9 @@ class SubmititTask:
         return DelayedSubmission(self, job)
 
 
-
-def run_slurm(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
-              ) -> list[dict[str, Any]]:
+def run_slurm(
+    sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
+) -> list[dict[str, Any]]:
     """One SLURM job array (through submitit) with a task per job; logs in ``DIR/slurm/``.
 
     Without ``options.wait`` it returns right after submitting (``gradvar sweep status`` follows
@@ -38,13 +45,16 @@ def run_slurm(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report
     """
     submitit = optional_import("submitit", "slurm")
     try:
-        executor = submitit.AutoExecutor(folder=Path(sweep_dir) / "slurm",
-                                         cluster=options.cluster)
+        executor = submitit.AutoExecutor(folder=Path(sweep_dir) / "slurm", cluster=options.cluster)
     except RuntimeError as err:  # submitit's word when this machine has no SLURM
-        raise SweepError(f"slurm executor: {err} (--submitit-cluster local runs the array as "
-                         "local processes)") from None
-    params: dict[str, Any] = {"name": "gradvar-sweep", "timeout_min": options.time,
-                              "cpus_per_task": options.cpus_per_task}
+        raise SweepError(
+            f"slurm executor: {err} (--submitit-cluster local runs the array as local processes)"
+        ) from None
+    params: dict[str, Any] = {
+        "name": "gradvar-sweep",
+        "timeout_min": options.time,
+        "cpus_per_task": options.cpus_per_task,
+    }
     if options.mem_gb is not None:
         params["mem_gb"] = options.mem_gb
     if options.partition is not None:
@@ -54,8 +64,11 @@ def run_slurm(sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report
     executor.update_parameters(**params)
     handles = executor.map_array(SubmititTask(str(sweep_dir)), [job.to_dict() for job in jobs])
     ids = sorted({h.job_id.split("_")[0] for h in handles})
-    print(f"submitted {len(handles)} job(s) to {options.cluster} as {', '.join(ids)}; "
-          f"logs in {Path(sweep_dir) / 'slurm'}", flush=True)
+    print(
+        f"submitted {len(handles)} job(s) to {options.cluster} as {', '.join(ids)}; "
+        f"logs in {Path(sweep_dir) / 'slurm'}",
+        flush=True,
+    )
     if not options.wait:
         return []
     pending = dict(zip(handles, jobs))
