@@ -23,7 +23,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -137,6 +137,32 @@ def _strip_states(batch: EpisodeBatch) -> EpisodeBatch:
     return replace(batch, states=torch.zeros(batch.states.shape[:2]), beliefs=None)
 
 
+class Streams(NamedTuple):
+    """The seeds of one checkpoint's measurement, one per random stream."""
+
+    fit: int
+    """Initialisation and fitting data of the fitted critics."""
+    reference: int
+    """The reference bank."""
+    bank: int
+    """The measurement bank."""
+    rollouts: int
+    """The oracle's Monte-Carlo rollouts."""
+
+
+def measurement_streams(seed: int, loaded: LoadedAgent) -> Streams:
+    """The streams of a measurement with ``seed`` of the checkpoint ``loaded``.
+
+    They derive from the measurement seed, the run's own seed and the checkpoint's env steps,
+    so that two runs measured at the same step count (every Cleaner run, whose episodes all
+    last 200 steps) are independent replicates: no shared banks, critic initialisations or
+    fitting data, and intervals over seeds hold. One checkpoint measured twice with one seed
+    gets the same streams.
+    """
+    entropy = [int(seed), int(loaded.config.seed), int(loaded.env_steps)]
+    return Streams(*(int(s) for s in np.random.SeedSequence(entropy).generate_state(4)))
+
+
 def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
     """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict."""
     mc.validate()
@@ -156,8 +182,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     hidden_ref = mc.unit == "episodes" and mc.ref_estimator not in names
     if hidden_ref:
         names += (mc.ref_estimator,)
-    seeds = np.random.SeedSequence([mc.seed, loaded.env_steps]).generate_state(4)
-    fit_seed, ref_seed, bank_seed, roll_seed = (int(s) for s in seeds)
+    fit_seed, ref_seed, bank_seed, roll_seed = measurement_streams(mc.seed, loaded)
 
     critics = (
         fit_critics(loaded, kinds, mc.fit, fit_seed)

@@ -307,3 +307,51 @@ def test_transition_unit_reports_the_policys_return_and_length(noisy):
     assert meta["mean_episode_length"] == pytest.approx(
         bank.lengths.double().mean().item(), abs=4 * length_se
     )
+
+
+def test_runs_measured_at_equal_steps_are_independent_and_a_rerun_is_identical(noisy):
+    """Two runs at the same env steps (here: the same weights, another run seed) get their own
+    banks, critic initialisations and fits; one checkpoint measured twice gets the same."""
+    import dataclasses
+
+    import pandas as pd
+
+    from gradvar.measure import MeasureConfig, measure_checkpoint
+    from gradvar.measure.critic_fit import CriticFit, fit_critics
+    from gradvar.measure.run import measurement_streams
+
+    loaded, _, _ = noisy
+    other = dataclasses.replace(
+        loaded, config=dataclasses.replace(loaded.config, seed=loaded.config.seed + 1)
+    )
+    assert other.env_steps == loaded.env_steps
+    mine, theirs = measurement_streams(0, loaded), measurement_streams(0, other)
+    assert measurement_streams(0, loaded) == mine
+    assert all(a != b for a, b in zip(mine, theirs))
+    # banks differ
+    bank_a, bank_b = loaded.sample(64, seed=mine.bank), other.sample(64, seed=theirs.bank)
+    assert not torch.equal(bank_a.actions, bank_b.actions)
+    # critic initialisations and fits differ
+    fit = CriticFit(updates=0)
+    init_a = fit_critics(loaded, ("h",), fit, mine.fit)["h"]
+    init_b = fit_critics(other, ("h",), fit, theirs.fit)["h"]
+    assert any(not torch.equal(p, q) for p, q in zip(init_a.parameters(), init_b.parameters()))
+    fit = CriticFit(updates=3)
+    fit_a = fit_critics(loaded, ("h",), fit, mine.fit)["h"]
+    fit_a2 = fit_critics(loaded, ("h",), fit, mine.fit)["h"]
+    fit_b = fit_critics(other, ("h",), fit, theirs.fit)["h"]
+    assert all(torch.equal(p, q) for p, q in zip(fit_a.parameters(), fit_a2.parameters()))
+    assert any(not torch.equal(p, q) for p, q in zip(fit_a.parameters(), fit_b.parameters()))
+
+    mc = MeasureConfig(
+        batch_sizes=(1, 2),
+        draws=8,
+        ref_episodes=100,
+        estimators=("mc", "hopg", "shpg"),
+        fit=CriticFit(updates=3),
+        n_boot=20,
+    )
+    first, again, theirs_result = (measure_checkpoint(x, mc) for x in (loaded, loaded, other))
+    pd.testing.assert_frame_equal(first["summary"], again["summary"])
+    assert first["meta"] == again["meta"]
+    assert not first["summary"]["trace_cov"].equals(theirs_result["summary"]["trace_cov"])
