@@ -12,7 +12,11 @@ their per-unit gradients:
   Qtilde (the term SHPG adds, docs/measurement.md);
 - ``state-sampling-noise``: psi = sqrt(sum_s b(1 - b) se_s^2), the Monte-Carlo noise of the
   oracle values that inflates both that term and the measured oracle variance gap;
-- ``hopg-critic-error`` / ``shpg-critic-error``: psi_learned - psi_oracle.
+- ``hopg-critic-error`` / ``shpg-critic-error``: psi_learned - psi_oracle;
+- ``hopg-oracle-noise`` / ``shpg-oracle-noise``: psi from the split-rollout noise tables
+  (:class:`gradvar.measure.oracle.OracleNoise`): mean 0, and the covariance the oracle values'
+  Monte-Carlo noise adds to ``hopg-oracle`` / ``shpg-oracle``, so tr Cov[oracle] -
+  tr Cov[oracle-noise] is the exact-critic estimator's tr Cov (the pair form).
 """
 
 from __future__ import annotations
@@ -32,7 +36,11 @@ AUXILIARY = (
     "state-sampling-noise",
     "hopg-critic-error",
     "shpg-critic-error",
+    "hopg-oracle-noise",
+    "shpg-oracle-noise",
 )
+#: The noise weighting whose tr Cov corrects each oracle estimator's (the pair form).
+NOISE_OF = {"hopg-oracle": "hopg-oracle-noise", "shpg-oracle": "shpg-oracle-noise"}
 #: Estimators whose mean is the true policy gradient (the oracle ones up to Monte-Carlo noise
 #: in Qtilde, which is independent of the score and so leaves them unbiased).
 UNBIASED = ("mc", "hopg-oracle", "shpg-oracle")
@@ -83,12 +91,16 @@ def _learned(inputs: WeightInputs, kind: str, form: str) -> torch.Tensor:
     return q - values[:, : b.horizon] if form == "advantage" else q
 
 
-def _oracle(inputs: WeightInputs, which: str, form: str) -> torch.Tensor:
+def _oracle(inputs: WeightInputs, which: str, form: str, noise: bool = False) -> torch.Tensor:
     o = inputs.oracle
     if o is None:
         raise ValueError(
             "oracle estimators need oracle values (gradvar.measure.oracle.oracle_values)"
         )
+    if noise:
+        if o.noise is None:
+            raise ValueError("the oracle noise weightings need at least 2 oracle rollouts")
+        o = o.noise
     if which == "state":
         return o.q_state - o.v_state if form == "advantage" else o.q_state
     return o.q_hist - o.v_hist if form == "advantage" else o.q_hist
@@ -108,6 +120,10 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
         return _oracle(inputs, "hist", form)
     if name == "shpg-oracle":
         return _oracle(inputs, "state", form)
+    if name == "hopg-oracle-noise":
+        return _oracle(inputs, "hist", form, noise=True)
+    if name == "shpg-oracle-noise":
+        return _oracle(inputs, "state", form, noise=True)
     if name == "diff-oracle":
         return _oracle(inputs, "state", form) - _oracle(inputs, "hist", form)
     if name in ("state-sampling", "state-sampling-noise"):

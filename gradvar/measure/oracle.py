@@ -56,7 +56,7 @@ from agents import LoadedAgent
 from agents.rollout import EpisodeBatch, as_tensor
 from agents.train import make_env
 
-__all__ = ["OracleValues", "OraclePoints", "oracle_values", "rollout_returns"]
+__all__ = ["OracleValues", "OracleNoise", "OraclePoints", "oracle_values", "rollout_returns"]
 
 
 @dataclass
@@ -80,6 +80,27 @@ class OraclePoints:
     @property
     def num_points(self) -> int:
         return int(self.episode.shape[0])
+
+
+@dataclass
+class OracleNoise:
+    """The split-rollout noise tables of an oracle with R >= 2 rollouts: (B, T) float64.
+
+    The R rollouts of every starting point are split into two independent halves of n1 and
+    n2 = R - n1 (n1 = R // 2); each table is c (mean of half 1 - mean of half 2) with
+    c = sqrt(n1 n2) / R, aggregated like its oracle table (``q_hist`` over the belief,
+    ``q_state`` at the true state). Its error has mean 0 and, point by point, the variance
+    sigma^2 / R of the full R-rollout mean's error, independent across points; so an estimator
+    weighted by these tables (``hopg-oracle-noise``, ``shpg-oracle-noise``) has the covariance
+    that the Monte-Carlo noise adds to its oracle estimator, and tr Cov[oracle] - tr Cov[noise]
+    estimates the exact-critic estimator's tr Cov without bias (the split-rollout pair form,
+    docs/measurement.md).
+    """
+
+    q_state: torch.Tensor
+    q_hist: torch.Tensor
+    v_state: torch.Tensor
+    v_hist: torch.Tensor
 
 
 @dataclass
@@ -117,6 +138,8 @@ class OracleValues:
     points: OraclePoints
     #: Env steps simulated by all rollouts together (the work done; for throughput figures).
     rollout_steps: int
+    #: The split-rollout noise tables (None with one rollout, which has no second half).
+    noise: OracleNoise | None = None
 
     @property
     def adv_state(self) -> torch.Tensor:
@@ -353,6 +376,19 @@ def oracle_values(
     def table(x: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(x.reshape(B, T))
 
+    split = None
+    if R >= 2:
+        n1 = R // 2
+        c = math.sqrt(n1 * (R - n1)) / R
+        q_half = c * (returns[:, 0, :n1].mean(axis=1) - returns[:, 0, n1:].mean(axis=1))
+        v_half = c * (returns[:, 1, :n1].mean(axis=1) - returns[:, 1, n1:].mean(axis=1))
+        split = OracleNoise(
+            q_state=table(at_true(q_half)),
+            q_hist=table(scatter(w * q_half)),
+            v_state=table(at_true(v_half)),
+            v_hist=table(scatter(w * v_half)),
+        )
+
     points = OraclePoints(
         episode=torch.from_numpy(ep.astype(np.int64)),
         step=torch.from_numpy(st.astype(np.int64)),
@@ -382,4 +418,5 @@ def oracle_values(
         gamma=gamma,
         points=points,
         rollout_steps=int(lengths.sum()),
+        noise=split,
     )

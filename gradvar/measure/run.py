@@ -39,6 +39,7 @@ from gradvar.measure.config import MeasureConfig, MeasureError
 from gradvar.measure.critic_fit import fit_critics
 from gradvar.measure.estimators import (
     AUXILIARY,
+    NOISE_OF,
     WeightInputs,
     needed_critics,
     needs_oracle,
@@ -173,6 +174,8 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         names += ("diff-oracle", "state-sampling")
         if mc.oracle_rollouts >= 2:  # one rollout has no error estimate
             names += ("state-sampling-noise",)
+            # the split-rollout noise of each oracle estimator (its tr Cov is subtracted)
+            names += tuple(NOISE_OF[e] for e in mc.estimators if e in NOISE_OF)
     kinds = needed_critics(names)
     for est in ("hopg", "shpg"):
         if est in mc.estimators and "hopg-oracle" in mc.estimators:
@@ -263,6 +266,10 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         if e in AUXILIARY:
             continue
         summ = s.summary(confidence=mc.confidence, n_boot=mc.n_boot, seed=mc.seed)
+        # an oracle estimator's tr Cov with its Monte-Carlo noise removed (the pair form; the
+        # noise's per-unit tr Cov over m, as every unit's); NaN without the noise weighting
+        noise = sinks.get((NOISE_OF.get(e), 1))
+        noise_cov = noise.trace_cov / m if noise is not None else math.nan
         rows.append(
             {
                 "checkpoint_steps": steps,
@@ -271,6 +278,8 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
                 "unit": mc.unit,
                 "form": mc.form,
                 **summ,
+                "trace_cov_noise": noise_cov,
+                "trace_cov_exact": summ["trace_cov"] - noise_cov,
                 "ref_split_half_cos": split_half,
             }
         )

@@ -531,14 +531,26 @@ def paired_ratio(
     confidence: float = 0.95,
     seed: int | None = 0,
     n_boot: int = DEFAULT_N_BOOT,
+    noise: tuple[StreamingEstimates, StreamingEstimates] | None = None,
 ) -> dict[str, float | int]:
     """Ratio a / b of ``metric`` (default the variance ratio tr Cov_a / tr Cov_b), paired.
 
     Same metrics and pairing as :func:`paired_difference`; the statistic is
     mean(a units) / mean(b units) on jointly resampled units (BCa handles the ratio's
-    skew). Returns ``{"mean", "lo", "hi", "n"}``.
+    skew). ``noise`` (``trace_cov`` only): estimates on the same draws whose per-pair tr Cov
+    values are subtracted from a's and b's first, the split-rollout pair form that removes the
+    oracle values' Monte-Carlo noise. Returns ``{"mean", "lo", "hi", "n"}``.
     """
     va, vb, est_a, est_b = _paired_values(a, b, metric)
+    if noise is not None:
+        if metric != "trace_cov":
+            raise ValueError(f"noise correction is for trace_cov, not {metric!r}")
+        na, nb, est_na, est_nb = _paired_values(noise[0], noise[1], metric)
+        if na.shape != va.shape or noise[0].batch_size != a.batch_size:
+            raise ValueError("the noise estimates must be on the same draws")
+        va, vb, est_a, est_b = va - na, vb - nb, est_a - est_na, est_b - est_nb
+        if not (est_a > 0.0 and est_b > 0.0):  # the noise swamps a variance: no ratio to give
+            return {"mean": math.nan, "lo": math.nan, "hi": math.nan, "n": va.shape[0]}
     interval = bootstrap_ci(
         np.stack([va, vb]), ratio_of_means, confidence=confidence, seed=seed, n_resamples=n_boot
     )

@@ -14,6 +14,7 @@ from typing import Any
 
 import pandas as pd
 
+from gradvar.measure.estimators import NOISE_OF
 from gradvar.measure.stats import paired_difference, paired_ratio
 
 
@@ -31,6 +32,9 @@ def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
     m_max = max(mc.batch_sizes)
     if (hopg, 1) not in sinks or (shpg, 1) not in sinks:
         return None
+    # oracle estimators: their Monte-Carlo noise removed by the pair form where it was measured
+    noise_keys = ((NOISE_OF.get(shpg), 1), (NOISE_OF.get(hopg), 1))
+    noise = tuple(sinks[k] for k in noise_keys) if all(k in sinks for k in noise_keys) else None
     ratio = paired_ratio(
         sinks[(shpg, 1)],
         sinks[(hopg, 1)],
@@ -38,6 +42,7 @@ def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
         confidence=mc.confidence,
         seed=mc.seed,
         n_boot=mc.n_boot,
+        noise=noise,
     )
     cos = paired_difference(
         sinks[(shpg, m_max)],
@@ -57,6 +62,7 @@ def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
         "variance_ratio_lo": ratio["lo"],
         "variance_ratio_hi": ratio["hi"],
         "lower_variance": lower_var,
+        "noise_corrected": noise is not None,
         "cos_ref_diff_shpg_minus_hopg": cos["mean"],
         "cos_ref_diff_lo": cos["lo"],
         "cos_ref_diff_hi": cos["hi"],

@@ -18,7 +18,7 @@ TINY = [
     "--ref-episodes",
     "40",
     "--oracle-rollouts",
-    "2",
+    "8",
     "--fit-updates",
     "3",
 ]
@@ -36,6 +36,8 @@ SUMMARY_COLUMNS = {
     "bias_rel",
     "bias_rel_se",
     "noise_scale",
+    "trace_cov_noise",
+    "trace_cov_exact",
 }
 
 
@@ -103,6 +105,7 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
     for v in verdict["checkpoints"]:
         assert v["statement"] and v["learned"]["lower_variance"] in {"shpg", "hopg", "tie"}
         assert v["oracle"]["variance_ratio_lo"] <= v["oracle"]["variance_ratio_hi"]
+        assert v["oracle"]["noise_corrected"] and not v["learned"]["noise_corrected"]
     config = json.loads((out / "config.json").read_text())
     assert config["measure"]["draws"] == 8 and config["runs"][0]["agent"] == "asym-ac"
     assert "package_version" in config and "source_commit" in config

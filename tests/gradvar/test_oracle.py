@@ -395,3 +395,96 @@ def test_carflag_smoke():
     heaven = batch.states[pts.episode[true], pts.step[true], 2]
     assert torch.equal(pts.support_index[true], (heaven > 0).long())
     assert (pts.weight[~true] > 0).all()  # the other side only while it is unknown
+
+
+# --- (c) the oracle values' Monte-Carlo noise removed by the split-rollout pair form -----------
+
+
+class CachedEnumerator(Enumerator):
+    """The enumeration with every (state, step, memory, action) computed once: episodes of a
+    bank share most of their histories."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.cache: dict = {}
+
+    def q(self, s: int, t: int, h: torch.Tensor, a: int) -> tuple[float, float]:
+        key = (s, t, h.numpy().tobytes(), a)
+        if key not in self.cache:
+            self.cache[key] = super().q(s, t, h, a)
+        return self.cache[key]
+
+
+def per_episode(loaded, batch, names, inputs, form) -> dict[str, np.ndarray]:
+    """(N, P) per-episode gradients of each weighting."""
+    from gradvar.measure.estimators import weights
+    from gradvar.measure.gradients import per_episode_gradients
+
+    w = weights(names, inputs, form)
+    chunks = list(per_episode_gradients(loaded.agent, batch, w))
+    return {n: torch.cat([c[e] for c in chunks]).double().numpy() for e, n in enumerate(names)}
+
+
+@pytest.mark.parametrize("form", ["q", "advantage"])
+def test_pair_form_removes_the_oracle_noise_at_two_rollouts(tmp_path_factory, form):
+    """At R = 2 the oracle estimators' tr Cov minus their noise weightings' matches the
+    tr Cov of the same estimators with exact values (enumerated) on the same episodes, within
+    its error; without the correction both are far above it."""
+    import dataclasses
+
+    from gradvar.measure.estimators import WeightInputs
+
+    path = write(tmp_path_factory.mktemp("tiger-noise"), TIGER, "tiger.pomdp")
+    cap, gamma = 3, 0.9
+    loaded = tiny_agent(path, cap, seed=3)
+    with torch.no_grad():
+        loaded.agent.policy[-1].weight *= 6.0
+    batch = loaded.sample(1500, seed=7, belief=True)
+    values = oracle_values(loaded, batch, num_rollouts=2, seed=8, gamma=gamma)
+    enum = CachedEnumerator(envs.load_pomdp(path), loaded.agent, gamma, cap)
+    (q_ex, _), (v_ex, _) = exact_values(enum, values, loaded.agent.features(batch), batch)
+    pts = values.points
+    flat = (pts.episode * batch.horizon + pts.step).numpy()
+
+    def hist(x: np.ndarray) -> torch.Tensor:
+        out = np.zeros(batch.batch_size * batch.horizon)
+        np.add.at(out, flat, pts.weight.numpy() * x)
+        return torch.from_numpy(out.reshape(batch.batch_size, batch.horizon))
+
+    def state(x: np.ndarray) -> torch.Tensor:
+        out = np.zeros(batch.batch_size * batch.horizon)
+        true = pts.is_true.numpy()
+        out[flat[true]] = x[true]
+        return torch.from_numpy(out.reshape(batch.batch_size, batch.horizon))
+
+    exact = dataclasses.replace(
+        values, q_hist=hist(q_ex), v_hist=hist(v_ex), q_state=state(q_ex), v_state=state(v_ex)
+    )
+    names = ("hopg-oracle", "shpg-oracle", "hopg-oracle-noise", "shpg-oracle-noise")
+    mc = per_episode(loaded, batch, names, WeightInputs(batch, gamma, {}, values), form)
+    ex = per_episode(loaded, batch, names[:2], WeightInputs(batch, gamma, {}, exact), form)
+
+    def centred_sq(g: np.ndarray) -> np.ndarray:  # per-episode terms of tr Cov (ddof 1)
+        n = g.shape[0]
+        return ((g - g.mean(axis=0)) ** 2).sum(axis=1) * n / (n - 1)
+
+    n = batch.batch_size
+    for est in ("hopg-oracle", "shpg-oracle"):
+        truth = centred_sq(ex[est])
+        raw = centred_sq(mc[est])
+        corrected = raw - centred_sq(mc[f"{est}-noise"])
+        bias_raw, bias = raw - truth, corrected - truth
+        se_raw, se = bias_raw.std() / np.sqrt(n), bias.std() / np.sqrt(n)
+        assert abs(bias.mean()) < 4 * se, (est, bias.mean(), se, truth.mean())
+        assert bias_raw.mean() > 4 * se_raw, (est, bias_raw.mean(), se_raw, truth.mean())
+    # the noise weightings have mean zero: no bias
+    for est in ("hopg-oracle-noise", "shpg-oracle-noise"):
+        g = mc[est]
+        z = g.mean(axis=0) / (g.std(axis=0) / np.sqrt(n) + 1e-12)
+        assert np.abs(z).max() < 5.0
+
+
+def test_one_rollout_has_no_noise_tables(tiger):
+    loaded, batch, gamma, _ = tiger
+    assert oracle_values(loaded, batch, num_rollouts=1, seed=0, gamma=gamma).noise is None
+    assert oracle_values(loaded, batch, num_rollouts=3, seed=0, gamma=gamma).noise is not None

@@ -406,3 +406,30 @@ def test_log_t_interval_is_a_t_interval_on_logs():
     assert one.estimate == pytest.approx(3.0) and math.isnan(one.lo) and math.isnan(one.hi)
     assert all(math.isnan(x) for x in log_t_interval([1.0, 0.0]))  # a ratio is positive
     assert all(math.isnan(x) for x in log_t_interval([]))
+
+
+def test_paired_ratio_subtracts_the_noise_estimates_pair_by_pair():
+    """The pair-form correction: each side's per-pair tr Cov values minus its noise estimate's
+    on the same draws, then the ratio of the means (NaN where the noise swamps a side)."""
+    from gradvar.measure.stats import StreamingEstimates, paired_ratio
+
+    gen = torch.Generator().manual_seed(0)
+    g_ref = torch.ones(5, dtype=torch.float64)
+
+    def sink(scale: float) -> StreamingEstimates:
+        s = StreamingEstimates(g_ref, 1)
+        s.add(scale * torch.randn(40, 5, generator=gen, dtype=torch.float64))
+        return s
+
+    a, b, na, nb = sink(3.0), sink(2.0), sink(1.0), sink(0.5)
+    got = paired_ratio(a, b, noise=(na, nb), n_boot=200)
+    want = (a.pair_trace_values - na.pair_trace_values).mean() / (
+        b.pair_trace_values - nb.pair_trace_values
+    ).mean()
+    assert got["mean"] == pytest.approx(want, rel=1e-12)
+    assert got["lo"] < got["mean"] < got["hi"]
+    assert paired_ratio(a, b, n_boot=200)["mean"] != pytest.approx(want)
+    swamped = paired_ratio(a, nb, noise=(na, sink(10.0)), n_boot=200)
+    assert math.isnan(swamped["mean"]) and math.isnan(swamped["lo"])
+    with pytest.raises(ValueError, match="noise correction is for trace_cov"):
+        paired_ratio(a, b, "cos_ref", noise=(na, nb))

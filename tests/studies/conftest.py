@@ -43,7 +43,7 @@ MEASURE = [
     "--ref-episodes",
     "40",
     "--oracle-rollouts",
-    "2",
+    "8",
     "--fit-updates",
     "3",
 ]
