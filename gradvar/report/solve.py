@@ -1,0 +1,124 @@
+"""When a run solves its env, and how stably it stays solved.
+
+"Solved" must not be luck: with one or two episodes per update, a short window of a still
+uniform Heaven-Hell policy can average 0.9 by chance. So a run is solved at the first
+evaluation of at least ``min_eval_episodes`` episodes whose sampled return reaches the
+threshold (``fraction`` of the env's optimum) while the mean training return over the last
+``window`` consecutive episodes also reaches it. The stability measure is the largest drop of
+that windowed training return below its running maximum after it first reaches the threshold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+#: Consecutive training episodes a window mean covers, at least.
+WINDOW_EPISODES = 100
+#: Episodes an evaluation must have to confirm a solve, at least.
+MIN_EVAL_EPISODES = 100
+
+
+@dataclass(frozen=True)
+class Solve:
+    """One run's solve and stability figures."""
+
+    threshold: float
+    """The return that counts as solved: ``fraction`` x the env's optimum."""
+    steps: int | None
+    """Env steps of the confirming evaluation; None when the run never solved."""
+    window_first: int | None
+    """Env steps at which the windowed training return first reached the threshold."""
+    largest_drop: float
+    """Largest fall of the windowed training return below its running maximum after
+    ``window_first`` (0 when it never fell; NaN when it never reached the threshold)."""
+    final_window: float
+    """The windowed training return at the end of the run."""
+
+
+def window_means(train: pd.DataFrame, window: int = WINDOW_EPISODES) -> pd.Series:
+    """Per update: the mean return of the shortest run of whole updates, ending there, that
+    holds at least ``window`` episodes (NaN until that many episodes have been played).
+
+    ``train`` holds a run's ``kind == "train"`` rows in update order, with ``episodes`` (the
+    update's episode count) and ``return_mean`` (their mean undiscounted return).
+    """
+    episodes = train["episodes"].to_numpy(dtype=float)
+    sums = np.concatenate([[0.0], np.cumsum(episodes * train["return_mean"].to_numpy(float))])
+    counts = np.concatenate([[0.0], np.cumsum(episodes)])
+    ends = np.arange(1, len(episodes) + 1)
+    # the latest start s with counts[end] - counts[s] >= window
+    starts = np.searchsorted(counts, counts[ends] - window, side="right") - 1
+    valid = starts >= 0
+    starts = np.clip(starts, 0, None)
+    means = (sums[ends] - sums[starts]) / np.maximum(counts[ends] - counts[starts], 1.0)
+    return pd.Series(np.where(valid, means, np.nan), index=train.index)
+
+
+def solve(
+    metrics: pd.DataFrame,
+    optimum: float,
+    eval_episodes: int,
+    fraction: float = 0.9,
+    window: int = WINDOW_EPISODES,
+    min_eval_episodes: int = MIN_EVAL_EPISODES,
+) -> Solve:
+    """The solve figures of one run from its ``metrics.parquet`` rows.
+
+    ``eval_episodes`` is the run's evaluation size (its config's ``eval_episodes``): a run
+    whose evaluations are smaller than ``min_eval_episodes`` can never count as solved.
+    """
+    if not optimum > 0:
+        raise ValueError(f"a solve threshold needs a positive optimum, got {optimum}")
+    threshold = fraction * optimum
+    train = metrics[metrics["kind"] == "train"].sort_values("update", kind="stable")
+    evals = metrics[metrics["kind"] == "eval"].sort_values("env_steps", kind="stable")
+    means = window_means(train, window)
+    steps = train["env_steps"].to_numpy()
+    reached = np.flatnonzero(means.to_numpy() >= threshold)
+    final = float(means.iloc[-1]) if len(means) else math.nan
+    if not len(reached):
+        return Solve(threshold, None, None, math.nan, final)
+    first = reached[0]
+    after = means.to_numpy()[first:]
+    drop = float(np.max(np.maximum.accumulate(after) - after))
+    confirmed = None
+    if eval_episodes >= min_eval_episodes:
+        # the windowed training return at each evaluation: that of the last update before it
+        at = np.searchsorted(steps, evals["env_steps"].to_numpy(), side="right") - 1
+        window_at = np.where(at >= 0, means.to_numpy()[np.clip(at, 0, None)], np.nan)
+        ok = (evals["eval_return_sampled"].to_numpy() >= threshold) & (window_at >= threshold)
+        if ok.any():
+            confirmed = int(evals["env_steps"].to_numpy()[np.flatnonzero(ok)[0]])
+    return Solve(threshold, confirmed, int(steps[first]), drop, final)
+
+
+def solve_table(
+    metrics: pd.DataFrame,
+    optimum: dict[str, float],
+    eval_episodes: dict[tuple[str, str, int], int],
+    fraction: float = 0.9,
+) -> pd.DataFrame:
+    """One row per (env, agent, seed) of a sweep's metrics dataset with its :class:`Solve`
+    figures; ``eval_episodes`` maps each (env, agent, seed) to its run's evaluation size."""
+    rows = []
+    for (env, agent, seed), m in metrics.groupby(["env", "agent", "seed"], sort=True):
+        found = solve(m, optimum[env], eval_episodes[(env, agent, int(seed))], fraction)
+        rows.append(
+            {
+                "env": env,
+                "agent": agent,
+                "seed": int(seed),
+                "env_steps": int(m["env_steps"].max()),
+                "threshold": found.threshold,
+                "steps_to_solve": found.steps,
+                "window_first": found.window_first,
+                "largest_drop": found.largest_drop,
+                "final_window": found.final_window,
+            }
+        )
+    table = pd.DataFrame(rows)
+    return table.astype({"steps_to_solve": "Int64", "window_first": "Int64"})

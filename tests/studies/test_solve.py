@@ -1,0 +1,75 @@
+"""gradvar.report.solve: windowed returns, confirmed solves and the stability measure, on
+metrics tables written out by hand."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from gradvar.report.solve import solve, solve_table, window_means
+
+
+def metrics(returns, episodes=2, evals=(), steps_per_update=20):
+    """Train rows of the given per-update mean returns, and eval rows (steps, sampled return)."""
+    rows = [
+        {
+            "kind": "train",
+            "update": k,
+            "episodes": episodes,
+            "return_mean": r,
+            "env_steps": (k + 1) * steps_per_update,
+        }
+        for k, r in enumerate(returns)
+    ]
+    rows += [{"kind": "eval", "env_steps": s, "eval_return_sampled": r} for s, r in evals]
+    return pd.DataFrame(rows)
+
+
+def test_window_means_cover_the_last_whole_updates_with_enough_episodes():
+    frame = metrics([0, 1, 2, 3, 4], episodes=2)[lambda f: f.kind == "train"]
+    means = window_means(frame, window=4)  # two updates of 2 episodes
+    assert np.isnan(means.iloc[0])
+    assert means.iloc[1:].tolist() == [0.5, 1.5, 2.5, 3.5]
+    uneven = pd.DataFrame({"episodes": [1, 3, 1, 2], "return_mean": [10.0, 2.0, 4.0, 1.0]})
+    # ending at update 3: updates 2-3 hold 3 episodes, too few for 4; 1-3 hold 6
+    got = window_means(uneven, window=4).tolist()
+    assert math.isnan(got[0])
+    assert got[1:] == pytest.approx([(10 + 6) / 4, (6 + 4) / 4, (6 + 4 + 2) / 6])
+
+
+def test_a_lucky_window_without_a_confirming_evaluation_is_not_a_solve():
+    returns = [0.0] * 100 + [1.0] * 60 + [0.0] * 100
+    m = metrics(returns, evals=[(2000, 0.2), (3000, 0.3), (5000, 0.1)])
+    found = solve(m, optimum=1.0, eval_episodes=100)
+    assert found.window_first is not None and found.steps is None
+    assert found.largest_drop == pytest.approx(1.0)  # from 1 back to 0
+
+
+def test_a_solve_is_confirmed_by_the_first_agreeing_evaluation_and_its_drop_measured():
+    returns = [0.0] * 100 + [1.0] * 200 + [0.8] * 100
+    # updates 0..399 end at env steps 20..8000; the window (50 updates) first reaches 0.9 at
+    # update 144 (mean of updates 95..144: 45 ones of 50) -> env steps 2900
+    evals = [(2000, 1.0), (3000, 0.5), (4000, 0.95), (6000, 1.0)]
+    found = solve(metrics(returns, evals=evals), optimum=1.0, eval_episodes=100)
+    assert found.threshold == pytest.approx(0.9)
+    assert found.window_first == 2900
+    assert found.steps == 4000  # 2000: the window was not there yet; 3000: the eval disagrees
+    assert found.largest_drop == pytest.approx(0.2)
+    assert found.final_window == pytest.approx(0.8)
+    small = solve(metrics(returns, evals=evals), optimum=1.0, eval_episodes=32)
+    assert small.steps is None and small.window_first == 2900
+
+
+def test_never_reaching_and_bad_optimum():
+    found = solve(metrics([0.1] * 80, evals=[(1000, 1.0)]), optimum=1.0, eval_episodes=100)
+    assert found.steps is None and found.window_first is None and math.isnan(found.largest_drop)
+    with pytest.raises(ValueError, match="positive optimum"):
+        solve(metrics([0.1] * 80), optimum=0.0, eval_episodes=100)
+
+
+def test_solve_table_has_a_row_per_run():
+    a = metrics([1.0] * 120, evals=[(2400, 1.0)]).assign(env="e", agent="x", seed=1)
+    b = metrics([0.0] * 120, evals=[(2400, 0.0)]).assign(env="e", agent="x", seed=2)
+    table = solve_table(pd.concat([a, b]), {"e": 1.0}, {("e", "x", 1): 100, ("e", "x", 2): 100})
+    assert table["steps_to_solve"].tolist()[0] == 2400 and pd.isna(table["steps_to_solve"][1])
