@@ -132,6 +132,19 @@ def critic_loss(values: torch.Tensor, targets: torch.Tensor, batch: EpisodeBatch
     return (((values[:, : batch.horizon] - targets) ** 2) * batch.mask).sum(1).mean()
 
 
+def explained_variance(values: torch.Tensor, targets: torch.Tensor, batch: EpisodeBatch) -> float:
+    """1 - Var(y - V) / Var(y) over the batch's real steps (``values`` (B, T+1), ``targets``
+    (B, T)): 1 for a critic that predicts its targets, 0 for a constant, below 0 for worse;
+    NaN when the targets do not vary."""
+    mask = batch.mask.bool()
+    y = targets[mask].double()
+    resid = y - values[:, : batch.horizon][mask].double()
+    var_y = float(y.var(unbiased=False)) if y.numel() else 0.0
+    if var_y == 0.0:
+        return float("nan")
+    return 1.0 - float(resid.var(unbiased=False)) / var_y
+
+
 def _critic_step(
     learner: Learner,
     which: str,
@@ -155,7 +168,12 @@ def _critic_step(
         y = q_hat(batch, target(batch, tgt_features), cfg)
     loss = critic_loss(values, y, batch)
     norm = _step(opt, loss, cfg.max_grad_norm)
-    return values.detach(), {f"{which}_loss": float(loss.detach()), f"{which}_grad_norm": norm}
+    return values.detach(), {
+        f"{which}_loss": float(loss.detach()),
+        f"{which}_grad_norm": norm,
+        # of the values the loss was taken on (before the step), as SB3 and TorchRL log it
+        f"{which}_explained_variance": explained_variance(values.detach(), y, batch),
+    }
 
 
 def advantages(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:

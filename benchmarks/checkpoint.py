@@ -37,6 +37,7 @@ COLUMNS = (
     "entropy_weight",
     "critic_loss",
     "critic_grad_norm",
+    "critic_explained_variance",
     "actor_grad_norm",
     "actor_loss",
     "entropy",

@@ -105,3 +105,26 @@ def test_detached_ais_targets_change_the_gradient_not_the_loss():
     assert totals[True] == pytest.approx(totals[False], rel=1e-6)
     # detached, phi_s gets its gradient through the predictor's input only
     assert not torch.allclose(grads[True], grads[False], rtol=1e-3, atol=1e-6)
+
+
+def test_explained_variance_against_its_closed_form():
+    """1 - Var(y - V) / Var(y) over real steps only: padding never counts."""
+    import math
+    from types import SimpleNamespace
+
+    from agents.a2c import explained_variance
+
+    mask = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 0.0]])
+    batch = SimpleNamespace(mask=mask, horizon=3)
+    y = torch.tensor([[1.0, 2.0, 4.0], [3.0, 99.0, -99.0]])
+    v = torch.tensor([[1.5, 2.0, 3.0, 0.0], [2.0, 7.0, 7.0, 0.0]])  # (B, T+1)
+    real_y, real_v = [1.0, 2.0, 4.0, 3.0], [1.5, 2.0, 3.0, 2.0]
+    resid = [a - b for a, b in zip(real_y, real_v)]
+
+    def var(x):
+        m = sum(x) / len(x)
+        return sum((a - m) ** 2 for a in x) / len(x)
+
+    assert explained_variance(v, y, batch) == pytest.approx(1 - var(resid) / var(real_y))
+    assert explained_variance(torch.cat([y, y[:, :1]], 1), y, batch) == pytest.approx(1.0)
+    assert math.isnan(explained_variance(v, torch.ones_like(y), batch))

@@ -66,8 +66,12 @@ def test_every_agent_trains_and_writes_its_outputs(tmp_path, agent):
         "entropy",
         "actor_grad_norm",
         "entropy_weight",
+        "critic_explained_variance",
+        "shadow_explained_variance",
+        "steps_per_second",
     ):
         assert train_rows[col].notna().all(), col
+    assert (train_rows["critic_explained_variance"] <= 1.0).all()
     if agent.endswith("-ais"):
         assert train_rows["ais_loss_total"].notna().all()
     assert (frame.kind == "eval").sum() >= 1
