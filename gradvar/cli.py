@@ -130,6 +130,14 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--draws", type=int, help="minibatch draws at the largest size")
     p.add_argument("--ref-episodes", type=int, help="episodes of the reference bank")
     p.add_argument("--ref-estimator", help="unbiased estimator for g_ref (mc, hopg-oracle, ...)")
+    p.add_argument(
+        "--ref-target",
+        type=float,
+        help="stream the reference until its split-half cosine reaches this, e.g. 0.99 "
+        "(within --ref-max-episodes and --ref-max-seconds; default: a fixed bank)",
+    )
+    p.add_argument("--ref-max-episodes", type=int, help="streaming reference: episode budget")
+    p.add_argument("--ref-max-seconds", type=float, help="streaming reference: time budget")
     p.add_argument("--unit", choices=UNITS, help="minibatch unit")
     p.add_argument("--estimators", type=split_list, help=f"subset of {', '.join(ESTIMATORS)}")
     p.add_argument("--form", choices=FORMS, help="psi: Q (paper) or advantage (A2C)")
@@ -183,6 +191,9 @@ def _measure(args: argparse.Namespace) -> int:
             ("draws", args.draws),
             ("ref_episodes", args.ref_episodes),
             ("ref_estimator", args.ref_estimator),
+            ("ref_target", args.ref_target),
+            ("ref_max_episodes", args.ref_max_episodes),
+            ("ref_max_seconds", args.ref_max_seconds),
             ("unit", args.unit),
             ("estimators", args.estimators),
             ("form", args.form),

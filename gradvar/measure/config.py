@@ -29,6 +29,14 @@ class MeasureConfig:
     """Episodes of the reference bank; default 100 x the largest minibatch (in episodes)."""
     ref_estimator: str = "mc"
     """The unbiased estimator whose bank mean is g_ref."""
+    ref_target: float | None = None
+    """Grow the reference by streaming until its split-half cosine reaches this (in (0, 1)),
+    within ``ref_max_episodes`` and ``ref_max_seconds``, never below ``ref_episodes``; None:
+    a reference of exactly ``ref_episodes`` episodes."""
+    ref_max_episodes: int = 100_000
+    """Budget of the streaming reference in episodes."""
+    ref_max_seconds: float = 600.0
+    """Budget of the streaming reference in seconds."""
     unit: Unit = "episodes"
     """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula; one step from each
     of as many episodes, so that draws stay independent)."""
@@ -60,6 +68,20 @@ class MeasureConfig:
             raise MeasureError(f"unknown estimator(s) {bad}; valid: {', '.join(known)}")
         if self.ref_estimator not in UNBIASED:
             raise MeasureError(f"ref_estimator must be unbiased: one of {', '.join(UNBIASED)}")
+        if self.ref_target is not None:
+            if not 0.0 < self.ref_target < 1.0:
+                raise MeasureError(f"ref_target must be in (0, 1), got {self.ref_target}")
+            if self.ref_max_episodes < 1 or not self.ref_max_seconds > 0:
+                raise MeasureError(
+                    "the reference budget must be positive: ref_max_episodes "
+                    f"{self.ref_max_episodes}, ref_max_seconds {self.ref_max_seconds}"
+                )
+            if self.unit != "episodes" or "oracle" in self.ref_estimator:
+                raise MeasureError(
+                    "the streaming reference (ref_target) needs unit episodes and a "
+                    f"ref_estimator without oracle values (mc), got {self.unit}, "
+                    f"{self.ref_estimator}"
+                )
         if self.unit not in UNITS:
             raise MeasureError(f"unknown unit {self.unit!r}; valid: {', '.join(UNITS)}")
         if self.form not in FORMS:

@@ -600,6 +600,16 @@ def _summed_objective_grads(
     return torch.stack(rows)
 
 
+def summed_gradient(agent: Agent, batch: EpisodeBatch, weights: torch.Tensor) -> torch.Tensor:
+    """(E, P) sums over the batch's episodes of each weighting's gradient, in
+    :func:`actor_params` order: one forward and one backward per weighting, nothing per
+    episode (the unit of the streaming reference)."""
+    dtype = next(agent.policy.parameters()).dtype
+    w = _masked_weights(batch, weights, dtype)
+    with actor_requires_grad(agent):
+        return _summed_objective_grads(agent, batch, w, unique_actor_parameters(agent))
+
+
 class MeanGradient(NamedTuple):
     """Bank means per estimator, each (E, P): all episodes, first half, second half."""
 

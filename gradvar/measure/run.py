@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Iterator
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -47,6 +48,7 @@ from gradvar.measure.estimators import (
 )
 from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
 from gradvar.measure.oracle import oracle_values
+from gradvar.measure.reference import ReferenceBudget, stream_reference
 from gradvar.measure.stats import (
     StreamingEstimates,
     bootstrap_ci,
@@ -199,20 +201,43 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
             bank, cfg.gamma, _critic_values(critics, bank), oracle, q_est, cfg.td_n, cfg.td_lambda
         )
 
-    # reference gradient on its own bank
+    # reference gradient on its own bank, or streamed until it resolves G
     ref_n = mc.ref_episodes or 100 * mc.max_batch
-    ref_bank = loaded.sample(ref_n, seed=ref_seed, belief=needs_oracle((mc.ref_estimator,)))
-    ref_oracle = (
-        oracle_values(loaded, ref_bank, mc.oracle_rollouts, roll_seed + 1)
-        if needs_oracle((mc.ref_estimator,))
-        else None
-    )
-    ref_w = weights((mc.ref_estimator,), inputs(ref_bank, ref_oracle), mc.form)
-    ref = mean_gradient(agent, _strip_states(ref_bank), ref_w)
-    g_ref = ref.mean[0].double()
-    split_half = ref.split_half_cosines()[0]
-    if mc.unit == "transitions":
-        g_ref = g_ref * ref_n / ref_bank.num_steps  # the per-transition mean
+    started = time.perf_counter()
+    if mc.ref_target is not None:
+        budget = ReferenceBudget(
+            target=mc.ref_target,
+            max_episodes=mc.ref_max_episodes,
+            max_seconds=mc.ref_max_seconds,
+            min_episodes=min(ref_n, mc.ref_max_episodes),
+        )
+        ref_critics = {k: critics[k] for k in needed_critics((mc.ref_estimator,))}
+
+        def weigh(chunk: EpisodeBatch) -> torch.Tensor:
+            values = _critic_values(ref_critics, chunk)  # only the critics its weights read
+            chunk_inputs = WeightInputs(
+                chunk, cfg.gamma, values, None, q_est, cfg.td_n, cfg.td_lambda
+            )
+            return weights((mc.ref_estimator,), chunk_inputs, mc.form)
+
+        streamed = stream_reference(loaded, weigh, budget, ref_seed)
+        ref_n, g_ref, split_half = streamed.episodes, streamed.mean, streamed.split_half_cos
+        resolved, to_resolve = streamed.resolved, streamed.episodes_to_resolve(mc.ref_target)
+    else:
+        ref_bank = loaded.sample(ref_n, seed=ref_seed, belief=needs_oracle((mc.ref_estimator,)))
+        ref_oracle = (
+            oracle_values(loaded, ref_bank, mc.oracle_rollouts, roll_seed + 1)
+            if needs_oracle((mc.ref_estimator,))
+            else None
+        )
+        ref_w = weights((mc.ref_estimator,), inputs(ref_bank, ref_oracle), mc.form)
+        ref = mean_gradient(agent, _strip_states(ref_bank), ref_w)
+        g_ref = ref.mean[0].double()
+        split_half = ref.split_half_cosines()[0]
+        resolved, to_resolve = split_half >= 0.99, None
+        if mc.unit == "transitions":
+            g_ref = g_ref * ref_n / ref_bank.num_steps  # the per-transition mean
+    ref_seconds = time.perf_counter() - started
 
     # measurement bank: draws x max M units
     bank_n = mc.draws * mc.max_batch
@@ -309,7 +334,14 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
             "bank_units": bank_n,
             "ref_episodes": ref_n,
             "ref_split_half_cos": split_half,
-            "ref_bank_too_small": split_half < 0.99,
+            "ref_bank_too_small": not resolved,
+            "reference": {
+                "episodes": ref_n,
+                "seconds": ref_seconds,
+                "split_half_cos": split_half,
+                "resolved": bool(resolved),
+                "episodes_to_resolve": to_resolve,
+            },
             # the transition bank keeps long episodes more often: these are the policy's,
             # from i.i.d. episodes
             "mean_episode_length": (

@@ -124,10 +124,18 @@ def conclusions(
     """
     lines = []
     if meta.get("ref_bank_too_small"):
+        ref = meta.get("reference") or {}
+        more = ref.get("episodes_to_resolve")
         lines.append(
             f"WARNING: the reference bank is too small (split-half cosine "
             f"{meta['ref_split_half_cos']:.3f} < 0.99); cosines to g_ref are "
             "unreliable: raise --ref-episodes."
+            + (
+                f" G is below resolution at {ref['episodes']:,} episodes; about {more:,} "
+                "would resolve it (--ref-target)."
+                if more
+                else ""
+            )
         )
     if learned:
         word = {

@@ -355,3 +355,91 @@ def test_runs_measured_at_equal_steps_are_independent_and_a_rerun_is_identical(n
     pd.testing.assert_frame_equal(first["summary"], again["summary"])
     assert first["meta"] == again["meta"]
     assert not first["summary"]["trace_cov"].equals(theirs_result["summary"]["trace_cov"])
+
+
+# --- the streaming, adaptive reference -----------------------------------------------------------
+
+
+def mc_weigh(loaded):
+    from gradvar.measure.estimators import WeightInputs, weights
+
+    return lambda chunk: weights(("mc",), WeightInputs(chunk, loaded.config.gamma, {}), "q")
+
+
+def test_streaming_reference_is_the_mean_of_its_chunks_with_group_halves(noisy):
+    """Chunk sums folded round-robin into the groups: g_ref is the mean over every episode of
+    every chunk (as the fixed bank's mean_gradient gives it chunk by chunk) and the split-half
+    cosine is that of the two halves of the groups."""
+    from gradvar.measure.gradients import mean_gradient
+    from gradvar.measure.reference import ReferenceBudget, stream_reference
+    from gradvar.measure.stats import split_half_cosine
+
+    loaded, _, _ = noisy
+    budget = ReferenceBudget(target=0.999999, max_episodes=200, chunk=50, groups=2)
+    ref = stream_reference(loaded, mc_weigh(loaded), budget, seed=9)
+    assert ref.episodes == 200 and not ref.resolved
+    assert ref.group_sums.shape == (2, ref.mean.shape[0])  # fixed memory, whatever N
+    sums = []
+    for child in np.random.SeedSequence(9).spawn(4):
+        chunk = loaded.sample(50, seed=int(child.generate_state(1)[0]))
+        sums.append(mean_gradient(loaded.agent, chunk, mc_weigh(loaded)(chunk)).mean[0] * 50)
+    groups = [(sums[0] + sums[2]).double(), (sums[1] + sums[3]).double()]
+    torch.testing.assert_close(ref.mean, (groups[0] + groups[1]) / 200, rtol=1e-5, atol=1e-8)
+    assert ref.split_half_cos == pytest.approx(
+        split_half_cosine(groups[0] / 100, groups[1] / 100), abs=1e-5
+    )
+    assert ref.steps > 0 and ref.record()["episodes"] == 200
+
+
+def test_streaming_reference_stops_at_its_target_or_its_budget(noisy):
+    from gradvar.measure.reference import ReferenceBudget, stream_reference
+
+    loaded, _, _ = noisy
+    weigh = mc_weigh(loaded)
+    easy = stream_reference(
+        loaded, weigh, ReferenceBudget(target=0.3, max_episodes=50_000, chunk=64), seed=1
+    )
+    assert easy.resolved and easy.split_half_cos >= 0.3 and easy.episodes < 50_000
+    capped = stream_reference(
+        loaded, weigh, ReferenceBudget(target=0.9999, max_episodes=512, chunk=64), seed=1
+    )
+    assert not capped.resolved and capped.episodes == 512
+    floor = stream_reference(
+        loaded, weigh, ReferenceBudget(target=0.01, min_episodes=1024, chunk=64), seed=1
+    )
+    assert floor.episodes >= 1024
+    # N* from E cos ~ 1 / (1 + 2B/N): B = N (1/c - 1) / 2, N* = 2 B t / (1 - t)
+    c, n = capped.split_half_cos, capped.episodes
+    if c > 0:
+        b = n * (1 / c - 1) / 2
+        assert capped.episodes_to_resolve(0.99) == int(np.ceil(2 * b * 0.99 / 0.01))
+
+
+def test_measurement_with_a_streaming_reference_records_it(noisy):
+    from gradvar.measure import MeasureConfig, MeasureError, measure_checkpoint
+    from gradvar.measure.critic_fit import CriticFit
+
+    loaded, _, _ = noisy
+    mc = MeasureConfig(
+        batch_sizes=(1, 2),
+        draws=8,
+        ref_episodes=128,
+        ref_target=0.9999,
+        ref_max_episodes=256,
+        estimators=("mc", "hopg", "shpg"),
+        fit=CriticFit(updates=3),
+        n_boot=20,
+    )
+    result = measure_checkpoint(loaded, mc)
+    ref = result["meta"]["reference"]
+    assert ref["episodes"] == result["meta"]["ref_episodes"] == 256 and not ref["resolved"]
+    assert ref["seconds"] > 0 and -1 <= ref["split_half_cos"] <= 1
+    assert "below resolution at 256 episodes" in result["verdict"]["statement"]
+    for bad, match in (
+        (dict(ref_target=1.0), r"ref_target must be in \(0, 1\)"),
+        (dict(ref_target=0.9, ref_max_episodes=0), "budget must be positive"),
+        (dict(ref_target=0.9, ref_max_seconds=0.0), "budget must be positive"),
+        (dict(ref_target=0.9, unit="transitions"), "needs unit episodes"),
+    ):
+        with pytest.raises(MeasureError, match=match):
+            MeasureConfig(**bad).validate()
