@@ -11,6 +11,7 @@ from envs.errors import GradvarError
 from gradvar.choices import CRITIC_SOURCES, FORMS, UNITS, CriticSource, Form, Unit
 from gradvar.measure.critic_fit import CriticFit
 from gradvar.measure.estimators import ESTIMATORS, UNBIASED
+from gradvar.measure.reference import ReferenceBudget
 
 
 class MeasureError(ValueError, GradvarError):
@@ -69,13 +70,12 @@ class MeasureConfig:
         if self.ref_estimator not in UNBIASED:
             raise MeasureError(f"ref_estimator must be unbiased: one of {', '.join(UNBIASED)}")
         if self.ref_target is not None:
-            if not 0.0 < self.ref_target < 1.0:
-                raise MeasureError(f"ref_target must be in (0, 1), got {self.ref_target}")
-            if self.ref_max_episodes < 1 or not self.ref_max_seconds > 0:
-                raise MeasureError(
-                    "the reference budget must be positive: ref_max_episodes "
-                    f"{self.ref_max_episodes}, ref_max_seconds {self.ref_max_seconds}"
-                )
+            try:
+                ReferenceBudget(
+                    self.ref_target, self.ref_max_episodes, self.ref_max_seconds
+                ).validate()
+            except ValueError as err:
+                raise MeasureError(str(err)) from None
             if self.unit != "episodes" or "oracle" in self.ref_estimator:
                 raise MeasureError(
                     "the streaming reference (ref_target) needs unit episodes and a "

@@ -353,7 +353,11 @@ def test_runs_measured_at_equal_steps_are_independent_and_a_rerun_is_identical(n
     )
     first, again, theirs_result = (measure_checkpoint(x, mc) for x in (loaded, loaded, other))
     pd.testing.assert_frame_equal(first["summary"], again["summary"])
-    assert first["meta"] == again["meta"]
+
+    def timeless(meta):  # everything but the time the reference took
+        return {**meta, "reference": {**meta["reference"], "seconds": None}}
+
+    assert timeless(first["meta"]) == timeless(again["meta"])
     assert not first["summary"]["trace_cov"].equals(theirs_result["summary"]["trace_cov"])
 
 
@@ -436,7 +440,7 @@ def test_measurement_with_a_streaming_reference_records_it(noisy):
     assert ref["seconds"] > 0 and -1 <= ref["split_half_cos"] <= 1
     assert "below resolution at 256 episodes" in result["verdict"]["statement"]
     for bad, match in (
-        (dict(ref_target=1.0), r"ref_target must be in \(0, 1\)"),
+        (dict(ref_target=1.0), r"target must be in \(0, 1\)"),
         (dict(ref_target=0.9, ref_max_episodes=0), "budget must be positive"),
         (dict(ref_target=0.9, ref_max_seconds=0.0), "budget must be positive"),
         (dict(ref_target=0.9, unit="transitions"), "needs unit episodes"),
