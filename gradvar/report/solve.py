@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from gradvar.measure.stats import t_half_width
+
 #: Consecutive training episodes a window mean covers, at least.
 WINDOW_EPISODES = 100
 #: Episodes an evaluation must have to confirm a solve, at least.
@@ -122,3 +124,37 @@ def solve_table(
         )
     table = pd.DataFrame(rows)
     return table.astype({"steps_to_solve": "Int64", "window_first": "Int64"})
+
+
+def solve_summary(table: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """Per env and agent, over the seeds of a :func:`solve_table`: how many solved, the median
+    and range of their steps to solve (unsolved runs count as "more than their budget", so the
+    median is over all seeds and is None when half or more did not solve), the mean final
+    windowed return with its Student-t interval, and the median largest drop."""
+    rows = []
+    for (env, agent), g in table.groupby(["env", "agent"], sort=True):
+        steps = g["steps_to_solve"]
+        solved = steps.dropna().astype(float).to_numpy()
+        # unsolved runs sort last: the median exists while fewer than half are unsolved
+        ordered = np.sort(np.r_[solved, np.full(len(g) - len(solved), np.inf)])
+        median = float(np.median(ordered)) if len(ordered) else math.nan
+        final = g["final_window"].to_numpy(dtype=float)
+        half = float(t_half_width(final, confidence=confidence)) if len(final) else math.nan
+        rows.append(
+            {
+                "env": env,
+                "agent": agent,
+                "seeds": len(g),
+                "solved": len(solved),
+                "steps_median": median if math.isfinite(median) else None,
+                "steps_min": float(solved.min()) if len(solved) else None,
+                "steps_max": float(solved.max()) if len(solved) else None,
+                "final_mean": float(final.mean()) if len(final) else math.nan,
+                "final_lo": float(final.mean() - half),
+                "final_hi": float(final.mean() + half),
+                "largest_drop_median": float(np.nanmedian(g["largest_drop"]))
+                if g["largest_drop"].notna().any()
+                else math.nan,
+            }
+        )
+    return pd.DataFrame(rows)

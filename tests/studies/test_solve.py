@@ -73,3 +73,29 @@ def test_solve_table_has_a_row_per_run():
     b = metrics([0.0] * 120, evals=[(2400, 0.0)]).assign(env="e", agent="x", seed=2)
     table = solve_table(pd.concat([a, b]), {"e": 1.0}, {("e", "x", 1): 100, ("e", "x", 2): 100})
     assert table["steps_to_solve"].tolist()[0] == 2400 and pd.isna(table["steps_to_solve"][1])
+
+
+def test_solve_summary_counts_unsolved_runs_as_beyond_their_budget():
+    from gradvar.report.solve import solve_summary
+
+    table = pd.DataFrame(
+        {
+            "env": "e",
+            "agent": "x",
+            "seed": [1, 2, 3, 4],
+            "steps_to_solve": pd.array([100, 300, None, 200], dtype="Int64"),
+            "final_window": [1.0, 0.8, 0.2, 0.9],
+            "largest_drop": [0.0, 0.2, float("nan"), 0.1],
+        }
+    )
+    row = solve_summary(table).iloc[0]
+    assert row.seeds == 4 and row.solved == 3
+    assert row.steps_median == 250.0  # of 100, 200, 300, inf
+    assert (row.steps_min, row.steps_max) == (100.0, 300.0)
+    final = np.array([1.0, 0.8, 0.2, 0.9])
+    half = 3.182446305284263 * final.std(ddof=1) / 2  # t(0.975, 3) s / sqrt(4)
+    assert row.final_mean == pytest.approx(final.mean())
+    assert (row.final_lo, row.final_hi) == pytest.approx((final.mean() - half, final.mean() + half))
+    assert row.largest_drop_median == pytest.approx(0.1)
+    mostly_unsolved = table.assign(steps_to_solve=pd.array([100, None, None, None], dtype="Int64"))
+    assert solve_summary(mostly_unsolved).iloc[0].steps_median is None
