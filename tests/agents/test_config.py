@@ -41,9 +41,9 @@ def test_reference_runs_the_reference_hyper_parameters_and_quirks():
         is False
     )
     # nothing of the per-env config is kept: the reference cuts episodes at 1000 steps, not at
-    # the shipped 100 (Heaven-Hell) or 200 (Car-Flag); overrides still apply
+    # the shipped 100 (Heaven-Hell), 200 (Car-Flag) or 30 (Shopping-5); overrides still apply
     for env in ("heavenhell-3", "car-flag", "shopping-5"):
-        assert resolve(env, "asym-ac").max_episode_steps in (100, 200)
+        assert resolve(env, "asym-ac").max_episode_steps in (30, 100, 200)
         assert resolve(env, "asym-ac", reference=True).max_episode_steps == 1000, env
     hh = resolve(
         "heavenhell-3",
