@@ -393,7 +393,7 @@ def _sweep_run(args: argparse.Namespace) -> int:
     spec, out, executor = sweep.load_spec(args.spec, changes)
     out = args.out or out
     if out is None:
-        raise sweep.SweepError('give the sweep folder: --out DIR, or out = "DIR" in the spec')
+        raise sweep.SweepError('give the sweep folder: --out DIR, or out = "DIR" in the sweep file')
     where = {
         "kind": args.executor,
         "workers": args.workers,

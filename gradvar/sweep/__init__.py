@@ -8,7 +8,7 @@ behave alike.
 
 Layout of a sweep folder ``DIR``::
 
-    DIR/manifest.json                      the spec and every job (id, seeds, resolved config)
+    DIR/manifest.json                      the sweep spec and every job (id, seeds, resolved config)
     DIR/jobs/<id>/job.json                 the job
     DIR/jobs/<id>/lock                     flock'ed by the process that runs the job
     DIR/jobs/<id>/attempts.jsonl           one line per start and per end of an attempt

@@ -289,7 +289,7 @@ def load_spec(
     """A spec from a TOML file and/or ``changes`` (the command line's flags, which win).
 
     ``changes`` may hold any spec key; its ``overrides`` and ``measure`` tables are merged into
-    the file's rather than replacing them. Returns the spec, the file's ``out`` (or None) and
+    the file's rather than replacing them. Returns the sweep spec, the file's ``out`` (or None) and
     its ``[executor]`` table.
     """
     data: dict[str, Any] = {}
@@ -373,7 +373,7 @@ def expand(spec: SweepSpec) -> list[Job]:
     """Every job of a spec, in env, agent, seed order, with its config resolved.
 
     A job whose overrides give an invalid config (e.g. a bad value in one env's overrides) is
-    kept with its error and reported as failed; when no job resolves, the spec itself is bad
+    kept with its error and reported as failed; when no job resolves, the sweep spec itself is bad
     and the first error is raised.
     """
     jobs = []
