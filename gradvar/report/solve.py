@@ -46,11 +46,14 @@ def window_means(train: pd.DataFrame, window: int = WINDOW_EPISODES) -> pd.Serie
     holds at least ``window`` episodes (NaN until that many episodes have been played).
 
     ``train`` holds a run's ``kind == "train"`` rows in update order, with ``episodes`` (the
-    update's episode count) and ``return_mean`` (their mean undiscounted return).
+    episodes played so far, as ``agents.train`` logs it) and ``return_mean`` (the mean
+    undiscounted return of the update's own episodes).
     """
-    episodes = train["episodes"].to_numpy(dtype=float)
+    counts = np.concatenate([[0.0], train["episodes"].to_numpy(dtype=float)])
+    episodes = np.diff(counts)  # each update's own episodes
+    if (episodes < 0).any():
+        raise ValueError("episodes must be the running count of episodes (non-decreasing)")
     sums = np.concatenate([[0.0], np.cumsum(episodes * train["return_mean"].to_numpy(float))])
-    counts = np.concatenate([[0.0], np.cumsum(episodes)])
     ends = np.arange(1, len(episodes) + 1)
     # the latest start s with counts[end] - counts[s] >= window
     starts = np.searchsorted(counts, counts[ends] - window, side="right") - 1

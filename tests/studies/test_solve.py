@@ -16,7 +16,7 @@ def metrics(returns, episodes=2, evals=(), steps_per_update=20):
         {
             "kind": "train",
             "update": k,
-            "episodes": episodes,
+            "episodes": episodes * (k + 1),  # the running count, as agents.train logs it
             "return_mean": r,
             "env_steps": (k + 1) * steps_per_update,
         }
@@ -31,7 +31,8 @@ def test_window_means_cover_the_last_whole_updates_with_enough_episodes():
     means = window_means(frame, window=4)  # two updates of 2 episodes
     assert np.isnan(means.iloc[0])
     assert means.iloc[1:].tolist() == [0.5, 1.5, 2.5, 3.5]
-    uneven = pd.DataFrame({"episodes": [1, 3, 1, 2], "return_mean": [10.0, 2.0, 4.0, 1.0]})
+    # updates of 1, 3, 1 and 2 episodes (the running count is logged)
+    uneven = pd.DataFrame({"episodes": [1, 4, 5, 7], "return_mean": [10.0, 2.0, 4.0, 1.0]})
     # ending at update 3: updates 2-3 hold 3 episodes, too few for 4; 1-3 hold 6
     got = window_means(uneven, window=4).tolist()
     assert math.isnan(got[0])
