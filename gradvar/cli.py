@@ -250,7 +250,18 @@ ones; jobs another process is running are left to it.
 
 def _sweep_shorthand(argv: list[str]) -> list[str]:
     """`gradvar sweep SPEC ...` and `gradvar sweep --envs ...` mean `gradvar sweep run ...`."""
-    if len(argv) >= 2 and argv[0] == "sweep" and argv[1] not in ("run", "status", "-h", "--help"):
+    if (
+        len(argv) >= 2
+        and argv[0] == "sweep"
+        and argv[1]
+        not in (
+            "run",
+            "status",
+            "export",
+            "-h",
+            "--help",
+        )
+    ):
         return ["sweep", "run", *argv[1:]]
     return argv
 
@@ -264,7 +275,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         description=_SWEEP_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    actions = p.add_subparsers(dest="sweep_command", required=True, metavar="{run,status}")
+    actions = p.add_subparsers(dest="sweep_command", required=True, metavar="{run,status,export}")
     r = actions.add_parser(
         "run",
         help="run or continue a sweep (the default action)",
@@ -355,10 +366,35 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         help="show a progress bar, refreshed every SECONDS, until no job is left "
         "pending or running",
     )
+    e = actions.add_parser(
+        "export",
+        help="write finished runs' binned curves, solves and provenance to a folder",
+        description="Write the finished runs of a sweep as small files to keep "
+        "(curves.parquet, solves.csv, runs.csv), replacing those jobs' rows in --to and "
+        "keeping the rest.",
+    )
+    e.add_argument("target", type=Path, help="the sweep folder, or its TOML spec")
+    e.add_argument("--to", required=True, type=Path, help="destination folder")
+    e.add_argument(
+        "--bin-steps", type=int, default=10_000, help="env steps per curve bin (default 10000)"
+    )
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    if args.sweep_command == "export":
+        return _sweep_export(args)
     return _sweep_status(args) if args.sweep_command == "status" else _sweep_run(args)
+
+
+def _sweep_export(args: argparse.Namespace) -> int:
+    from gradvar import sweep
+    from gradvar.sweep.export import export
+
+    if args.bin_steps < 1:
+        raise sweep.SweepError(f"--bin-steps must be >= 1, got {args.bin_steps}")
+    done = export(sweep.resolve_sweep_dir(args.target), args.to, args.bin_steps)
+    print(f"exported {done.runs} finished run(s) to {done.out} ({done.kept} other run(s) kept)")
+    return 0
 
 
 def _sweep_run(args: argparse.Namespace) -> int:

@@ -383,3 +383,47 @@ def test_bad_specs_get_clear_errors(tmp_path, capsys):
     assert json.loads((d / "manifest.json").read_text())["spec"]["steps"] == 7
     assert not stale.exists()
     assert main(["sweep", "status", str(tmp_path / "nowhere")]) == 2
+
+
+def test_compact_metrics_bins_episodes_and_keeps_evaluations():
+    from gradvar.sweep.export import compact_metrics
+
+    # updates of 2, 3 and 1 episodes (the running count is logged), then an evaluation
+    frame = pd.DataFrame(
+        {
+            "kind": ["train", "train", "train", "eval"],
+            "env_steps": [4, 9, 14, 14],
+            "episodes": [2, 5, 6, 6],
+            "return_mean": [1.0, 0.0, 3.0, None],
+            "eval_return_sampled": [None, None, None, 0.5],
+        }
+    )
+    out = compact_metrics(frame, bin_steps=10)
+    train = out[out.kind == "train"]
+    # bin 1: steps 1-10 holds updates 1-2, 5 episodes with returns summing to 2; bin 2: 1 of 3
+    assert train["bin_episodes"].tolist() == [5, 1] and train["episodes"].tolist() == [5, 6]
+    assert train["return_mean"].tolist() == pytest.approx([2 / 5, 3.0])
+    assert train["env_steps"].tolist() == [9, 14]
+    assert out[out.kind == "eval"]["eval_return_sampled"].tolist() == [0.5]
+
+
+def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, capsys):
+    dest = tmp_path / "kept"
+    (dest).mkdir()
+    # rows of a job from another machine's sweep: kept through the export
+    pd.DataFrame(
+        {"job_id": ["elsewhere"], "env": ["x"], "agent": ["y"], "seed_index": [0], "seed": [1]}
+    ).to_csv(dest / "runs.csv", index=False)
+    assert main(["sweep", "export", str(reference), "--to", str(dest)]) == 0
+    assert "exported 8 finished run(s)" in capsys.readouterr().out
+    runs = pd.read_csv(dest / "runs.csv")
+    assert len(runs) == 9 and "elsewhere" in set(runs.job_id)
+    assert {"package_version", "source_commit", "machine", "wall_seconds"} <= set(runs.columns)
+    curves = pd.read_parquet(dest / "curves.parquet")
+    assert set(curves.job_id) == {j.id for j in manifest_jobs(reference)}
+    solves = pd.read_csv(dest / "solves.csv")
+    assert len(solves) == 8 and {"steps", "largest_drop", "threshold"} <= set(solves.columns)
+    # exporting again replaces the same jobs' rows: nothing doubles
+    assert main(["sweep", "export", str(reference), "--to", str(dest)]) == 0
+    assert len(pd.read_csv(dest / "runs.csv")) == 9
+    assert len(pd.read_parquet(dest / "curves.parquet")) == len(curves)

@@ -1,0 +1,153 @@
+"""A sweep's finished runs as small files to keep: binned learning curves, solve figures and
+provenance, merged into what the destination already holds.
+
+A run's ``metrics.parquet`` has one row per update (tens of thousands per run, megabytes), and
+its checkpoints are larger still; neither belongs in a repository, and a deterministic run can
+be made again from its job. What a figure of learning curves or a solve table needs is far
+smaller:
+
+- ``curves.parquet``: each run's training rows binned by env steps (episodes summed, returns,
+  lengths and entropies episode-weighted), its evaluation rows kept whole;
+- ``solves.csv``: each run's :func:`gradvar.report.solve.solve` figures, computed from the full
+  rows before binning;
+- ``runs.csv``: each run's job id, env, agent, seeds, budget, env steps done, wall-clock
+  seconds, package version, source commit and the machine it ran on.
+
+The rows of jobs already in the destination are replaced and those of other jobs kept, so one
+destination gathers a sweep run on several machines, a batch of jobs at a time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import envs
+from agents.io import atomic_write_parquet, atomic_write_text
+from gradvar.report.solve import solve
+from gradvar.sweep.jobs import job_dir, manifest_jobs
+from gradvar.sweep.spec import Job, SweepError
+
+#: Env steps per bin of the exported training curves.
+BIN_STEPS = 10_000
+#: Columns averaged over a bin's episodes (where the run logged them).
+_WEIGHTED = ("return_mean", "length_mean", "entropy", "critic_explained_variance")
+_EVAL = ("eval_return_greedy", "eval_length_greedy", "eval_return_sampled", "eval_length_sampled")
+_KEYS = ["job_id", "env", "agent", "seed_index", "seed"]
+
+
+@dataclass(frozen=True)
+class Export:
+    """What an export wrote."""
+
+    runs: int
+    """Finished runs found in the sweep and exported."""
+    kept: int
+    """Runs of other jobs that the destination already held and still holds."""
+    out: Path
+
+
+def compact_metrics(metrics: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.DataFrame:
+    """One run's ``metrics.parquet`` rows as training bins of ``bin_steps`` env steps plus its
+    evaluation rows (``kind`` "train" or "eval").
+
+    A bin ends at the last update whose env steps fall in it: ``env_steps`` and ``episodes``
+    (the running count) are that update's, ``bin_episodes`` the bin's own, and the weighted
+    columns are means over the bin's episodes,
+    so a bin's return is the mean return of its episodes, as one long update's would be.
+    """
+    if bin_steps < 1:
+        raise ValueError(f"bin_steps must be >= 1, got {bin_steps}")
+    train = metrics[metrics["kind"] == "train"]
+    evals = metrics[metrics["kind"] == "eval"]
+    cols = [c for c in _WEIGHTED if c in train]
+    # the logged count is the running total: each update's own episodes are its increments
+    episodes = np.diff(np.concatenate([[0.0], train["episodes"].to_numpy(float)]))
+    frame = pd.DataFrame(
+        {"bin": (train["env_steps"].to_numpy() - 1) // bin_steps, "episodes": episodes}
+    )
+    for c in cols:
+        frame[c] = train[c].to_numpy(float) * episodes
+    frame["env_steps"] = train["env_steps"].to_numpy()
+    frame["running"] = train["episodes"].to_numpy()
+    grouped = frame.groupby("bin", sort=True)
+    binned = grouped[["episodes", *cols]].sum().rename(columns={"episodes": "bin_episodes"})
+    for c in cols:
+        binned[c] = binned[c] / binned["bin_episodes"].where(binned["bin_episodes"] > 0, np.nan)
+    binned["env_steps"] = grouped["env_steps"].max()
+    binned["episodes"] = grouped["running"].max()
+    binned = binned.reset_index(drop=True).assign(kind="train")
+    kept = evals[["env_steps", *[c for c in _EVAL if c in evals]]].assign(kind="eval")
+    out = pd.concat([binned, kept], ignore_index=True)
+    return out[["kind", "env_steps", *[c for c in out if c not in ("kind", "env_steps")]]]
+
+
+def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int = BIN_STEPS):
+    """Write the finished runs of the sweep in ``sweep_dir`` into ``out`` (see the module)."""
+    sweep_dir, out = Path(sweep_dir), Path(out)
+    finished = [j for j in manifest_jobs(sweep_dir) if (_run_dir(sweep_dir, j) / "DONE").exists()]
+    if not finished:
+        raise SweepError(f"{sweep_dir} has no finished runs to export")
+    curves, solves, runs = [], [], []
+    for job in finished:
+        run = _run_dir(sweep_dir, job)
+        metrics = pd.read_parquet(run / "metrics.parquet")
+        config = json.loads((run / "config.json").read_text())
+        keys = {
+            "job_id": job.id,
+            "env": job.env,
+            "agent": job.agent,
+            "seed_index": job.seed_index,
+            "seed": job.seed,
+        }
+        curves.append(compact_metrics(metrics, bin_steps).assign(**keys))
+        optimum = envs.optimal_return(job.env)
+        if optimum:
+            found = solve(metrics, optimum, int(config.get("eval_episodes", 0)))
+            solves.append({**keys, **found.__dict__, "budget": job.budget})
+        runs.append(
+            {
+                **keys,
+                "budget": job.budget,
+                "env_steps": int(metrics["env_steps"].max()),
+                "wall_seconds": float(metrics["wall_time"].max()),
+                "package_version": config.get("package_version"),
+                "source_commit": config.get("source_commit"),
+                "machine": f"{platform.node()}, {os.cpu_count()} cores, {platform.machine()}",
+            }
+        )
+    new_ids = {j.id for j in finished}
+    kept = _merge(out / "runs.csv", pd.DataFrame(runs), new_ids)
+    _merge(out / "solves.csv", pd.DataFrame(solves), new_ids)
+    _merge(out / "curves.parquet", pd.concat(curves, ignore_index=True), new_ids)
+    return Export(runs=len(finished), kept=kept, out=out)
+
+
+def _run_dir(sweep_dir: Path, job: Job) -> Path:
+    return job_dir(sweep_dir, job.id) / "run"
+
+
+def _merge(path: Path, new: pd.DataFrame, new_ids: set[str]) -> int:
+    """Replace the rows of ``new_ids`` in ``path`` by ``new``, keep the rest; returns the number
+    of other jobs kept."""
+    old = None
+    if path.exists():
+        old = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+        old = old[~old["job_id"].isin(new_ids)]
+    frame = pd.concat([old, new], ignore_index=True) if old is not None else new
+    if frame.empty:
+        return 0
+    order = [c for c in ("env", "agent", "seed_index", "kind", "env_steps") if c in frame]
+    frame = frame.sort_values(order, kind="stable").reset_index(drop=True)
+    frame = frame[[*_KEYS, *[c for c in frame if c not in _KEYS]]]
+    if path.suffix == ".parquet":
+        atomic_write_parquet(path, frame)
+    else:
+        atomic_write_text(path, frame.to_csv(index=False))
+    return 0 if old is None else int(old["job_id"].nunique())
