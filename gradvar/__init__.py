@@ -4,7 +4,3 @@ the critic sees the history only (HOPG) or also the hidden state (SHPG)?
 Subpackages: :mod:`gradvar.measure` (the measurement), :mod:`gradvar.sweep` (grids of runs),
 :mod:`gradvar.report` (results, studies, the HTML report); :mod:`gradvar.cli` is the command line.
 """
-
-from gradvar import aliases
-
-aliases.install()

@@ -13,6 +13,9 @@ from typing import Literal, get_args
 Form = Literal["q", "advantage"]
 """psi of the estimators: Q (the paper's formula) or the advantage Q - V (what A2C trains with)."""
 FORMS: tuple[Form, ...] = get_args(Form)
+FormChoice = Literal["both", "q", "advantage"]
+"""The forms a measurement reports: both (Q first), or one."""
+FORM_CHOICES: tuple[FormChoice, ...] = get_args(FormChoice)
 
 Unit = Literal["episodes", "transitions"]
 """The minibatch unit: whole i.i.d. episodes, or single transitions (the paper's formula)."""

@@ -14,7 +14,14 @@ import agents
 import envs
 from agents.config import AGENTS, Q_ESTIMATORS, ConfigError, parse_override, resolve
 from envs.errors import GradvarError
-from gradvar.choices import CHECKPOINT_WORDS, CRITIC_SOURCES, FORMS, UNITS, split_ints, split_list
+from gradvar.choices import (
+    CHECKPOINT_WORDS,
+    CRITIC_SOURCES,
+    FORM_CHOICES,
+    UNITS,
+    split_ints,
+    split_list,
+)
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -129,18 +136,32 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-sizes", type=_ints, help="minibatch sizes, e.g. 1,2,4,8,16")
     p.add_argument("--draws", type=int, help="minibatch draws at the largest size")
     p.add_argument("--ref-episodes", type=int, help="episodes of the reference bank")
-    p.add_argument("--ref-estimator", help="unbiased estimator for g_ref (mc, hopg-oracle, ...)")
+    p.add_argument(
+        "--ref-estimator",
+        help="unbiased estimator for g_ref (default mc-baseline; mc, hopg-oracle, ...)",
+    )
     p.add_argument(
         "--ref-target",
         type=float,
-        help="stream the reference until its split-half cosine reaches this, e.g. 0.99 "
-        "(within --ref-max-episodes and --ref-max-seconds; default: a fixed bank)",
+        help="stream the reference until its split-half cosine reaches this (default 0.99, "
+        "within --ref-max-episodes and --ref-max-seconds)",
+    )
+    p.add_argument(
+        "--fixed-reference",
+        action="store_true",
+        help="a reference of exactly --ref-episodes episodes instead of the streamed one",
     )
     p.add_argument("--ref-max-episodes", type=int, help="streaming reference: episode budget")
-    p.add_argument("--ref-max-seconds", type=float, help="streaming reference: time budget")
+    p.add_argument(
+        "--ref-max-seconds", type=float, help="streaming reference: time budget (default 120)"
+    )
     p.add_argument("--unit", choices=UNITS, help="minibatch unit")
     p.add_argument("--estimators", type=split_list, help=f"subset of {', '.join(ESTIMATORS)}")
-    p.add_argument("--form", choices=FORMS, help="psi: Q (paper) or advantage (A2C)")
+    p.add_argument(
+        "--form",
+        choices=FORM_CHOICES,
+        help="psi: Q (paper), advantage (A2C) or both (default, each reported)",
+    )
     p.add_argument(
         "--q-estimator",
         choices=(*Q_ESTIMATORS, "run"),
@@ -153,7 +174,15 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
         help="fresh critics with equal budgets (default) or the run's own",
     )
     p.add_argument("--fit-updates", type=int, help="gradient steps of each fitted critic")
+    p.add_argument("--refits", type=int, help="independent fits of the learned critics (default 3)")
     p.add_argument("--oracle-rollouts", type=int, help="MC rollouts per oracle value")
+    p.add_argument(
+        "--no-noise-correction",
+        dest="noise_correction",
+        action="store_false",
+        default=None,
+        help="keep the oracle's Monte-Carlo noise in the exact-critic numbers (allows 1 rollout)",
+    )
     p.add_argument("--train-steps", type=int, help="budget of the default training run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -200,10 +229,16 @@ def _measure(args: argparse.Namespace) -> int:
             ("q_estimator", args.q_estimator),
             ("critics", args.critics),
             ("oracle_rollouts", args.oracle_rollouts),
+            ("noise_correction", args.noise_correction),
+            ("refits", args.refits),
             ("seed", args.seed),
         )
         if v is not None
     }
+    if args.fixed_reference:
+        if args.ref_target is not None:
+            raise ConfigError("give --ref-target or --fixed-reference, not both")
+        changes["ref_target"] = None
     if changes.get("q_estimator") == "run":
         changes["q_estimator"] = None  # MeasureConfig's "the run's own"
     mc = replace(mc, **changes)
@@ -241,6 +276,8 @@ folder, on this machine (local), a Ray cluster (ray) or SLURM (slurm, through su
   gradvar sweep run SPEC.toml [flags]       flags override the spec's fields
   gradvar sweep run --envs a,b --agents x,y --seeds N --steps S --out DIR
   gradvar sweep status SPEC.toml|DIR        done / running / failed / pending, per job
+  gradvar sweep export SPEC.toml|DIR --to OUT   finished runs' binned curves, solves and
+                                            provenance, small enough to commit
 
 `gradvar sweep SPEC.toml ...` and `gradvar sweep --envs ...` are short for `gradvar sweep run`.
 A rerun skips finished jobs, resumes interrupted ones from their checkpoints and retries failed

@@ -8,7 +8,15 @@ from typing import Any
 
 from agents.config import QEstimator
 from envs.errors import GradvarError
-from gradvar.choices import CRITIC_SOURCES, FORMS, UNITS, CriticSource, Form, Unit
+from gradvar.choices import (
+    CRITIC_SOURCES,
+    FORM_CHOICES,
+    UNITS,
+    CriticSource,
+    Form,
+    FormChoice,
+    Unit,
+)
 from gradvar.measure.critic_fit import CriticFit
 from gradvar.measure.estimators import ESTIMATORS, UNBIASED
 from gradvar.measure.reference import ReferenceBudget
@@ -28,23 +36,28 @@ class MeasureConfig:
     """Minibatch draws at the largest M (the bank holds draws x max M units)."""
     ref_episodes: int | None = None
     """Episodes of the reference bank; default 100 x the largest minibatch (in episodes)."""
-    ref_estimator: str = "mc"
-    """The unbiased estimator whose bank mean is g_ref."""
-    ref_target: float | None = None
+    ref_estimator: str = "mc-baseline"
+    """The unbiased estimator whose bank mean is g_ref: ``mc-baseline`` (the return-to-go less
+    a fitted V(h), of lower variance) or ``mc``, or an oracle estimator."""
+    ref_target: float | None = 0.99
     """Grow the reference by streaming until its split-half cosine reaches this (in (0, 1)),
     within ``ref_max_episodes`` and ``ref_max_seconds``, never below ``ref_episodes``; None:
-    a reference of exactly ``ref_episodes`` episodes."""
-    ref_max_episodes: int = 100_000
-    """Budget of the streaming reference in episodes."""
-    ref_max_seconds: float = 600.0
-    """Budget of the streaming reference in seconds."""
+    a reference of exactly ``ref_episodes`` episodes. The transition unit and oracle
+    reference estimators always use the fixed bank (they need beliefs or whole banks)."""
+    ref_max_episodes: int = 20_000
+    """Budget of the streaming reference in episodes (what bounds a default measurement, so
+    that a seed fixes its result)."""
+    ref_max_seconds: float = 1800.0
+    """Budget of the streaming reference in seconds: a cap on machines slower than expected
+    (a reference stopped by it depends on the machine's speed; the record says so)."""
     unit: Unit = "episodes"
     """Minibatch unit: episodes (i.i.d.) or transitions (the paper's formula; one step from each
     of as many episodes, so that draws stay independent)."""
     estimators: tuple[str, ...] = ESTIMATORS
     """Estimators to measure (see gradvar.measure.estimators)."""
-    form: Form = "q"
-    """Weights psi: "q" (the paper's formula) or "advantage" (what A2C uses)."""
+    form: FormChoice = "both"
+    """Weights psi: "q" (the paper's formula), "advantage" (what A2C trains with) or "both"
+    (each reported, from one bank and one gradient pass)."""
     q_estimator: QEstimator | None = "td0"
     """Q estimator of the learned critics' weights: td0 (the one-step target r_t + gamma
     V(x_{t+1}), the paper's formula), mc, td-n, td-lambda (n and lambda the run's); None: the
@@ -53,8 +66,14 @@ class MeasureConfig:
     """fitted (fresh V(h), V(h,s), V(s) with equal budgets) or run (the run's critic/shadow)."""
     fit: CriticFit = field(default_factory=CriticFit)
     """Budget of the fitted critics."""
+    refits: int = 3
+    """Independent fits of the learned critics (initialisation and fitting data): the
+    learned-critic ratio's interval covers their spread (fitted critics only)."""
     oracle_rollouts: int = 4
     """Monte-Carlo rollouts per (step, candidate state) for the oracle values."""
+    noise_correction: bool = True
+    """Remove the oracle values' Monte-Carlo noise from the exact-critic numbers by the
+    split-rollout pair form (needs oracle_rollouts >= 2)."""
     n_boot: int = 1000
     """Bootstrap resamples per confidence interval."""
     confidence: float = 0.95
@@ -76,16 +95,12 @@ class MeasureConfig:
                 ).validate()
             except ValueError as err:
                 raise MeasureError(str(err)) from None
-            if self.unit != "episodes" or "oracle" in self.ref_estimator:
-                raise MeasureError(
-                    "the streaming reference (ref_target) needs unit episodes and a "
-                    f"ref_estimator without oracle values (mc), got {self.unit}, "
-                    f"{self.ref_estimator}"
-                )
         if self.unit not in UNITS:
             raise MeasureError(f"unknown unit {self.unit!r}; valid: {', '.join(UNITS)}")
-        if self.form not in FORMS:
-            raise MeasureError(f"unknown form {self.form!r}; valid: {', '.join(FORMS)}")
+        if self.form not in FORM_CHOICES:
+            raise MeasureError(f"unknown form {self.form!r}; valid: {', '.join(FORM_CHOICES)}")
+        if not (isinstance(self.refits, int) and self.refits >= 1):
+            raise MeasureError(f"refits must be an integer >= 1, got {self.refits!r}")
         if self.critics not in CRITIC_SOURCES:
             raise MeasureError(
                 f"unknown critics {self.critics!r}; valid: {', '.join(CRITIC_SOURCES)}"
@@ -97,7 +112,27 @@ class MeasureConfig:
             raise MeasureError(f"draws must be >= 4 (pairs for the CIs), got {self.draws}")
         if self.oracle_rollouts < 1:
             raise MeasureError("oracle_rollouts must be >= 1")
+        if self.noise_correction and self.oracle_rollouts < 2:
+            raise MeasureError(
+                f"oracle_rollouts {self.oracle_rollouts} leaves no estimate of the oracle's "
+                "Monte-Carlo noise: the split-rollout pair form needs >= 2 "
+                "(or turn noise_correction off: --no-noise-correction)"
+            )
         return self
+
+    @property
+    def streams_reference(self) -> bool:
+        """Whether the reference is streamed to ``ref_target`` (else a fixed bank)."""
+        return (
+            self.ref_target is not None
+            and self.unit == "episodes"
+            and "oracle" not in self.ref_estimator
+        )
+
+    @property
+    def forms(self) -> tuple[Form, ...]:
+        """The forms measured, the paper's Q form first."""
+        return ("q", "advantage") if self.form == "both" else (self.form,)
 
     @property
     def max_batch(self) -> int:
@@ -109,14 +144,18 @@ class MeasureConfig:
 _ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
     "cleaner": (
         {
-            "batch_sizes": (1, 2, 4, 8),
             "draws": 32,
-            "oracle_rollouts": 1,
+            "oracle_rollouts": 2,
+            "batch_sizes": (1, 2, 4),
             "fit": CriticFit(updates=40),
+            "ref_max_episodes": 2_000,
         },
         20_000,
     ),
-    "car-flag": ({"batch_sizes": (1, 2, 4, 8), "oracle_rollouts": 2}, 50_000),
+    "car-flag": (
+        {"batch_sizes": (1, 2, 4, 8), "oracle_rollouts": 2, "ref_max_episodes": 10_000},
+        50_000,
+    ),
     "shopping-6": ({"batch_sizes": (1, 2, 4, 8)}, 50_000),
 }
 

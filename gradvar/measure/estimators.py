@@ -1,22 +1,34 @@
 """The weights psi_t of every gradient estimator (they all share the score function).
 
-Each estimator is g = grad sum_t gamma^t psi_t log pi(a_t | h_t); this module computes
+Each estimator is g = grad sum_t gamma^t psi_t log pi(a_t | h_t); ``mc`` weighs by the
+return-to-go G_t and ``mc-baseline`` by G_t - V(h_t), a fitted history critic as a baseline
+(unbiased, and of lower variance where the critic is any good: the reference's default). This
+module computes
 w_t = gamma^t psi_t (masked) for all of them at once. The measured objective is the return of the
 episode as the env ends it (a step cap included), so no value follows an episode's last step.
 
 Besides the estimators, auxiliary weightings give the decomposition terms as squared norms of
 their per-unit gradients:
 - ``diff-oracle``: psi = psi_shpg-oracle - psi_hopg-oracle, so ||g||^2 = ||g_S - g_H||^2;
+  ``diff-oracle-noise`` the same of the noise tables, whose E||g||^2 is the part of
+  E||g_S - g_H||^2 that the Monte-Carlo noise adds;
 - ``state-sampling``: psi = sqrt(Var_{s ~ P(.|h)} Qtilde(s, h, a)) (in the advantage form, of
   Atilde = Qtilde - Vtilde), so per transition ||g||^2 = ||gamma^t grad log pi||^2 Var_{s|h}
   Qtilde (the term SHPG adds, docs/measurement.md);
 - ``state-sampling-noise``: psi = sqrt(sum_s b(1 - b) se_s^2), the Monte-Carlo noise of the
   oracle values that inflates both that term and the measured oracle variance gap;
-- ``hopg-critic-error`` / ``shpg-critic-error``: psi_learned - psi_oracle;
+- ``hopg-critic-error`` / ``shpg-critic-error``: psi_learned - psi_exact, where psi_exact is the
+  learned estimator's own form with the oracle's V in place of the learned critic (for td0,
+  r_t + gamma V_exact(x_{t+1}) [- V_exact(x_t)]). psi_exact is unbiased, so the mean of this
+  weighting's gradient is the learned estimator's bias, and the difference is pure critic error
+  (against Q(h, a) it would also hold the TD target's sampling noise);
 - ``hopg-oracle-noise`` / ``shpg-oracle-noise``: psi from the split-rollout noise tables
   (:class:`gradvar.measure.oracle.OracleNoise`): mean 0, and the covariance the oracle values'
   Monte-Carlo noise adds to ``hopg-oracle`` / ``shpg-oracle``, so tr Cov[oracle] -
   tr Cov[oracle-noise] is the exact-critic estimator's tr Cov (the pair form).
+
+Refits: ``hopg@2`` is ``hopg`` with the critics of the second independent fit (values keyed
+``h@2``); the plain name is the first fit. :data:`REFIT` lists what is repeated per fit.
 """
 
 from __future__ import annotations
@@ -29,9 +41,10 @@ from agents.returns import next_values, q_estimates
 from agents.rollout import EpisodeBatch
 from gradvar.choices import FORMS
 
-ESTIMATORS = ("mc", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state")
+ESTIMATORS = ("mc", "mc-baseline", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state")
 AUXILIARY = (
     "diff-oracle",
+    "diff-oracle-noise",
     "state-sampling",
     "state-sampling-noise",
     "hopg-critic-error",
@@ -43,9 +56,25 @@ AUXILIARY = (
 NOISE_OF = {"hopg-oracle": "hopg-oracle-noise", "shpg-oracle": "shpg-oracle-noise"}
 #: Estimators whose mean is the true policy gradient (the oracle ones up to Monte-Carlo noise
 #: in Qtilde, which is independent of the score and so leaves them unbiased).
-UNBIASED = ("mc", "hopg-oracle", "shpg-oracle")
+UNBIASED = ("mc", "mc-baseline", "hopg-oracle", "shpg-oracle")
 #: The critic kind each learned estimator reads.
 CRITIC_KIND = {"hopg": "h", "shpg": "hs", "state": "s"}
+#: Critic kinds read by estimators that stay unbiased whatever the critic (a baseline).
+BASELINE_KIND = {"mc-baseline": "h"}
+#: The weightings repeated for every independent critic fit after the first (``hopg@2``, ...).
+REFIT = ("hopg", "shpg", "hopg-critic-error", "shpg-critic-error")
+
+
+def with_fit(name: str, fit: int) -> str:
+    """The name of ``name`` (an estimator or a critic kind) under critic fit ``fit`` (1-based);
+    fit 1 keeps the plain name."""
+    return name if fit == 1 else f"{name}@{fit}"
+
+
+def fit_of(name: str) -> tuple[str, int]:
+    """(plain name, fit) of a name written by :func:`with_fit`."""
+    base, _, fit = name.partition("@")
+    return base, int(fit) if fit else 1
 
 
 @dataclass
@@ -70,14 +99,32 @@ def needs_oracle(names: tuple[str, ...]) -> bool:
 
 
 def needed_critics(names: tuple[str, ...]) -> tuple[str, ...]:
-    kinds = {CRITIC_KIND[n] for n in names if n in CRITIC_KIND}
-    kinds |= {CRITIC_KIND[n.split("-")[0]] for n in names if n.endswith("critic-error")}
+    """The critic kinds (with their fit, ``h@2``) that the weightings ``names`` read."""
+    kinds = {BASELINE_KIND[n] for n in names if n in BASELINE_KIND}
+    for n in names:
+        base, fit = fit_of(n)
+        base = base.removesuffix("-critic-error")
+        if base in CRITIC_KIND:
+            kinds.add(with_fit(CRITIC_KIND[base], fit))
     return tuple(sorted(kinds))
 
 
 def _learned(inputs: WeightInputs, kind: str, form: str) -> torch.Tensor:
+    return _own_form(inputs, inputs.values[kind].double(), form)
+
+
+def _exact(inputs: WeightInputs, kind: str, form: str) -> torch.Tensor:
+    """The learned estimator of critic ``kind`` in its own form, with the oracle's exact V."""
+    o = inputs.oracle
+    if o is None:
+        raise ValueError("critic errors need oracle values (gradvar.measure.oracle.oracle_values)")
+    v = o.v_hist if kind == "h" else o.v_state
+    # (B, T) -> (B, T+1): the value after the last step is never read (no bootstrap at the cap)
+    return _own_form(inputs, torch.nn.functional.pad(v.double(), (0, 1)), form)
+
+
+def _own_form(inputs: WeightInputs, values: torch.Tensor, form: str) -> torch.Tensor:
     b = inputs.batch
-    values = inputs.values[kind].double()
     nxt = next_values(values, b.lengths, b.terminated, bootstrap_truncation=False)
     q = q_estimates(
         b.rewards.double(),
@@ -111,11 +158,17 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
     if form not in FORMS:
         raise ValueError(f"unknown weight form {form!r}; valid: {', '.join(FORMS)}")
     b = inputs.batch
-    if name == "mc":
+    if name in ("mc", "mc-baseline"):
         zeros = torch.zeros(b.batch_size, b.horizon, dtype=torch.float64)
-        return q_estimates(b.rewards.double(), zeros, b.lengths, inputs.gamma, "mc")
-    if name in CRITIC_KIND:
-        return _learned(inputs, CRITIC_KIND[name], form)
+        ret = q_estimates(b.rewards.double(), zeros, b.lengths, inputs.gamma, "mc")
+        if name == "mc":
+            return ret
+        # a baseline of the history alone adds no bias (a_t is drawn given h_t), whatever the
+        # fitted critic's error: the critic was fitted on episodes independent of this bank
+        return ret - inputs.values[BASELINE_KIND[name]].double()[:, : b.horizon]
+    base, fit = fit_of(name)
+    if base in CRITIC_KIND:
+        return _learned(inputs, with_fit(CRITIC_KIND[base], fit), form)
     if name == "hopg-oracle":
         return _oracle(inputs, "hist", form)
     if name == "shpg-oracle":
@@ -126,6 +179,8 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
         return _oracle(inputs, "state", form, noise=True)
     if name == "diff-oracle":
         return _oracle(inputs, "state", form) - _oracle(inputs, "hist", form)
+    if name == "diff-oracle-noise":
+        return _oracle(inputs, "state", form, noise=True) - _oracle(inputs, "hist", form, True)
     if name in ("state-sampling", "state-sampling-noise"):
         o = inputs.oracle
         var = {
@@ -135,9 +190,9 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
             ("state-sampling-noise", "advantage"): o.a_var_state_noise,
         }[name, form]
         return var.clamp(min=0).sqrt()
-    if name in ("hopg-critic-error", "shpg-critic-error"):
-        base = name.split("-")[0]
-        return psi(base, inputs, form) - psi(f"{base}-oracle", inputs, form)
+    if base in ("hopg-critic-error", "shpg-critic-error"):
+        kind = CRITIC_KIND[base.removesuffix("-critic-error")]
+        return _learned(inputs, with_fit(kind, fit), form) - _exact(inputs, kind, form)
     raise ValueError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS + AUXILIARY)}")
 
 

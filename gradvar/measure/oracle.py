@@ -141,6 +141,23 @@ class OracleValues:
     #: The split-rollout noise tables (None with one rollout, which has no second half).
     noise: OracleNoise | None = None
 
+    def squared_errors(self, values: torch.Tensor, kind: str) -> torch.Tensor:
+        """(B, T) per-step (values - V_exact)^2 for V(h) (``kind`` "h") or V(s, h) ("hs"),
+        unbiased for the exact values: with R >= 2 rollouts split into independent halves of
+        means V1, V2, E[(v - V1)(v - V2)] = (v - V_exact)^2; with one rollout the plain
+        (v - V)^2, which the Monte-Carlo noise inflates by its variance."""
+        target = self.v_hist if kind == "h" else self.v_state
+        err = values.double() - target
+        if self.noise is None:
+            return err**2
+        table = self.noise.v_hist if kind == "h" else self.noise.v_state
+        # the table is c (V1 - V2) with c = sqrt(n1 n2) / R, and V = (n1 V1 + n2 V2) / R
+        r = self.num_rollouts
+        n1 = r // 2
+        n2 = r - n1
+        gap = table / (math.sqrt(n1 * n2) / r)
+        return (err - n2 / r * gap) * (err + n1 / r * gap)
+
     @property
     def adv_state(self) -> torch.Tensor:
         """Qtilde(s_t, h_t, a_t) - Vtilde(s_t, h_t)."""

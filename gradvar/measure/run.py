@@ -22,7 +22,7 @@ import json
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -37,23 +37,30 @@ from agents.io import atomic_write_parquet, atomic_write_text, package_version, 
 from agents.rollout import EpisodeBatch
 from gradvar.choices import CHECKPOINT_WORDS, split_list
 from gradvar.measure.config import MeasureConfig, MeasureError
-from gradvar.measure.critic_fit import fit_critics
+from gradvar.measure.critic_fit import fit_critic_sets
 from gradvar.measure.estimators import (
     AUXILIARY,
+    CRITIC_KIND,
     NOISE_OF,
+    REFIT,
+    UNBIASED,
     WeightInputs,
+    fit_of,
     needed_critics,
     needs_oracle,
     weights,
+    with_fit,
 )
 from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
-from gradvar.measure.oracle import oracle_values
+from gradvar.measure.oracle import OracleValues, oracle_values
 from gradvar.measure.reference import ReferenceBudget, stream_reference
 from gradvar.measure.stats import (
+    ReferenceGroups,
     StreamingEstimates,
     bootstrap_ci,
     paired_difference,
     ratio_of_means,
+    squared_mean_norm,
 )
 from gradvar.measure.verdict import verdict
 
@@ -166,146 +173,335 @@ def measurement_streams(seed: int, loaded: LoadedAgent) -> Streams:
     return Streams(*(int(s) for s in np.random.SeedSequence(entropy).generate_state(4)))
 
 
-def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
-    """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict."""
-    mc.validate()
-    cfg = loaded.config
-    agent = loaded.agent
+@dataclass
+class Reference:
+    """The reference gradient g_ref of one checkpoint and how well it resolves G."""
+
+    g_ref: torch.Tensor
+    """(P,) float64; per transition in the transition unit."""
+    episodes: int
+    seconds: float
+    split_half_cos: float
+    resolved: bool
+    episodes_to_resolve: int | None
+    bank: EpisodeBatch | None
+    """The fixed-size reference's bank (None when streamed)."""
+    half_gap_sq: float | None
+    """||half1 - half2||^2 of the fixed-size reference (its noise, transition unit)."""
+    groups: ReferenceGroups
+    """Its independent group means (the halves of a fixed bank), for the noise-corrected
+    alignment."""
+    stopped_by: str
+    """What ended it: ``target``, ``episodes``, ``seconds`` (streamed) or ``fixed``."""
+
+    def record(self) -> dict[str, Any]:
+        sq = self.groups.grad_sq_norm()
+        return {
+            "groups": int(self.groups.gram.shape[0]),
+            "grad_sq_norm": sq.estimate,
+            "grad_sq_norm_lo": sq.lo,
+            "grad_sq_norm_hi": sq.hi,
+            "episodes": self.episodes,
+            "seconds": self.seconds,
+            "split_half_cos": self.split_half_cos,
+            "resolved": bool(self.resolved),
+            "episodes_to_resolve": self.episodes_to_resolve,
+            "streamed": self.bank is None,
+            "stopped_by": self.stopped_by,
+        }
+
+
+@dataclass
+class Bank:
+    """The measurement bank, its oracle values and, in the transition unit, the drawn steps."""
+
+    episodes: EpisodeBatch
+    oracle: OracleValues | None
+    steps_drawn: np.ndarray | None
+
+
+def measured_names(mc: MeasureConfig) -> tuple[str, ...]:
+    """Every weighting a measurement streams: the estimators asked for, the decomposition's
+    auxiliary weightings, the oracle noise (R >= 2), the critic errors and every refit's."""
     names = tuple(mc.estimators)
     if needs_oracle(names):
         names += ("diff-oracle", "state-sampling")
         if mc.oracle_rollouts >= 2:  # one rollout has no error estimate
             names += ("state-sampling-noise",)
+        if mc.noise_correction:  # (validated: R >= 2)
             # the split-rollout noise of each oracle estimator (its tr Cov is subtracted)
             names += tuple(NOISE_OF[e] for e in mc.estimators if e in NOISE_OF)
-    kinds = needed_critics(names)
-    for est in ("hopg", "shpg"):
-        if est in mc.estimators and "hopg-oracle" in mc.estimators:
-            names += (f"{est}-critic-error",)
-    # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
-    # not reported when it is not among the estimators asked for
-    hidden_ref = mc.unit == "episodes" and mc.ref_estimator not in names
-    if hidden_ref:
-        names += (mc.ref_estimator,)
-    fit_seed, ref_seed, bank_seed, roll_seed = measurement_streams(mc.seed, loaded)
+            if all(e in mc.estimators for e in NOISE_OF):
+                names += ("diff-oracle-noise",)
+    if "hopg-oracle" in mc.estimators or "shpg-oracle" in mc.estimators:
+        names += tuple(f"{e}-critic-error" for e in ("hopg", "shpg") if e in mc.estimators)
+    if mc.critics == "fitted":
+        names += tuple(with_fit(e, k) for k in range(2, mc.refits + 1) for e in REFIT if e in names)
+    return names
 
-    critics = (
-        fit_critics(loaded, kinds, mc.fit, fit_seed)
-        if mc.critics == "fitted"
-        else _run_critics(loaded, kinds)
-    )
+
+def _reference(
+    loaded: LoadedAgent, mc: MeasureConfig, critics: dict[str, Critic], streams: Streams
+) -> Reference:
+    """g_ref on its own episodes: a fixed bank, or streamed until it resolves G."""
+    cfg = loaded.config
     q_est = mc.q_estimator or cfg.q_estimator
-
-    def inputs(bank: EpisodeBatch, oracle=None) -> WeightInputs:
-        return WeightInputs(
-            bank, cfg.gamma, _critic_values(critics, bank), oracle, q_est, cfg.td_n, cfg.td_lambda
-        )
-
-    # reference gradient on its own bank, or streamed until it resolves G
+    form = mc.forms[0]  # every form's estimators have the same mean G
     ref_n = mc.ref_episodes or 100 * mc.max_batch
     started = time.perf_counter()
-    if mc.ref_target is not None:
+    ref_critics = {k: critics[k] for k in needed_critics((mc.ref_estimator,))}
+    if mc.streams_reference:
         budget = ReferenceBudget(
             target=mc.ref_target,
             max_episodes=mc.ref_max_episodes,
             max_seconds=mc.ref_max_seconds,
             min_episodes=min(ref_n, mc.ref_max_episodes),
         )
-        ref_critics = {k: critics[k] for k in needed_critics((mc.ref_estimator,))}
 
         def weigh(chunk: EpisodeBatch) -> torch.Tensor:
             values = _critic_values(ref_critics, chunk)  # only the critics its weights read
             chunk_inputs = WeightInputs(
                 chunk, cfg.gamma, values, None, q_est, cfg.td_n, cfg.td_lambda
             )
-            return weights((mc.ref_estimator,), chunk_inputs, mc.form)
+            return weights((mc.ref_estimator,), chunk_inputs, form)
 
-        streamed = stream_reference(loaded, weigh, budget, ref_seed)
-        ref_n, g_ref, split_half = streamed.episodes, streamed.mean, streamed.split_half_cos
-        resolved, to_resolve = streamed.resolved, streamed.episodes_to_resolve(mc.ref_target)
-    else:
-        ref_bank = loaded.sample(ref_n, seed=ref_seed, belief=needs_oracle((mc.ref_estimator,)))
-        ref_oracle = (
-            oracle_values(loaded, ref_bank, mc.oracle_rollouts, roll_seed + 1)
-            if needs_oracle((mc.ref_estimator,))
-            else None
+        streamed = stream_reference(loaded, weigh, budget, streams.reference)
+        return Reference(
+            g_ref=streamed.mean,
+            episodes=streamed.episodes,
+            seconds=time.perf_counter() - started,
+            split_half_cos=streamed.split_half_cos,
+            resolved=streamed.resolved,
+            episodes_to_resolve=streamed.episodes_to_resolve(mc.ref_target),
+            bank=None,
+            half_gap_sq=None,
+            groups=ReferenceGroups.of(
+                streamed.group_sums / torch.from_numpy(streamed.group_episodes)[:, None]
+            ),
+            stopped_by="target"
+            if streamed.resolved
+            else "episodes"
+            if streamed.episodes >= budget.max_episodes
+            else "seconds",
         )
-        ref_w = weights((mc.ref_estimator,), inputs(ref_bank, ref_oracle), mc.form)
-        ref = mean_gradient(agent, _strip_states(ref_bank), ref_w)
-        g_ref = ref.mean[0].double()
-        split_half = ref.split_half_cosines()[0]
-        resolved, to_resolve = split_half >= 0.99, None
-        if mc.unit == "transitions":
-            g_ref = g_ref * ref_n / ref_bank.num_steps  # the per-transition mean
-    ref_seconds = time.perf_counter() - started
+    oracle_ref = needs_oracle((mc.ref_estimator,))
+    ref_bank = loaded.sample(ref_n, seed=streams.reference, belief=oracle_ref)
+    ref_oracle = (
+        oracle_values(loaded, ref_bank, mc.oracle_rollouts, streams.rollouts + 1)
+        if oracle_ref
+        else None
+    )
+    values = _critic_values(ref_critics, ref_bank)
+    ref_inputs = WeightInputs(
+        ref_bank, cfg.gamma, values, ref_oracle, q_est, cfg.td_n, cfg.td_lambda
+    )
+    ref_w = weights((mc.ref_estimator,), ref_inputs, form)
+    ref = mean_gradient(loaded.agent, _strip_states(ref_bank), ref_w)
+    g_ref = ref.mean[0].double()
+    halves = torch.stack([ref.half1[0], ref.half2[0]]).double()
+    if mc.unit == "transitions":
+        # the per-transition mean; the halves' sums over their own steps likewise
+        g_ref = g_ref * ref_n / ref_bank.num_steps
+        n1 = ref_n // 2
+        steps = ref_bank.lengths.double()
+        halves = halves * torch.tensor([n1, ref_n - n1]).double()[:, None]
+        halves = halves / torch.stack([steps[:n1].sum(), steps[n1:].sum()])[:, None]
+    d = (ref.half1[0] - ref.half2[0]).double()
+    split_half = ref.split_half_cosines()[0]
+    return Reference(
+        g_ref=g_ref,
+        episodes=ref_n,
+        seconds=time.perf_counter() - started,
+        split_half_cos=split_half,
+        resolved=split_half >= 0.99,
+        episodes_to_resolve=None,
+        bank=ref_bank,
+        half_gap_sq=float(d @ d),
+        groups=ReferenceGroups.of(halves),
+        stopped_by="fixed",
+    )
 
-    # measurement bank: draws x max M units
+
+def _bank(
+    loaded: LoadedAgent, mc: MeasureConfig, names: tuple[str, ...], ref: Reference, streams
+) -> Bank:
+    """The measurement bank of draws x max M units, with oracle values where needed."""
     bank_n = mc.draws * mc.max_batch
+    belief = needs_oracle(names)
+    steps_drawn = None
     if mc.unit == "episodes":
-        bank = loaded.sample(bank_n, seed=bank_seed, belief=needs_oracle(names))
+        episodes = loaded.sample(bank_n, seed=streams.bank, belief=belief)
     else:  # a pool big enough that about 1.2 bank_n episodes are kept (see transition_bank)
-        longest = int(ref_bank.lengths.max())
-        pool = int(math.ceil(1.2 * bank_n * longest * ref_n / max(ref_bank.num_steps, 1))) + 8
-        bank, steps_drawn = transition_bank(loaded, bank_n, pool, bank_seed, needs_oracle(names))
+        rb = ref.bank
+        longest = int(rb.lengths.max())
+        pool = int(math.ceil(1.2 * bank_n * longest * ref.episodes / max(rb.num_steps, 1))) + 8
+        episodes, steps_drawn = transition_bank(loaded, bank_n, pool, streams.bank, belief)
     oracle = (
-        oracle_values(loaded, bank, mc.oracle_rollouts, roll_seed) if needs_oracle(names) else None
+        oracle_values(loaded, episodes, mc.oracle_rollouts, streams.rollouts) if belief else None
     )
-    w = weights(names, inputs(bank, oracle), mc.form)
-    bare = _strip_states(bank)
-    stream = (
-        per_episode_gradients(agent, bare, w)
-        if mc.unit == "episodes"
-        else _transition_stream(agent, bare, w, steps_drawn)
-    )
-    sinks = {}
-    for e in names:
-        for m in mc.batch_sizes:
-            if (e in AUXILIARY or (hidden_ref and e == mc.ref_estimator)) and m != 1:
-                continue
-            sinks[(e, m)] = StreamingEstimates(g_ref, m)
-    minibatch_estimates(stream, list(mc.batch_sizes), sinks, estimators=names)
-    ref_sink = sinks.pop((mc.ref_estimator, 1)) if hidden_ref else None
+    return Bank(episodes, oracle, steps_drawn)
 
-    # the reference's own noise tr Cov(g_ref)
-    ref_noise = None
+
+def _ref_noise(mc: MeasureConfig, ref: Reference, sink: StreamingEstimates | None) -> float:
+    """tr Cov(g_ref), the reference's own noise."""
     if mc.unit == "episodes":
         # its estimator's per-episode variance on the measurement bank, over ref_n
-        sink = ref_sink if ref_sink is not None else sinks[(mc.ref_estimator, 1)]
-        ref_noise = sink.trace_cov / ref_n
-    elif mc.unit == "transitions":
-        # g_ref = sum of ref_n episode gradients / the bank's steps, so tr Cov(g_ref) =
-        # ref_n tr Sigma_episode / steps^2; per-transition variances would miss the correlation
-        # within episodes. tr Sigma_episode from the half means: E||h1 - h2||^2 = tr Sigma
-        # (1/n1 + 1/n2)
-        n1 = ref_n // 2
-        d = (ref.half1[0] - ref.half2[0]).double()
-        tr_sigma = float(d @ d) / (1 / n1 + 1 / (ref_n - n1))
-        ref_noise = ref_n * tr_sigma / ref_bank.num_steps**2
-    if ref_noise is not None:
-        for s in sinks.values():
-            s.ref_trace_cov = ref_noise
+        return sink.trace_cov / ref.episodes
+    # g_ref = sum of ref_n episode gradients / the bank's steps, so tr Cov(g_ref) =
+    # ref_n tr Sigma_episode / steps^2; per-transition variances would miss the correlation
+    # within episodes. tr Sigma_episode from the half means: E||h1 - h2||^2 = tr Sigma
+    # (1/n1 + 1/n2)
+    n1 = ref.episodes // 2
+    tr_sigma = ref.half_gap_sq / (1 / n1 + 1 / (ref.episodes - n1))
+    return ref.episodes * tr_sigma / ref.bank.num_steps**2
 
-    steps = loaded.env_steps
+
+def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
+    """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict,
+    for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all)."""
+    mc.validate()
+    cfg = loaded.config
+    names = measured_names(mc)
+    # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
+    # not reported when it is not among the estimators asked for
+    hidden_ref = mc.unit == "episodes" and mc.ref_estimator not in names
+    if hidden_ref:
+        names += (mc.ref_estimator,)
+    streams = measurement_streams(mc.seed, loaded)
+    kinds = needed_critics(names + (mc.ref_estimator,))
+    critics = (
+        fit_critic_sets(loaded, kinds, mc.fit, streams.fit)
+        if mc.critics == "fitted"
+        else _run_critics(loaded, kinds)
+    )
+    ref = _reference(loaded, mc, critics, streams)
+    bank = _bank(loaded, mc, names, ref, streams)
+
+    # one gradient pass streams every (form, weighting)
+    q_est = mc.q_estimator or cfg.q_estimator
+    values = _critic_values(critics, bank.episodes)
+    inputs = WeightInputs(
+        bank.episodes, cfg.gamma, values, bank.oracle, q_est, cfg.td_n, cfg.td_lambda
+    )
+    keys = [(f, e) for f in mc.forms for e in names]
+    w = torch.cat([weights(names, inputs, f) for f in mc.forms])
+    bare = _strip_states(bank.episodes)
+    stream = (
+        per_episode_gradients(loaded.agent, bare, w)
+        if mc.unit == "episodes"
+        else _transition_stream(loaded.agent, bare, w, bank.steps_drawn)
+    )
+    sinks = {}
+    for f, e in keys:
+        for m in mc.batch_sizes:
+            only_m1 = fit_of(e)[0] in AUXILIARY or (hidden_ref and e == mc.ref_estimator)
+            if not (only_m1 and m != 1):
+                sinks[((f, e), m)] = StreamingEstimates(ref.g_ref, m, ref_groups=ref.groups)
+    minibatch_estimates(stream, list(mc.batch_sizes), sinks, estimators=keys)
+    by_form = {f: {(e, m): s for ((g, e), m), s in sinks.items() if g == f} for f in mc.forms}
+    ref_noise = _ref_noise(mc, ref, by_form[mc.forms[0]].get((mc.ref_estimator, 1)))
+    for s in sinks.values():
+        s.ref_trace_cov = ref_noise
+    for f in mc.forms:  # reported only when asked for
+        if hidden_ref:
+            by_form[f].pop((mc.ref_estimator, 1))
+
+    meta = _meta(loaded, mc, ref, bank)
+    parts = [_form_results(by_form[f], f, mc, ref, bank, inputs, meta) for f in mc.forms]
+    if bank.oracle is not None:  # the critics' value errors do not depend on the form
+        parts[0]["decomposition"] = pd.concat(
+            [parts[0]["decomposition"], _value_error_rows(bank, inputs, mc, meta, mc.forms[0])],
+            ignore_index=True,
+        )
+    first = parts[0]["verdict"]
+    return {
+        "summary": pd.concat([p["summary"] for p in parts], ignore_index=True),
+        "estimates": pd.concat([p["estimates"] for p in parts], ignore_index=True),
+        "decomposition": pd.concat([p["decomposition"] for p in parts], ignore_index=True),
+        "meta": meta,
+        # the first form's verdict at the top (what readers of one form expect), every form's
+        # under "forms", and one statement of them all
+        "verdict": {
+            **first,
+            "form": mc.forms[0],
+            "forms": {f: p["verdict"] for f, p in zip(mc.forms, parts)},
+            "statement": " ".join(
+                f"{FORM_LABEL[f]}: {p['verdict']['statement']}" for f, p in zip(mc.forms, parts)
+            )
+            if len(mc.forms) > 1
+            else first["statement"],
+        },
+    }
+
+
+#: How a statement names each form.
+FORM_LABEL = {"q": "Q form (the paper's formula)", "advantage": "Advantage form (as A2C trains)"}
+
+
+def _meta(loaded: LoadedAgent, mc: MeasureConfig, ref: Reference, bank: Bank) -> dict[str, Any]:
+    """What a checkpoint's measurement records beside its verdict."""
+    bank_n = mc.draws * mc.max_batch
+    # the transition bank keeps long episodes more often: these are the policy's, from
+    # i.i.d. episodes
+    iid, iid_n = (bank.episodes, bank_n) if mc.unit == "episodes" else (ref.bank, ref.episodes)
+    return {
+        "checkpoint_steps": loaded.env_steps,
+        "checkpoint": str(loaded.path),
+        "bank_episodes": bank_n,
+        "bank_units": bank_n,
+        "ref_episodes": ref.episodes,
+        "ref_split_half_cos": ref.split_half_cos,
+        "ref_bank_too_small": not ref.resolved,
+        "reference": ref.record(),
+        "refits": mc.refits if mc.critics == "fitted" else 1,
+        "mean_episode_length": iid.num_steps / iid_n,
+        "bank_return_mean": float(iid.returns().mean()),
+        "oracle_rollout_steps": bank.oracle.rollout_steps if bank.oracle is not None else 0,
+    }
+
+
+def _bias(sinks, e: str) -> tuple[float, float]:
+    """(||bias||^2, its SE) of estimator ``e`` (with its fit): 0 for the unbiased ones, from
+    its critic error's pairs for a learned one, NaN where that was not measured."""
+    base, fit = fit_of(e)
+    if base in UNBIASED:
+        return 0.0, 0.0
+    err = sinks.get((with_fit(f"{base}-critic-error", fit), 1))
+    return squared_mean_norm(err) if err is not None else (math.nan, math.nan)
+
+
+def _form_results(
+    sinks, form: str, mc: MeasureConfig, ref: Reference, bank: Bank, inputs, meta
+) -> dict[str, Any]:
+    """The summary, per-draw rows, decomposition and verdict of one form."""
+    steps = meta["checkpoint_steps"]
     rows, draw_rows = [], []
     for (e, m), s in sinks.items():
-        if e in AUXILIARY:
+        base, fit = fit_of(e)
+        if base in AUXILIARY:
             continue
         summ = s.summary(confidence=mc.confidence, n_boot=mc.n_boot, seed=mc.seed)
         # an oracle estimator's tr Cov with its Monte-Carlo noise removed (the pair form; the
         # noise's per-unit tr Cov over m, as every unit's); NaN without the noise weighting
         noise = sinks.get((NOISE_OF.get(e), 1))
         noise_cov = noise.trace_cov / m if noise is not None else math.nan
+        bias_sq, bias_se = _bias(sinks, e)
         rows.append(
             {
                 "checkpoint_steps": steps,
                 "estimator": e,
+                "fit": fit if base in CRITIC_KIND else 0,
                 "batch_size": m,
                 "unit": mc.unit,
-                "form": mc.form,
+                "form": form,
                 **summ,
                 "trace_cov_noise": noise_cov,
                 "trace_cov_exact": summ["trace_cov"] - noise_cov,
-                "ref_split_half_cos": split_half,
+                "bias_sq": bias_sq,
+                "bias_sq_se": bias_se,
+                # the MSE of a size-m estimate: its variance plus its squared bias
+                "mse": summ["trace_cov"] + bias_sq,
+                "ref_split_half_cos": ref.split_half_cos,
             }
         )
         draw_rows.append(
@@ -313,6 +509,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
                 {
                     "checkpoint_steps": steps,
                     "estimator": e,
+                    "form": form,
                     "batch_size": m,
                     "draw": np.arange(s.n_draws),
                     "sq_norm": s.sq_norms,
@@ -321,40 +518,13 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
                 }
             )
         )
-    summary = pd.DataFrame(rows)
-    decomposition = _decomposition(sinks, oracle, critics, bank, inputs(bank, oracle), mc, steps)
-    result = {
-        "summary": summary,
+    decomposition = _decomposition(sinks, bank, inputs, mc, steps, form)
+    return {
+        "summary": pd.DataFrame(rows),
         "estimates": pd.concat(draw_rows, ignore_index=True),
         "decomposition": decomposition,
-        "meta": {
-            "checkpoint_steps": steps,
-            "checkpoint": str(loaded.path),
-            "bank_episodes": bank_n,
-            "bank_units": bank_n,
-            "ref_episodes": ref_n,
-            "ref_split_half_cos": split_half,
-            "ref_bank_too_small": not resolved,
-            "reference": {
-                "episodes": ref_n,
-                "seconds": ref_seconds,
-                "split_half_cos": split_half,
-                "resolved": bool(resolved),
-                "episodes_to_resolve": to_resolve,
-            },
-            # the transition bank keeps long episodes more often: these are the policy's,
-            # from i.i.d. episodes
-            "mean_episode_length": (
-                bank.num_steps / bank_n if mc.unit == "episodes" else ref_bank.num_steps / ref_n
-            ),
-            "bank_return_mean": float(
-                (bank if mc.unit == "episodes" else ref_bank).returns().mean()
-            ),
-            "oracle_rollout_steps": oracle.rollout_steps if oracle is not None else 0,
-        },
+        "verdict": verdict(sinks, meta, decomposition, mc),
     }
-    result["verdict"] = verdict(sinks, result["meta"], decomposition, mc)
-    return result
 
 
 def _sq_mean_ci(sink: StreamingEstimates, mc: MeasureConfig) -> tuple[float, float, float]:
@@ -362,10 +532,27 @@ def _sq_mean_ci(sink: StreamingEstimates, mc: MeasureConfig) -> tuple[float, flo
     return ci.estimate, ci.lo, ci.hi
 
 
+def _sq_mean_exact_ci(
+    sink: StreamingEstimates, noise: StreamingEstimates | None, mc: MeasureConfig
+) -> tuple[float, float, float]:
+    """E||g||^2 of a weighting with the oracle noise's E||g_noise||^2 removed (draw by draw:
+    the noise weighting is on the same draws), or as measured without a noise weighting."""
+    if noise is None:
+        return _sq_mean_ci(sink, mc)
+    ci = bootstrap_ci(
+        sink.sq_norms - noise.sq_norms,
+        confidence=mc.confidence,
+        seed=mc.seed,
+        n_resamples=mc.n_boot,
+    )
+    return ci.estimate, ci.lo, ci.hi
+
+
 def _decomposition(
-    sinks, oracle, critics, bank: EpisodeBatch, inputs: WeightInputs, mc: MeasureConfig, steps: int
+    sinks, bank: Bank, inputs: WeightInputs, mc: MeasureConfig, steps: int, form: str
 ) -> pd.DataFrame:
-    """Var[shpg-oracle] - Var[hopg-oracle] against its terms; critic errors."""
+    """Var[shpg-oracle] - Var[hopg-oracle] against its terms; critic errors. Where the oracle
+    had R >= 2 rollouts its Monte-Carlo noise is removed by the split-rollout pair form."""
     rows = []
 
     def row(term: str, est: float, lo: float, hi: float, note: str) -> None:
@@ -373,6 +560,7 @@ def _decomposition(
             {
                 "checkpoint_steps": steps,
                 "unit": mc.unit,
+                "form": form,
                 "term": term,
                 "value": est,
                 "lo": lo,
@@ -381,6 +569,9 @@ def _decomposition(
             }
         )
 
+    noise_keys = [(NOISE_OF[e], 1) for e in ("shpg-oracle", "hopg-oracle")]
+    corrected = all(k in sinks for k in noise_keys)
+    exact = " (Monte-Carlo noise removed)" if corrected else ""
     if ("shpg-oracle", 1) in sinks and ("hopg-oracle", 1) in sinks:
         gap = paired_difference(
             sinks[("shpg-oracle", 1)],
@@ -389,18 +580,20 @@ def _decomposition(
             confidence=mc.confidence,
             seed=mc.seed,
             n_boot=mc.n_boot,
+            noise=tuple(sinks[k] for k in noise_keys) if corrected else None,
         )
         row(
             "oracle_variance_gap",
             gap["mean"],
             gap["lo"],
             gap["hi"],
-            "Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1)",
+            f"Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1){exact}",
         )
+        diff = _sq_mean_exact_ci(sinks[("diff-oracle", 1)], sinks.get(("diff-oracle-noise", 1)), mc)
         row(
             "shpg_minus_hopg_sq",
-            *_sq_mean_ci(sinks[("diff-oracle", 1)], mc),
-            "E||g_S - g_H||^2: the gap when the cross term vanishes (transitions)",
+            *diff,
+            f"E||g_S - g_H||^2: the gap when the cross term vanishes (transitions){exact}",
         )
         row(
             "state_sampling_term",
@@ -415,50 +608,83 @@ def _decomposition(
                 "oracle_noise_term",
                 *_sq_mean_ci(sinks[("state-sampling-noise", 1)], mc),
                 "the Monte-Carlo noise of the oracle values, E[||gamma^t grad log pi||^2 "
-                "sum_s b(1-b) se_s^2], expected in both oracle_variance_gap and "
-                "state_sampling_term: subtract it for exact-critic values",
+                "sum_s b(1-b) se_s^2], expected in state_sampling_term: subtract it for "
+                "exact-critic values",
             )
         if mc.unit == "episodes":
-            d = rows[1]["value"]
             row(
                 "cross_term",
-                gap["mean"] - d,
+                gap["mean"] - diff[0],
                 math.nan,
                 math.nan,
                 "gap - E||g_S - g_H||^2 = 2 Cov(g_H, g_S - g_H): nonzero per episode because "
                 "later histories depend on s_t",
             )
     for est in ("hopg", "shpg"):
-        key = (f"{est}-critic-error", 1)
-        if key in sinks:
-            row(
-                f"{est}_critic_error",
-                *_sq_mean_ci(sinks[key], mc),
-                f"E||g_{est} - g_{est}-oracle||^2 per unit (learned critic vs oracle)",
-            )
-    if oracle is not None:
-        mask = bank.mask.bool()
-        targets = {"h": oracle.v_hist, "hs": oracle.v_state}
-        for kind, target in targets.items():
-            if kind in inputs.values:
-                err = torch.where(mask, inputs.values[kind][:, : bank.horizon] - target, 0.0)
-                # the steps of an episode are correlated: the episodes (their sums of squared
-                # errors and their lengths) are what is resampled
-                per_episode = np.stack([(err**2).sum(1).numpy(), mask.sum(1).numpy()])
-                ci = bootstrap_ci(
-                    per_episode.astype(np.float64),
-                    ratio_of_means,
-                    confidence=mc.confidence,
-                    seed=mc.seed,
-                    n_resamples=mc.n_boot,
-                )
+        for fit in range(1, mc.refits + 1):
+            key = (with_fit(f"{est}-critic-error", fit), 1)
+            if key in sinks:
+                suffix = "" if fit == 1 else f"@{fit}"
                 row(
-                    f"critic_value_mse_{kind}",
-                    ci.estimate,
-                    ci.lo,
-                    ci.hi,
-                    f"mean (V_{kind} - oracle V)^2 over the bank's steps (CI over episodes)",
+                    f"{est}_critic_error{suffix}",
+                    *_sq_mean_ci(sinks[key], mc),
+                    f"E||g_{est} - g_exact||^2 per unit, g_exact the same form with the "
+                    f"oracle's V (critic fit {fit})",
                 )
+                b, se = squared_mean_norm(sinks[key])
+                z = 1.959963984540054  # the normal quantile of a 95% interval
+                row(
+                    f"{est}_bias_sq{suffix}",
+                    b,
+                    b - z * se,
+                    b + z * se,
+                    f"||E g_{est} - G||^2 from independent pairs of g_{est} - g_exact "
+                    f"(critic fit {fit}; normal interval)",
+                )
+    return pd.DataFrame(rows)
+
+
+def _value_error_rows(
+    bank: Bank, inputs: WeightInputs, mc: MeasureConfig, meta: dict[str, Any], form: str
+) -> pd.DataFrame:
+    """mean (V_kind - V_oracle)^2 over the bank's steps per learned critic kind. With R >= 2
+    rollouts the oracle's noise is removed by the pair form: with the rollouts split into two
+    independent halves of means V1, V2, E[(V - V1)(V - V2)] = (V - V_exact)^2."""
+    o, ep = bank.oracle, bank.episodes
+    mask = ep.mask.bool()
+    rows = []
+    for kind in ("h", "hs"):
+        if kind not in inputs.values:
+            continue
+        sq = o.squared_errors(inputs.values[kind][:, : ep.horizon], kind)
+        sq = torch.where(mask, sq, 0.0)
+        # the steps of an episode are correlated: the episodes (their sums of squared errors
+        # and their lengths) are what is resampled
+        per_episode = np.stack([sq.sum(1).numpy(), mask.sum(1).numpy()])
+        ci = bootstrap_ci(
+            per_episode.astype(np.float64),
+            ratio_of_means,
+            confidence=mc.confidence,
+            seed=mc.seed,
+            n_resamples=mc.n_boot,
+        )
+        rows.append(
+            {
+                "checkpoint_steps": meta["checkpoint_steps"],
+                "unit": mc.unit,
+                "form": form,
+                "term": f"critic_value_mse_{kind}",
+                "value": ci.estimate,
+                "lo": ci.lo,
+                "hi": ci.hi,
+                "note": f"mean (V_{kind} - oracle V)^2 over the bank's steps (CI over episodes)"
+                + (
+                    "; oracle noise removed by the split-rollout pair form"
+                    if o.noise is not None
+                    else ""
+                ),
+            }
+        )
     return pd.DataFrame(rows)
 
 

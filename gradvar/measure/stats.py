@@ -226,6 +226,86 @@ def noise_scale(trace_sigma: float, grad_sq_norm: float) -> float:
     return trace_sigma / grad_sq_norm
 
 
+class ReferenceGroups(NamedTuple):
+    """A reference's independent group means (G, P), each over the same number of episodes
+    (or the two halves of a fixed bank), and their Gram matrix (G, G), float64."""
+
+    means: torch.Tensor
+    gram: np.ndarray
+
+    @classmethod
+    def of(cls, means: torch.Tensor) -> ReferenceGroups:
+        means = means.detach().double()
+        return cls(means.float(), _to_numpy(means @ means.T))
+
+    def grad_sq_norm(
+        self, confidence: float = 0.95, seed: int | None = 0, n_boot: int = DEFAULT_N_BOOT
+    ) -> Interval:
+        """|G|^2 as the mean of <m_i, m_j> over distinct groups (unbiased: they are
+        independent), with a bootstrap over groups (NaN bounds with fewer than 4 groups)."""
+        g = self.gram.shape[0]
+        off = ~np.eye(g, dtype=bool)
+        estimate = float(self.gram[off].mean())
+        if g < 4:
+            return Interval(estimate, math.nan, math.nan)
+        boot = _pair_means(self.gram, np.random.default_rng(seed).integers(0, g, (n_boot, g)))
+        alpha = (1 - confidence) / 2
+        lo, hi = np.nanquantile(boot, [alpha, 1 - alpha])
+        return Interval(estimate, float(lo), float(hi))
+
+
+def _pair_means(gram: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Per resample (a row of group indices): the mean of gram over pairs of positions that
+    hold distinct groups (a group drawn twice is not independent of itself); NaN if none."""
+    sub = gram[idx[:, :, None], idx[:, None, :]]
+    distinct = idx[:, :, None] != idx[:, None, :]
+    count = distinct.sum((1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, (sub * distinct).sum((1, 2)) / count, np.nan)
+
+
+def noise_corrected_alignment(
+    dots: np.ndarray,
+    gram: np.ndarray,
+    confidence: float = 0.95,
+    seed: int | None = 0,
+    n_resamples: int = DEFAULT_N_BOOT,
+) -> Interval:
+    """E cos(g_M, G) without the shrinkage a noisy reference causes.
+
+    ``dots[k, j]`` = <g_k / ||g_k||, m_j> for draw k and reference group j (independent of the
+    draws), ``gram`` the groups' Gram matrix. Since E<u, m_j> = <E u, G> and, for distinct
+    groups, E<m_i, m_j> = |G|^2, the estimate is mean_{k,j} dots / sqrt(mean_{i != j} gram):
+    consistent, where the raw cosine to g_ref is shrunk by g_ref's own noise. The percentile
+    interval resamples draws and groups together (only draws with fewer than 4 groups), a
+    resample whose |G|^2 is not positive counting as a cosine of +-1; estimate and bounds are
+    clipped to [-1, 1]. All NaN where the estimate of |G|^2 is not positive: G is below the
+    reference's resolution.
+    """
+    k, g = dots.shape
+    off = ~np.eye(g, dtype=bool)
+    sq = float(gram[off].mean())
+    if not sq > 0:
+        return Interval(math.nan, math.nan, math.nan)
+    estimate = float(dots.mean()) / math.sqrt(sq)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, k, (n_resamples, k))
+    per_draw = dots[draws]  # (n, k, G)
+    if g >= 4:
+        groups = rng.integers(0, g, (n_resamples, g))
+        num = np.take_along_axis(per_draw, groups[:, None, :], axis=2).mean((1, 2))
+        den = _pair_means(gram, groups)
+    else:
+        num, den = per_draw.mean((1, 2)), np.full(n_resamples, sq)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # a resample whose |G|^2 is not positive has a G too small to resolve: its cosine is
+        # as large as a cosine can be, in the direction of its numerator
+        boot = np.where(den > 0, num / np.sqrt(np.abs(den)), np.sign(num) * 2.0)
+    alpha = (1 - confidence) / 2
+    lo, hi = np.clip(np.nanquantile(boot, [alpha, 1 - alpha]), -1.0, 1.0)
+    return Interval(float(np.clip(estimate, -1.0, 1.0)), float(lo), float(hi))
+
+
 class StreamingEstimates:
     """Streamed statistics of K independent minibatch gradient estimates against g_ref.
 
@@ -239,6 +319,8 @@ class StreamingEstimates:
             treats g_ref as exact (ref noise 0), which understates ``bias_rel_se`` and
             overstates |G|^2 when the bank is small.
         ref_num_episodes: N, the number of episodes averaged into g_ref.
+        ref_groups: the reference's independent group means (shared, not copied), for the
+            noise-corrected alignment ``cos_true`` of :meth:`summary`.
 
     Draws arrive through :meth:`add` in chunks of any size; draws 2j and 2j+1 of the whole
     stream form the j-th independent pair, whatever the chunk boundaries.
@@ -250,6 +332,7 @@ class StreamingEstimates:
         batch_size: int,
         ref_trace_sigma: float | None = None,
         ref_num_episodes: int | None = None,
+        ref_groups: ReferenceGroups | None = None,
     ) -> None:
         if g_ref.ndim != 1:
             raise ValueError(f"g_ref must be 1-D, got shape {tuple(g_ref.shape)}")
@@ -270,6 +353,8 @@ class StreamingEstimates:
                 raise ValueError("need ref_trace_sigma >= 0 and ref_num_episodes >= 1")
             self.ref_trace_cov = float(ref_trace_sigma) / int(ref_num_episodes)
         self.batch_size = int(batch_size)
+        self.ref_groups = ref_groups
+        self._draw_group_dots: list[np.ndarray] = []
         self._sum = torch.zeros_like(self._g_ref)
         self._n = 0
         self._draw_sq: list[np.ndarray] = []
@@ -327,6 +412,11 @@ class StreamingEstimates:
         # catastrophically when g is close to g_ref (large M).
         err_sq = torch.linalg.vector_norm(x - g_ref, dim=1).square().double()
         self._draw_err_sq.append(_to_numpy(err_sq))
+        if self.ref_groups is not None:
+            # <g_k / ||g_k||, m_j> for every reference group j: the noise-corrected alignment
+            groups = self.ref_groups.means.to(x.dtype)
+            unit = x / sq.sqrt().clamp(min=1e-300).to(x.dtype)[:, None]
+            self._draw_group_dots.append(_to_numpy((unit @ groups.T).double()))
         self._n += x.shape[0]
 
         rest = x
@@ -368,6 +458,13 @@ class StreamingEstimates:
     def pair_trace_values(self) -> np.ndarray:
         """||g_a - g_b||^2 / 2 per pair, shape (K // 2,); each is unbiased for tr Cov."""
         return _cat(self._pair_diff_sq) / 2.0
+
+    @property
+    def pair_dot_values(self) -> np.ndarray:
+        """<g_a, g_b> per pair, shape (K // 2,); each is unbiased for ||E g||^2 (the two are
+        independent), so their mean estimates the squared norm of the mean without the
+        tr Cov / K that ||mean||^2 carries."""
+        return _cat(self._pair_dot)
 
     @property
     def pair_cos_values(self) -> np.ndarray:
@@ -463,7 +560,15 @@ class StreamingEstimates:
         floored = raw_grad_sq < self.ref_trace_cov
         grad_sq = self.ref_trace_cov if floored else raw_grad_sq
 
+        if self.ref_groups is not None:
+            dots = np.concatenate(self._draw_group_dots)
+            true = noise_corrected_alignment(dots, self.ref_groups.gram, **ci)
+        else:
+            true = Interval(math.nan, math.nan, math.nan)
         return {
+            "cos_true_mean": true.estimate,
+            "cos_true_lo": true.lo,
+            "cos_true_hi": true.hi,
             "n_draws": k,
             "n_pairs": self.n_pairs,
             "batch_size": m,
@@ -504,6 +609,7 @@ def paired_difference(
     confidence: float = 0.95,
     seed: int | None = 0,
     n_boot: int = DEFAULT_N_BOOT,
+    noise: tuple[StreamingEstimates, StreamingEstimates] | None = None,
 ) -> dict[str, float | int]:
     """Difference a - b of ``metric`` between two estimators streamed on the SAME episodes.
 
@@ -517,9 +623,13 @@ def paired_difference(
     same per-unit values (for ``trace_cov`` the pair forms, not the all-draws forms of
     :meth:`StreamingEstimates.summary`), so that it lies inside its own interval.
 
-    Returns ``{"mean", "lo", "hi", "n"}`` (n: number of resampled units).
+    ``noise`` (``trace_cov`` only): as in :func:`paired_ratio`, the split-rollout noise of a
+    and b subtracted pair by pair. Returns ``{"mean", "lo", "hi", "n"}`` (n: number of
+    resampled units).
     """
     va, vb, est_a, est_b = _paired_values(a, b, metric)
+    if noise is not None:
+        va, vb, est_a, est_b = _noise_removed(va, vb, est_a, est_b, a, metric, noise)
     interval = bootstrap_ci(va - vb, confidence=confidence, seed=seed, n_resamples=n_boot)
     return {"mean": est_a - est_b, "lo": interval.lo, "hi": interval.hi, "n": va.shape[0]}
 
@@ -543,12 +653,7 @@ def paired_ratio(
     """
     va, vb, est_a, est_b = _paired_values(a, b, metric)
     if noise is not None:
-        if metric != "trace_cov":
-            raise ValueError(f"noise correction is for trace_cov, not {metric!r}")
-        na, nb, est_na, est_nb = _paired_values(noise[0], noise[1], metric)
-        if na.shape != va.shape or noise[0].batch_size != a.batch_size:
-            raise ValueError("the noise estimates must be on the same draws")
-        va, vb, est_a, est_b = va - na, vb - nb, est_a - est_na, est_b - est_nb
+        va, vb, est_a, est_b = _noise_removed(va, vb, est_a, est_b, a, metric, noise)
         if not (est_a > 0.0 and est_b > 0.0):  # the noise swamps a variance: no ratio to give
             return {"mean": math.nan, "lo": math.nan, "hi": math.nan, "n": va.shape[0]}
     interval = bootstrap_ci(
@@ -556,6 +661,68 @@ def paired_ratio(
     )
     mean = est_a / est_b if est_b != 0.0 else math.nan
     return {"mean": mean, "lo": interval.lo, "hi": interval.hi, "n": va.shape[0]}
+
+
+def squared_mean_norm(sink: StreamingEstimates) -> tuple[float, float]:
+    """(estimate, standard error) of ||E g||^2 from independent pairs: mean and SE of
+    <g_a, g_b>. Applied to the draws of g_learned - g_exact on the same episodes it is
+    ||bias||^2 of the learned estimator, without a reference gradient."""
+    dots = sink.pair_dot_values
+    if dots.shape[0] < 2:
+        raise ValueError(f"||E g||^2 needs at least 2 pairs, got {dots.shape[0]}")
+    return float(np.mean(dots)), float(np.std(dots, ddof=1) / math.sqrt(dots.shape[0]))
+
+
+def hierarchical_ratio(
+    num: np.ndarray,
+    den: np.ndarray,
+    confidence: float = 0.95,
+    seed: int | None = 0,
+    n_boot: int = DEFAULT_N_BOOT,
+) -> dict[str, float | int]:
+    """Ratio of means sum num / sum den over K critic fits and n shared units, (K, n) each.
+
+    Unit i of every fit comes from the same episodes (one bank, K fits). The percentile
+    interval resamples the fits with replacement and, independently, the units (the same
+    units for every fit, so that what the episodes share stays paired): it covers the spread
+    between fits as well as the episodes' noise. With K = 1 it is the percentile bootstrap
+    of the paired ratio. Returns ``{"mean", "lo", "hi", "n", "fits"}``.
+    """
+    num, den = np.atleast_2d(np.asarray(num, float)), np.atleast_2d(np.asarray(den, float))
+    if num.shape != den.shape or num.shape[1] < 2:
+        raise ValueError(f"need (K, n >= 2) arrays of one shape, got {num.shape}, {den.shape}")
+    k, n = num.shape
+    total = den.mean()
+    mean = num.mean() / total if total != 0.0 else math.nan
+    rng = np.random.default_rng(seed)
+    fits = rng.integers(0, k, size=(n_boot, k))
+    units = rng.integers(0, n, size=(n_boot, n))
+    # per resample: mean over its units for every fit, then over its fits
+    num_b = np.take_along_axis(num[:, None, :].repeat(n_boot, 1), units[None], axis=2).mean(2)
+    den_b = np.take_along_axis(den[:, None, :].repeat(n_boot, 1), units[None], axis=2).mean(2)
+    rows = np.arange(n_boot)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = num_b.T[rows, fits].mean(1) / den_b.T[rows, fits].mean(1)
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = (
+        np.nanquantile(ratios, [alpha, 1.0 - alpha])
+        if np.isfinite(ratios).any()
+        else (
+            math.nan,
+            math.nan,
+        )
+    )
+    return {"mean": mean, "lo": float(lo), "hi": float(hi), "n": n, "fits": k}
+
+
+def _noise_removed(va, vb, est_a, est_b, a: StreamingEstimates, metric: str, noise):
+    """Per-pair tr Cov values and estimates of a and b less those of their noise weightings."""
+    if metric != "trace_cov":
+        raise ValueError(f"noise correction is for trace_cov, not {metric!r}")
+    na, nb, est_na, est_nb = _paired_values(noise[0], noise[1], metric)
+    if na.shape != va.shape or noise[0].batch_size != a.batch_size:
+        raise ValueError("the noise estimates must be on the same draws")
+    return va - na, vb - nb, est_a - est_na, est_b - est_nb
 
 
 def ratio_of_means(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:

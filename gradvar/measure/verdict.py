@@ -2,7 +2,10 @@
 
 Variance is compared by the paired ratio tr Cov[SHPG] / tr Cov[HOPG] at M = 1 (the per-unit
 variance: the ratio does not depend on M, and M = 1 has the most draws); alignment by the paired
-difference of the mean cosine to g_ref at the largest M. A comparison is decided only when its
+difference of the mean cosine to g_ref at the largest M. With K independent critic fits the
+learned ratio is sum_k tr Cov[SHPG_k] / sum_k tr Cov[HOPG_k], its interval resampling fits and
+episodes together (:func:`gradvar.measure.stats.hierarchical_ratio`), and the mean squared
+errors tr Cov + ||bias||^2 are compared the same way. A comparison is decided only when its
 confidence interval excludes 1 (ratio) or 0 (difference); :func:`sec33` turns the two variance
 comparisons into what they say of Sec. 3.3's claim and of its explanation.
 """
@@ -12,10 +15,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
-from gradvar.measure.estimators import NOISE_OF
-from gradvar.measure.stats import paired_difference, paired_ratio
+from gradvar.measure.estimators import NOISE_OF, with_fit
+from gradvar.measure.stats import hierarchical_ratio, paired_difference, paired_ratio
 
 
 def _side(lo: float, hi: float, null: float) -> str:
@@ -26,6 +30,46 @@ def _side(lo: float, hi: float, null: float) -> str:
     if lo > null:
         return "hopg"
     return "tie"
+
+
+def _fits(sinks, name: str) -> list:
+    """The M = 1 sinks of ``name`` under fits 1, 2, ... as far as they were measured."""
+    found = []
+    while (with_fit(name, len(found) + 1), 1) in sinks:
+        found.append(sinks[(with_fit(name, len(found) + 1), 1)])
+    return found
+
+
+def _refits(sinks, mc) -> dict[str, Any]:
+    """The learned comparison over every critic fit: the pooled variance ratio, the spread
+    between fits, and the MSE comparison where the critic errors were measured."""
+    shpg, hopg = _fits(sinks, "shpg"), _fits(sinks, "hopg")
+    k = min(len(shpg), len(hopg))
+    num = [s.pair_trace_values for s in shpg[:k]]
+    den = [s.pair_trace_values for s in hopg[:k]]
+    per_fit = [float(a.mean() / b.mean()) for a, b in zip(num, den)]
+    out: dict[str, Any] = {
+        "refits": k,
+        "variance_ratio_per_fit": per_fit,
+        "variance_ratio_refit_sd": float(np.std(per_fit, ddof=1)) if k > 1 else math.nan,
+    }
+    if k > 1:
+        out["pooled"] = hierarchical_ratio(num, den, mc.confidence, mc.seed, mc.n_boot)
+    err_s, err_h = _fits(sinks, "shpg-critic-error"), _fits(sinks, "hopg-critic-error")
+    if len(err_s) >= k and len(err_h) >= k:
+        # per pair: tr Cov's pair value plus <d_a, d_b> (unbiased for ||bias||^2)
+        mse_s = [a + e.pair_dot_values for a, e in zip(num, err_s)]
+        mse_h = [b + e.pair_dot_values for b, e in zip(den, err_h)]
+        mse = hierarchical_ratio(mse_s, mse_h, mc.confidence, mc.seed, mc.n_boot)
+        out.update(
+            mse_ratio_shpg_over_hopg=mse["mean"],
+            mse_ratio_lo=mse["lo"],
+            mse_ratio_hi=mse["hi"],
+            lower_mse=_side(mse["lo"], mse["hi"], 1.0),
+            bias_sq_shpg=float(np.mean([e.pair_dot_values.mean() for e in err_s[:k]])),
+            bias_sq_hopg=float(np.mean([e.pair_dot_values.mean() for e in err_h[:k]])),
+        )
+    return out
 
 
 def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
@@ -52,6 +96,8 @@ def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
         seed=mc.seed,
         n_boot=mc.n_boot,
     )
+    refits = _refits(sinks, mc) if hopg == "hopg" else {}
+    ratio = refits.pop("pooled", None) or ratio  # several fits: their pooled ratio
     lower_var = _side(ratio["lo"], ratio["hi"], 1.0)
     # a difference SHPG - HOPG below 0 means HOPG has the higher cosine
     swap = {"shpg": "hopg", "hopg": "shpg"}
@@ -68,6 +114,7 @@ def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
         "cos_ref_diff_hi": cos["hi"],
         "cos_batch_size": m_max,
         "higher_cosine": better_cos,
+        **refits,
     }
 
 
@@ -75,6 +122,31 @@ def _fmt(c: dict[str, Any]) -> str:
     return (
         f"Var[SHPG]/Var[HOPG] = {c['variance_ratio_shpg_over_hopg']:.3g} "
         f"(95% CI {c['variance_ratio_lo']:.3g}-{c['variance_ratio_hi']:.3g})"
+    )
+
+
+def _refit_note(c: dict[str, Any]) -> str:
+    per_fit = c.get("variance_ratio_per_fit") or []
+    if len(per_fit) < 2:
+        return ""
+    return (
+        f", pooled over {len(per_fit)} critic fits whose own ratios range "
+        f"{min(per_fit):.3g}-{max(per_fit):.3g}"
+    )
+
+
+def _mse_sentence(c: dict[str, Any]) -> str:
+    """The mean-squared-error comparison: a lower variance bought with bias is no win."""
+    word = {
+        "shpg": "SHPG has the lower MSE",
+        "hopg": "HOPG has the lower MSE",
+        "tie": "the MSEs do not differ significantly",
+        "undetermined": "the MSE comparison is undetermined",
+    }[c["lower_mse"]]
+    return (
+        f"Counting bias too (MSE = tr Cov + ||bias||^2 per unit, bias against the exact "
+        f"critic), {word}: MSE[SHPG]/MSE[HOPG] = {c['mse_ratio_shpg_over_hopg']:.3g} "
+        f"(95% CI {c['mse_ratio_lo']:.3g}-{c['mse_ratio_hi']:.3g})."
     )
 
 
@@ -88,9 +160,11 @@ SEC33_SENTENCES = {
     "but its explanation does not: with exact critics SHPG is not "
     "significantly lower, so the gain comes from how the critics learn "
     "(compare the critic-error terms), not from sampling (s, h) jointly.",
-    ("shpg", "shpg", "episodes"): "Sec. 3.3's claim holds here and so does its explanation: SHPG "
-    "is lower with learned and with exact critics (per episode, "
-    "through the cross term; check the oracle's Monte-Carlo noise).",
+    ("shpg", "shpg", "episodes"): "Sec. 3.3's claim (SHPG has lower variance) holds here for "
+    "learned critics, but its explanation does not: SHPG is lower with exact critics too, and "
+    "per episode that can only come from the cross term 2 Cov(g_H, g_S - g_H) (see the "
+    "decomposition), not from the state-sampling term the explanation rests on, which only "
+    "adds variance.",
     ("shpg", "shpg", "transitions"): "SHPG is lower with learned and with oracle critics; per "
     "transition exact critics forbid the latter, so check the "
     "oracle's Monte-Carlo noise first; whether Sec. 3.3's "
@@ -144,7 +218,9 @@ def conclusions(
             "tie": "SHPG and HOPG variances do not differ significantly",
             "undetermined": "the variance comparison is undetermined",
         }[learned["lower_variance"]]
-        lines.append(f"With learned critics, {word}: {_fmt(learned)}.")
+        lines.append(f"With learned critics, {word}: {_fmt(learned)}{_refit_note(learned)}.")
+        if "mse_ratio_shpg_over_hopg" in learned:
+            lines.append(_mse_sentence(learned))
     if oracle:
         word = {
             "shpg": "SHPG has LOWER variance than HOPG, which exact critics forbid per "
@@ -184,13 +260,16 @@ def sec33(
     explanation (the gain comes from sampling (s, h) jointly, so it must show with exact critics
     too) is judged only where the claim holds: it fails when the oracle comparison favours HOPG
     or ties (with exact critics SHPG is not lower) and is open when that comparison is
-    undetermined. SHPG lower with exact critics too supports it per episode (where
-    Rao-Blackwellisation is not exact: HOPG conditions on the filtered P(s_t | h_t), not on
-    the whole episode) and is open per transition, where exact critics forbid it (a
-    measurement problem first).
+    undetermined. The explanation is the paper's mechanism, the state-sampling term, which
+    only adds variance: SHPG lower with exact critics too does not support it per episode
+    (there it can only come from the cross term 2 Cov(g_H, g_S - g_H), and is named as
+    such) and is open per transition, where exact critics forbid it (a measurement problem
+    first).
     """
     claim = {"shpg": True, "hopg": False}.get(learned or "")
-    shpg_lower = None if unit == "transitions" else True
+    # per episode an exact-critic SHPG advantage is the cross term's, not the state-sampling
+    # term's (which is >= 0); per transition it is forbidden, so a measurement problem first
+    shpg_lower = None if unit == "transitions" else False
     explanation = (
         {"hopg": False, "tie": False, "shpg": shpg_lower}.get(oracle or "") if claim else None
     )

@@ -20,6 +20,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, LogFormatter, NullFormatter, ScalarFormatter
 
+from gradvar.choices import FORMS
+
 # seaborn's "colorblind" palette
 _BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _GREY = (
     "#0173b2",
@@ -32,6 +34,7 @@ _BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _GREY = (
 #: estimator -> (colour, line style, marker)
 ESTIMATOR_STYLE = {
     "mc": (_GREY, "-", "o"),
+    "mc-baseline": (_GREY, "--", "v"),
     "hopg": (_BLUE, "-", "s"),
     "shpg": (_ORANGE, "-", "^"),
     "hopg-oracle": (_BLUE, "--", "s"),
@@ -215,9 +218,20 @@ def _errorbar(ax, x, y, lo, hi, estimator: str) -> None:
     )
 
 
+def one_form(frame: pd.DataFrame) -> pd.DataFrame:
+    """The rows of one weight form, the paper's Q form where it was measured: a measurement
+    of both forms holds each estimator twice, and a figure draws one."""
+    if "form" not in frame or frame["form"].nunique() <= 1:
+        return frame
+    forms = [f for f in FORMS if f in set(frame["form"])]
+    return frame[frame["form"] == forms[0]]
+
+
 def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
     """Per checkpoint (one row each): per-episode variance M tr Cov and tr Cov against M
-    (log-log), and the cosine to g_ref against M with its 95% CI (Ilyas et al. 2020)."""
+    (log-log), and the cosine to g_ref against M with its 95% CI (Ilyas et al. 2020). One
+    weight form (:func:`one_form`)."""
+    summary = one_form(summary)
     steps = sorted(summary["checkpoint_steps"].unique())
     fig, axes = plt.subplots(len(steps), 3, figsize=(14, 3.6 * len(steps)), squeeze=False)
     unit = str(summary["unit"].iloc[0]) if "unit" in summary else "episodes"
@@ -253,7 +267,9 @@ def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
 
 def bias_and_noise(summary: pd.DataFrame, title: str) -> Figure:
     """Per checkpoint: relative bias ||mean - g_ref|| / ||g_ref|| against its no-bias level
-    (bias_rel_se), and the gradient noise scale B_simple, at M = 1 (the most draws)."""
+    (bias_rel_se), and the gradient noise scale B_simple, at M = 1 (the most draws). One
+    weight form (:func:`one_form`)."""
+    summary = one_form(summary)
     rows = summary[summary["batch_size"] == summary["batch_size"].min()]
     steps = sorted(rows["checkpoint_steps"].unique())
     fig, axes = plt.subplots(len(steps), 2, figsize=(12, 3.4 * len(steps)), squeeze=False)
@@ -294,14 +310,16 @@ DECOMPOSITION_TERMS = {
     "state_sampling_term": "state-sampling term",
     "shpg_minus_hopg_sq": "E||g_S − g_H||²",
     "cross_term": "cross term 2 Cov(g_H, g_S − g_H)",
-    "hopg_critic_error": "HOPG critic error E||g − g_oracle||²",
-    "shpg_critic_error": "SHPG critic error E||g − g_oracle||²",
+    "hopg_critic_error": "HOPG critic error E||g − g_exact||²",
+    "shpg_critic_error": "SHPG critic error E||g − g_exact||²",
 }
 
 
 def decomposition(decomp: pd.DataFrame, title: str) -> Figure:
     """Per checkpoint: the oracle variance gap beside the state-sampling term, and the learned
-    critics' gradient errors, as horizontal bars with 95% CIs (one unit's squared grad norm)."""
+    critics' gradient errors, as horizontal bars with 95% CIs (one unit's squared grad norm).
+    One weight form (:func:`one_form`)."""
+    decomp = one_form(decomp)
     rows = decomp[decomp["term"].isin(list(DECOMPOSITION_TERMS))]
     steps = sorted(rows["checkpoint_steps"].unique())
     fig, axes = _grid(len(steps), 2, width=6.4, height=0.55 * len(DECOMPOSITION_TERMS) + 1.4)

@@ -308,14 +308,15 @@ class Results:
             budget = max((r.get("steps") or 0 for r in m.config.get("runs", [])), default=0)
             settings = m.config.get("measure", {})
             run_config = (m.config.get("runs") or [{}])[0]
-            for c in m.verdict.get("checkpoints", []):
+            for c, form in _checkpoint_forms(m.verdict.get("checkpoints", []), settings):
                 row = {
                     "env": m.env,
                     "agent": m.agent,
                     "seed": m.seed,
                     "measurement": self.relative(m.path),
                     "critics": settings.get("critics"),
-                    "setting": setting_label(settings, run_config),
+                    "form": form,
+                    "setting": setting_label({**settings, "form": form}, run_config),
                     "checkpoint_steps": c["checkpoint_steps"],
                     "budget_steps": budget or None,
                     "stage": round(c["checkpoint_steps"] / budget, 2) if budget else math.nan,
@@ -332,6 +333,10 @@ class Results:
                     row[f"{which}_lower_variance"] = v.get("lower_variance")
                     row[f"{which}_cos_diff"] = v.get("cos_ref_diff_shpg_minus_hopg", math.nan)
                     row[f"{which}_higher_cosine"] = v.get("higher_cosine")
+                    for key in ("mse_ratio_shpg_over_hopg", "mse_ratio_lo", "mse_ratio_hi"):
+                        row[f"{which}_{key.replace('_shpg_over_hopg', '')}"] = v.get(key, math.nan)
+                    row[f"{which}_lower_mse"] = v.get("lower_mse")
+                    row[f"{which}_refits"] = v.get("refits", 1 if which == "learned" else None)
                 # from the comparisons, not the stored flags and text: verdicts written by
                 # earlier versions read with today's rules
                 row.update(
@@ -347,6 +352,19 @@ class Results:
                 [(r["env"], r["agent"], cfg) for r, cfg in zip(rows, run_configs)], ignore={"steps"}
             )
         return frame
+
+
+def _checkpoint_forms(checkpoints: list[dict[str, Any]], settings: dict[str, Any]):
+    """(verdict of one checkpoint and form, form) for every form it was measured in: the
+    per-form verdicts where there are several (with the checkpoint's own records), else the
+    checkpoint's verdict in its one form."""
+    for c in checkpoints:
+        forms = c.get("forms")
+        if not forms:
+            yield c, settings.get("form", "q")
+            continue
+        for form, v in forms.items():
+            yield {**c, **v}, form
 
 
 def differing_fields(
@@ -798,8 +816,9 @@ def _ratio_text(value: float, lo: float, hi: float) -> str:
 
 def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
     """The verdicts of :meth:`Results.verdicts` as a readable table: one row per measured
-    checkpoint, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and the lower-variance
-    side, with learned and with oracle critics, and whether Sec. 3.3's claim and its explanation
+    checkpoint and weight form, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and
+    the lower-variance side, with learned and with oracle critics, the learned critics' MSE
+    ratio, and whether Sec. 3.3's claim and its explanation
     hold (:func:`gradvar.measure.verdict.sec33`; "–": open)."""
     cols = [
         "env",
@@ -807,8 +826,10 @@ def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
         "seed",
         "checkpoint (env steps)",
         "critics",
+        "form",
         "learned: Var[SHPG]/Var[HOPG]",
         "learned: lower variance",
+        "learned: MSE[SHPG]/MSE[HOPG]",
         "oracle: Var[SHPG]/Var[HOPG]",
         "oracle: lower variance",
         "Sec. 3.3 claim holds",
@@ -823,8 +844,14 @@ def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
             "seed": verdicts["seed"],
             "checkpoint (env steps)": verdicts["checkpoint_steps"],
             "critics": verdicts["critics"],
+            "form": verdicts["form"] if "form" in verdicts else "q",
         }
     )
+    mse = [
+        verdicts.get(f"learned_mse_ratio{x}", pd.Series(math.nan, verdicts.index))
+        for x in ("", "_lo", "_hi")
+    ]
+    out["learned: MSE[SHPG]/MSE[HOPG]"] = [_ratio_text(v, lo, hi) for v, lo, hi in zip(*mse)]
     for which in ("learned", "oracle"):
         out[f"{which}: Var[SHPG]/Var[HOPG]"] = [
             _ratio_text(v, lo, hi)

@@ -372,7 +372,8 @@ def statements(verdicts: pd.DataFrame):
         return Markdown("No measurements (`gradvar measure`) among these results: no verdict.")
     return Markdown(
         "\n".join(
-            f"- **{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,} steps** "
+            f"- **{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,} steps"
+            f"{', form ' + str(r.form) if 'form' in verdicts else ''}** "
             f"({r.measurement}): {r.statement}"
             for r in verdicts.itertuples()
         )

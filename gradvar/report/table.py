@@ -18,17 +18,35 @@ def print_table(results: dict[str, Any]) -> None:
             f"return {meta['bank_return_mean']:.3f}), reference {meta['ref_episodes']} "
             f"episodes, split-half cosine {meta['ref_split_half_cos']:.3f}"
         )
+        # the first critic fit's rows (the verdict pools every fit and names their range)
+        summ = summ[~summ["estimator"].str.contains("@")]
+        index = ["form", "estimator"] if "form" in summ else ["estimator"]
         with pd.option_context("display.width", 160, "display.max_columns", 20):
-            var = summ.pivot(index="estimator", columns="batch_size", values="per_episode_variance")
-            cos = summ.pivot(index="estimator", columns="batch_size", values="cos_ref_mean")
+            var = summ.pivot(index=index, columns="batch_size", values="per_episode_variance")
+            cos = summ.pivot(index=index, columns="batch_size", values="cos_ref_mean")
             print("\nper-unit variance M * tr Cov (rows: estimator, columns: M)")
             print(var.to_string(float_format=lambda x: f"{x:.4g}"))
-            print("\nmean cosine to the reference gradient")
+            if "mse" in summ:
+                one = summ[summ["batch_size"] == summ["batch_size"].min()]
+                print("\nper unit: tr Cov, squared bias (against exact critics) and MSE")
+                print(
+                    one.set_index(index)[["trace_cov", "bias_sq", "bias_sq_se", "mse"]].to_string(
+                        float_format=lambda x: f"{x:.4g}"
+                    )
+                )
+            print("\nmean cosine to the reference gradient (raw: shrunk by g_ref's own noise)")
             print(cos.to_string(float_format=lambda x: f"{x:.3f}"))
+            if "cos_true_mean" in summ and summ["cos_true_mean"].notna().any():
+                true = summ.pivot(index=index, columns="batch_size", values="cos_true_mean")
+                print("\nnoise-corrected cosine to the true gradient, E cos(g_M, G)")
+                print(true.to_string(float_format=lambda x: f"{x:.3f}"))
             if len(res["decomposition"]):
+                cols = [
+                    c for c in ("form", "term", "value", "lo", "hi") if c in res["decomposition"]
+                ]
                 print("\nvariance decomposition and critic errors")
                 print(
-                    res["decomposition"][["term", "value", "lo", "hi"]].to_string(
+                    res["decomposition"][cols].to_string(
                         index=False, float_format=lambda x: f"{x:.4g}"
                     )
                 )

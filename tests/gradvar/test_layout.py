@@ -1,9 +1,8 @@
 """The package's shape: one error base class for the CLI, the layers' import direction, and the
-import aliases of the module paths that moved in 0.3."""
+module paths of 0.2 gone (their aliases were kept for 0.3 only)."""
 
 import subprocess
 import sys
-import warnings
 
 import pytest
 
@@ -67,21 +66,8 @@ def test_agents_and_envs_never_import_gradvar():
     assert out.stdout.strip() == "[]"
 
 
-def test_old_module_paths_are_the_new_modules_with_a_warning():
-    import gradvar.measure.stats as new
-
-    sys.modules.pop("gradvar.stats", None)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        import gradvar.stats as old
-    assert old is new
-    assert any(
-        issubclass(w.category, DeprecationWarning) and "gradvar.measure.stats" in str(w.message)
-        for w in caught
-    )
-    sys.modules.pop("gradvar.executors", None)
-    with pytest.warns(DeprecationWarning, match="gradvar.sweep.executors"):
-        from gradvar.executors import ExecutorOptions
-    from gradvar.sweep.executors import ExecutorOptions as moved
-
-    assert ExecutorOptions is moved
+def test_old_module_paths_are_gone():
+    for old in ("gradvar.stats", "gradvar.executors", "gradvar.results"):
+        sys.modules.pop(old, None)
+        with pytest.raises(ModuleNotFoundError):
+            __import__(old)

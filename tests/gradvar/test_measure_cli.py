@@ -17,6 +17,8 @@ TINY = [
     "8",
     "--ref-episodes",
     "40",
+    "--ref-max-seconds",
+    "1",
     "--oracle-rollouts",
     "8",
     "--fit-updates",
@@ -38,6 +40,14 @@ SUMMARY_COLUMNS = {
     "noise_scale",
     "trace_cov_noise",
     "trace_cov_exact",
+    "cos_true_mean",
+    "cos_true_lo",
+    "cos_true_hi",
+    "fit",
+    "form",
+    "bias_sq",
+    "bias_sq_se",
+    "mse",
 }
 
 
@@ -74,18 +84,37 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
     assert "per-unit variance" in printed and "verdict:" in printed
     summary = pd.read_parquet(out / "summary.parquet")
     assert SUMMARY_COLUMNS <= set(summary.columns)
-    assert set(summary.estimator) == {"mc", "hopg", "shpg", "hopg-oracle", "shpg-oracle", "state"}
+    refits = {"hopg@2", "hopg@3", "shpg@2", "shpg@3"}
+    assert set(summary.estimator) == {
+        "mc",
+        "mc-baseline",
+        "hopg",
+        "shpg",
+        "hopg-oracle",
+        "shpg-oracle",
+        "state",
+        *refits,
+    }
+    assert set(summary.form) == {"q", "advantage"}
     assert set(summary.batch_size) == {1, 2}
+    # bias is 0 for the unbiased estimators and measured (finite) for the learned ones
+    unbiased = summary[summary.estimator.isin(["mc", "mc-baseline", "hopg-oracle", "shpg-oracle"])]
+    assert (unbiased.bias_sq == 0).all() and (unbiased.mse == unbiased.trace_cov).all()
+    learned = summary[summary.estimator.isin(["hopg", "shpg", *refits])]
+    assert learned.bias_sq.notna().all()
+    assert (learned.mse == learned.trace_cov + learned.bias_sq).all()
     kept = [s for s, _ in agents.list_checkpoints(run)]
     assert set(summary.checkpoint_steps) == {kept[0], kept[-1]}
     estimates = pd.read_parquet(out / "estimates.parquet")
     one = summary[
         (summary.estimator == "mc")
+        & (summary.form == "q")
         & (summary.batch_size == 1)
         & (summary.checkpoint_steps == kept[-1])
     ].iloc[0]
     rows = estimates[
         (estimates.estimator == "mc")
+        & (estimates.form == "q")
         & (estimates.batch_size == 1)
         & (estimates.checkpoint_steps == kept[-1])
     ]
@@ -97,6 +126,8 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
         "state_sampling_term",
         "hopg_critic_error",
         "shpg_critic_error",
+        "hopg_bias_sq",
+        "shpg_bias_sq@3",
         "critic_value_mse_h",
         "critic_value_mse_hs",
     } <= set(decomposition.term)
@@ -106,6 +137,14 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
         assert v["statement"] and v["learned"]["lower_variance"] in {"shpg", "hopg", "tie"}
         assert v["oracle"]["variance_ratio_lo"] <= v["oracle"]["variance_ratio_hi"]
         assert v["oracle"]["noise_corrected"] and not v["learned"]["noise_corrected"]
+        assert set(v["forms"]) == {"q", "advantage"} and v["form"] == "q"
+        assert v["forms"]["q"]["learned"] == v["learned"]
+        assert v["learned"]["refits"] == 3 and len(v["learned"]["variance_ratio_per_fit"]) == 3
+        assert v["learned"]["lower_mse"] in {"shpg", "hopg", "tie"}
+        assert "Q form" in v["statement"] and "Advantage form" in v["statement"]
+        ref = v["reference"]
+        assert ref["streamed"] and ref["stopped_by"] in {"target", "episodes", "seconds"}
+        assert ref["groups"] == 8 and "grad_sq_norm" in ref
     config = json.loads((out / "config.json").read_text())
     assert config["measure"]["draws"] == 8 and config["runs"][0]["agent"] == "asym-ac"
     assert "package_version" in config and "source_commit" in config

@@ -460,9 +460,10 @@ def test_pair_form_removes_the_oracle_noise_at_two_rollouts(tmp_path_factory, fo
     exact = dataclasses.replace(
         values, q_hist=hist(q_ex), v_hist=hist(v_ex), q_state=state(q_ex), v_state=state(v_ex)
     )
-    names = ("hopg-oracle", "shpg-oracle", "hopg-oracle-noise", "shpg-oracle-noise")
+    names = ("hopg-oracle", "shpg-oracle", "diff-oracle")
+    names += ("hopg-oracle-noise", "shpg-oracle-noise", "diff-oracle-noise")
     mc = per_episode(loaded, batch, names, WeightInputs(batch, gamma, {}, values), form)
-    ex = per_episode(loaded, batch, names[:2], WeightInputs(batch, gamma, {}, exact), form)
+    ex = per_episode(loaded, batch, names[:3], WeightInputs(batch, gamma, {}, exact), form)
 
     def centred_sq(g: np.ndarray) -> np.ndarray:  # per-episode terms of tr Cov (ddof 1)
         n = g.shape[0]
@@ -477,8 +478,28 @@ def test_pair_form_removes_the_oracle_noise_at_two_rollouts(tmp_path_factory, fo
         se_raw, se = bias_raw.std() / np.sqrt(n), bias.std() / np.sqrt(n)
         assert abs(bias.mean()) < 4 * se, (est, bias.mean(), se, truth.mean())
         assert bias_raw.mean() > 4 * se_raw, (est, bias_raw.mean(), se_raw, truth.mean())
+    # E||g_S - g_H||^2 of the decomposition, likewise, draw by draw
+    truth = (ex["diff-oracle"] ** 2).sum(1)
+    raw = (mc["diff-oracle"] ** 2).sum(1)
+    corrected = raw - (mc["diff-oracle-noise"] ** 2).sum(1)
+    bias_raw, bias = raw - truth, corrected - truth
+    se_raw, se = bias_raw.std() / np.sqrt(n), bias.std() / np.sqrt(n)
+    assert abs(bias.mean()) < 4 * se, (bias.mean(), se, truth.mean())
+    assert bias_raw.mean() > 4 * se_raw, (bias_raw.mean(), se_raw, truth.mean())
+    # critic value errors against the oracle: a critic off the exact V by a fixed pattern
+    gen = torch.Generator().manual_seed(9)
+    mask = batch.mask.bool()
+    for kind, v_exact in (("h", exact.v_hist), ("hs", exact.v_state)):
+        critic = v_exact + 0.1 * torch.randn(v_exact.shape, generator=gen, dtype=torch.float64)
+        truth = ((critic - v_exact) ** 2)[mask].numpy()
+        pair = values.squared_errors(critic, kind)[mask].numpy()
+        plain = ((critic - (values.v_hist if kind == "h" else values.v_state)) ** 2)[mask].numpy()
+        bias, bias_raw = pair - truth, plain - truth
+        se, se_raw = bias.std() / np.sqrt(bias.size), bias_raw.std() / np.sqrt(bias.size)
+        assert abs(bias.mean()) < 4 * se, (kind, bias.mean(), se, truth.mean())
+        assert bias_raw.mean() > 4 * se_raw, (kind, bias_raw.mean(), se_raw, truth.mean())
     # the noise weightings have mean zero: no bias
-    for est in ("hopg-oracle-noise", "shpg-oracle-noise"):
+    for est in ("hopg-oracle-noise", "shpg-oracle-noise", "diff-oracle-noise"):
         g = mc[est]
         z = g.mean(axis=0) / (g.std(axis=0) / np.sqrt(n) + 1e-12)
         assert np.abs(z).max() < 5.0

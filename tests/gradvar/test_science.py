@@ -272,8 +272,10 @@ def test_reference_noise_is_measured_when_its_estimator_is_not_asked_for(noisy, 
             batch_sizes=(1, 2),
             draws=16,
             ref_episodes=400,
+            ref_target=None,
             estimators=ests,
             fit=CriticFit(updates=5),
+            refits=1,
             n_boot=50,
         )
         summary = measure_checkpoint(loaded, mc)["summary"]
@@ -347,6 +349,7 @@ def test_runs_measured_at_equal_steps_are_independent_and_a_rerun_is_identical(n
         batch_sizes=(1, 2),
         draws=8,
         ref_episodes=100,
+        ref_target=None,
         estimators=("mc", "hopg", "shpg"),
         fit=CriticFit(updates=3),
         n_boot=20,
@@ -359,6 +362,41 @@ def test_runs_measured_at_equal_steps_are_independent_and_a_rerun_is_identical(n
 
     assert timeless(first["meta"]) == timeless(again["meta"])
     assert not first["summary"]["trace_cov"].equals(theirs_result["summary"]["trace_cov"])
+
+
+def test_refits_are_independent_and_leave_the_banks_unchanged(noisy):
+    """K = 3 fits, each with its own initialisation and episodes, on the same bank and
+    reference as one fit (the estimators without a learned critic are unchanged); the learned
+    verdict pools them and reports their spread."""
+    import pandas as pd
+
+    from gradvar.measure import MeasureConfig, measure_checkpoint
+    from gradvar.measure.critic_fit import CriticFit
+
+    loaded, _, _ = noisy
+    base = dict(
+        batch_sizes=(1, 2),
+        draws=8,
+        ref_episodes=100,
+        ref_target=None,
+        ref_estimator="mc",  # a reference without a critic: the same for every K
+        estimators=("mc", "hopg", "shpg"),
+        fit=CriticFit(updates=3),
+        form="q",
+        n_boot=50,
+    )
+    one = measure_checkpoint(loaded, MeasureConfig(**base, refits=1))
+    three = measure_checkpoint(loaded, MeasureConfig(**base, refits=3))
+    s1, s3 = one["summary"], three["summary"]
+    cols = ["estimator", "batch_size", "trace_cov", "cos_ref_mean"]
+    fit_free = [x[x["fit"] == 0][cols].reset_index(drop=True) for x in (s1, s3)]
+    pd.testing.assert_frame_equal(*fit_free)
+    tr = s3[s3["batch_size"] == 1].set_index("estimator")["trace_cov"]
+    assert len({tr["hopg"], tr["hopg@2"], tr["hopg@3"]}) == 3
+    learned = three["verdict"]["learned"]
+    assert learned["refits"] == 3 and len(set(learned["variance_ratio_per_fit"])) == 3
+    assert learned["variance_ratio_lo"] <= learned["variance_ratio_hi"]
+    assert one["verdict"]["learned"]["refits"] == 1
 
 
 # --- the streaming, adaptive reference -----------------------------------------------------------
@@ -439,11 +477,13 @@ def test_measurement_with_a_streaming_reference_records_it(noisy):
     assert ref["episodes"] == result["meta"]["ref_episodes"] == 256 and not ref["resolved"]
     assert ref["seconds"] > 0 and -1 <= ref["split_half_cos"] <= 1
     assert "below resolution at 256 episodes" in result["verdict"]["statement"]
+    assert ref["streamed"] and mc.streams_reference
+    # the transition unit needs a fixed bank: the default target leaves it one
+    assert not MeasureConfig(unit="transitions").streams_reference
     for bad, match in (
         (dict(ref_target=1.0), r"target must be in \(0, 1\)"),
         (dict(ref_target=0.9, ref_max_episodes=0), "budget must be positive"),
         (dict(ref_target=0.9, ref_max_seconds=0.0), "budget must be positive"),
-        (dict(ref_target=0.9, unit="transitions"), "needs unit episodes"),
     ):
         with pytest.raises(MeasureError, match=match):
             MeasureConfig(**bad).validate()

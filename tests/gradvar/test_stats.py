@@ -133,8 +133,8 @@ def test_chunked_streaming_matches_one_chunk(chunks):
     a, b, c = whole.summary(), chunked.summary(), single.summary()
     assert a.keys() == b.keys()
     for key in a:
-        assert b[key] == pytest.approx(a[key], rel=1e-9, abs=1e-12), key
-        assert c[key] == pytest.approx(a[key], rel=1e-5, abs=1e-7), key
+        assert b[key] == pytest.approx(a[key], rel=1e-9, abs=1e-12, nan_ok=True), key
+        assert c[key] == pytest.approx(a[key], rel=1e-5, abs=1e-7, nan_ok=True), key
 
 
 # --- (3) bootstrap CIs cover at their nominal rate ---------------------------------------

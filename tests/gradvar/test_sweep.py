@@ -259,6 +259,7 @@ checkpoints = ["mid", "final"]
 batch_sizes = [1, 2]
 draws = 8
 ref_episodes = 40
+ref_max_seconds = 1.0
 oracle_rollouts = 2
 fit = {{ updates = 3 }}
 """

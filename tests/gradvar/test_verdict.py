@@ -3,8 +3,9 @@ gets.
 
 Pins: a non-significant or undetermined learned comparison leaves the claim open (it is not a
 negative finding); the explanation is judged only where the claim holds, fails when exact
-critics do not make SHPG lower, and stays open when the oracle comparison is undetermined or
-favours SHPG (which exact critics forbid).
+critics do not make SHPG lower or make it lower only per episode (the cross term, not the
+state-sampling term the explanation rests on), and stays open when the oracle comparison is
+undetermined or favours SHPG per transition (which exact critics forbid).
 """
 
 import pytest
@@ -19,7 +20,7 @@ SIDES = ("shpg", "hopg", "tie", "undetermined", None)
     [
         ("shpg", "hopg", True, False),
         ("shpg", "tie", True, False),
-        ("shpg", "shpg", True, True),
+        ("shpg", "shpg", True, False),
         ("shpg", "undetermined", True, None),
         ("shpg", None, True, None),
         ("hopg", "hopg", False, None),
@@ -36,9 +37,10 @@ def test_sec33_rules(learned, oracle, claim, explanation):
 
 def test_sec33_per_transition_exact_critics_cannot_favour_shpg():
     # per transition HOPG is the Rao-Blackwellised SHPG: an oracle "shpg" is a measurement
-    # problem there, while per episode the cross term allows it
+    # problem there, while per episode only the cross term allows it, which is not the
+    # paper's mechanism (the state-sampling term only adds variance)
     assert sec33("shpg", "shpg", unit="transitions") == (True, None)
-    assert sec33("shpg", "shpg", unit="episodes") == (True, True)
+    assert sec33("shpg", "shpg", unit="episodes") == (True, False)
 
 
 @pytest.mark.parametrize("unit", ["episodes", "transitions"])

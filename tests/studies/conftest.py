@@ -42,6 +42,8 @@ MEASURE = [
     "8",
     "--ref-episodes",
     "40",
+    "--ref-max-seconds",
+    "1",
     "--oracle-rollouts",
     "8",
     "--fit-updates",

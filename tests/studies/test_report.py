@@ -166,7 +166,7 @@ def test_the_report_in_a_headless_browser(report, tmp_path):
     assert console == [] and failed == []
     assert all(url.startswith(("file:", "data:")) for url in requests), requests
     assert decoded and all(decoded)
-    assert verdict_rows == 2  # the start and final checkpoints
+    assert verdict_rows == 4  # the start and final checkpoints, each in both weight forms
     assert heading.startswith("gradvar report")
     # nothing runs off the right edge of a 1280-px window: wide tables scroll in their own box
     assert scroll_width <= page_width and too_wide == [], too_wide

@@ -128,10 +128,12 @@ def test_optimal_returns():
 
 def test_verdicts_know_the_training_stage(results_dir):
     verdicts = gr.discover(results_dir).verdicts()
-    assert len(verdicts) == 2  # the fixture measures the start and final checkpoints
+    # the fixture measures the start and final checkpoints, each in the Q and advantage forms
+    assert len(verdicts) == 4 and sorted(verdicts["form"]) == ["advantage"] * 2 + ["q"] * 2
     assert (verdicts["budget_steps"] == 600).all()
     # the last update may overshoot the budget by up to one batch of 4 episodes of <= 30 steps
-    assert sorted(verdicts["stage"]) == [0.0, pytest.approx(1.1, abs=0.1)]
+    stages = sorted(verdicts["stage"])
+    assert stages == [0.0, 0.0, pytest.approx(1.1, abs=0.1), pytest.approx(1.1, abs=0.1)]
     assert verdicts["policy_return"].between(-1, 1).all()
 
 

@@ -78,9 +78,16 @@ def test_gradient_variance_tables_are_the_measurement(results_dir, executed):
     assert_ran_cleanly(out, "gradient_variance", 4)
     measured = results_dir / "measure" / "asym-ac-seed0"
     verdict = json.loads((measured / "verdict.json").read_text())["checkpoints"]
-    table = pd.read_csv(out / "tables" / "verdict.csv").sort_values("checkpoint_steps")
-    assert table["checkpoint_steps"].tolist() == [c["checkpoint_steps"] for c in verdict]
-    for row, v in zip(table.itertuples(), verdict):
+    table = pd.read_csv(out / "tables" / "verdict.csv").sort_values(
+        ["checkpoint_steps", "form"], kind="stable"
+    )
+    # one row per checkpoint and weight form (Q and advantage by default)
+    per_form = sorted(
+        ((c["checkpoint_steps"], f, v) for c in verdict for f, v in c["forms"].items()),
+        key=lambda x: x[:2],
+    )
+    assert list(zip(table["checkpoint_steps"], table["form"])) == [x[:2] for x in per_form]
+    for row, (_, _, v) in zip(table.itertuples(), per_form):
         for which in ("learned", "oracle"):
             assert getattr(row, f"{which}_variance_ratio") == pytest.approx(
                 v[which]["variance_ratio_shpg_over_hopg"]
@@ -92,7 +99,7 @@ def test_gradient_variance_tables_are_the_measurement(results_dir, executed):
         assert row.statement == v["statement"]
     summary = pd.read_csv(out / "tables" / "summary.csv")
     truth = pd.read_parquet(measured / "summary.parquet")
-    key = ["checkpoint_steps", "estimator", "batch_size"]
+    key = ["checkpoint_steps", "form", "estimator", "batch_size"]
     merged = truth.merge(summary, on=key, suffixes=("", "_csv"))
     assert len(merged) == len(truth) == len(summary)
     for col in ("per_episode_variance", "trace_cov", "cos_ref_mean", "noise_scale"):
