@@ -7,6 +7,7 @@ clear line and exit with status 2; anything else is a bug and keeps its tracebac
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -185,7 +186,12 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--train-steps", type=int, help="budget of the default training run")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=min(os.cpu_count() or 1, 4),
+        help="torch threads (default: the machine's cores, at most 4; recorded in config.json)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite finished results in --out")
 
 
@@ -245,7 +251,8 @@ def _measure(args: argparse.Namespace) -> int:
     if args.fit_updates is not None:
         mc = replace(mc, fit=replace(mc.fit, updates=args.fit_updates))
     mc.validate()
-    extra = {}
+    # the thread count can change float rounding, so it is part of what a result depends on
+    extra = {"threads": args.threads}
     if args.checkpoint is None and args.run is None:
         cfg = resolve(
             env,

@@ -144,11 +144,11 @@ class MeasureConfig:
 _ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
     "cleaner": (
         {
-            "draws": 32,
+            "draws": 24,
             "oracle_rollouts": 2,
             "batch_sizes": (1, 2, 4),
             "fit": CriticFit(updates=40),
-            "ref_max_episodes": 2_000,
+            "ref_max_episodes": 512,
         },
         20_000,
     ),

@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from agents import LoadedAgent, sample_episodes
@@ -41,22 +40,39 @@ def fit_critics(
 ) -> dict[str, Critic]:
     """Fresh critics of each kind in ``kinds`` (h, hs, s) fitted to the frozen policy, ``fits``
     times independently: keys ``h``, ``hs``, ... for the first fit and ``h@2``, ... for the
-    others (:func:`gradvar.measure.estimators.with_fit`).
-
-    The fits share one batched sampler, each on its own ``episodes_per_update`` copies, so
-    that their episodes are distinct and i.i.d. while the per-step cost is paid once; each
-    has its own initialisation. Every kind of one fit sees the same episodes.
-    """
+    others (:func:`gradvar.measure.estimators.with_fit`)."""
     if fits < 1:
         raise ValueError(f"fits must be >= 1, got {fits}")
+    return _fit(loaded, [(f, k) for f in range(1, fits + 1) for k in kinds], fit, seed)
+
+
+def fit_critic_sets(
+    loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit, seed: int
+) -> dict[str, Critic]:
+    """Critics for ``kinds`` written with their fit (``h``, ``hs``, ``s``, ``h@2``, ...), all
+    fitted in one pass (:func:`fit_critics`); a kind only some fits ask for is fitted in those."""
+    wanted = sorted({fit_of(name)[::-1] for name in kinds})  # (fit, kind), fit 1's first
+    return _fit(loaded, wanted, fit, seed) if wanted else {}
+
+
+def _fit(
+    loaded: LoadedAgent, wanted: list[tuple[int, str]], fit: CriticFit, seed: int
+) -> dict[str, Critic]:
+    """Fit one critic per (fit, kind) of ``wanted``.
+
+    The fits share one batched sampler, each on its own ``episodes_per_update`` copies, so
+    their episodes are distinct and i.i.d. while the per-step cost is paid once; every critic
+    has its own initialisation, and every kind of one fit sees the same episodes.
+    """
     cfg = loaded.config
     per_fit = fit.episodes_per_update
+    fits = max(f for f, _ in wanted)
     env = make_env(cfg, per_fit * fits, seed=seed)
     probe = env.single_observation_space, int(env.single_action_space.n), env.single_state_space
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    names = [(with_fit(k, f), k) for f in range(1, fits + 1) for k in kinds]
-    critics = {name: build_critic(k, cfg, *probe) for name, k in names}
+    names = [(with_fit(k, f), k, f) for f, k in wanted]
+    critics = {name: build_critic(k, cfg, *probe) for name, k, _ in names}
     targets = {k: copy.deepcopy(c).requires_grad_(False) for k, c in critics.items()}
     opts = {
         k: torch.optim.Adam(c.parameters(), lr=fit.lr, eps=cfg.critic_eps, fused=True)
@@ -77,8 +93,8 @@ def fit_critics(
             if fits == 1
             else [batch.select(slice(f * per_fit, (f + 1) * per_fit)) for f in range(fits)]
         )
-        for name, _ in names:
-            part = parts[fit_of(name)[1] - 1]
+        for name, _, f in names:
+            part = parts[f - 1]
             with torch.no_grad():
                 y = q_hat(part, targets[name](part), capped)
             loss = critic_loss(critics[name](part), y, part)
@@ -87,26 +103,4 @@ def fit_critics(
             opts[name].step()
     for c in critics.values():
         c.eval().requires_grad_(False)
-    return critics
-
-
-def fit_critic_sets(
-    loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit, seed: int
-) -> dict[str, Critic]:
-    """Critics for ``kinds`` written with their fit (``h``, ``hs``, ``h@2``, ...): the kinds
-    of the first fit and those repeated by the later ones (:func:`fit_critics`); a kind only
-    the first fit asks for (``s``) is fitted once, from its own stream."""
-    by_fit: dict[int, set[str]] = {}
-    for name in kinds:
-        base, k = fit_of(name)
-        by_fit.setdefault(k, set()).add(base)
-    if not by_fit:
-        return {}
-    fits = max(by_fit)
-    repeated = tuple(sorted(set.intersection(*(by_fit.get(k, set()) for k in range(1, fits + 1)))))
-    critics = fit_critics(loaded, repeated, fit, seed, fits=fits) if repeated else {}
-    once = tuple(sorted(by_fit.get(1, set()) - set(repeated)))
-    if once:
-        once_seed = int(np.random.SeedSequence([seed, 0x6F6E6365]).generate_state(1)[0])
-        critics.update(fit_critics(loaded, once, fit, once_seed))
     return critics

@@ -45,6 +45,8 @@ default). Nothing of size N x P (N = bank size) is ever built, except by the nai
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -79,6 +81,26 @@ __all__ = [
 ACTOR_MODULES = ("actor_encoder", "policy")
 #: Default bound on one chunk's memory (yielded gradients plus the engine's buffers).
 DEFAULT_MEMORY_BYTES = 300 * 10**6
+#: glibc's M_MMAP_THRESHOLD option of mallopt, and the value set for it: 1 MiB.
+_M_MMAP_THRESHOLD, _MMAP_THRESHOLD = -3, 1 << 20
+
+
+def keep_large_blocks_mapped() -> bool:
+    """Make glibc serve allocations of 1 MiB and more by mmap for the rest of the process.
+
+    glibc raises its mmap threshold (up to 32 MiB) each time a large block is freed, so the
+    streamed gradient chunks and their per-sink temporaries (megabytes each, freed every
+    chunk) end up on the heap, where the small long-lived allocations made between them (the
+    per-draw scalars) pin the freed space: a stream of 100 chunks of 24 MB into one
+    ``StreamingEstimates`` grew the process by 1.8 GB, and a default Cleaner measurement, with
+    both forms and three refits, by 22 GB. A fixed threshold returns every large block to the
+    system when it is freed. Returns whether it was set (False off glibc).
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD))
+    except (OSError, AttributeError):
+        return False
 
 
 # --- parameters ----------------------------------------------------------------------------

@@ -51,7 +51,12 @@ from gradvar.measure.estimators import (
     weights,
     with_fit,
 )
-from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
+from gradvar.measure.gradients import (
+    keep_large_blocks_mapped,
+    mean_gradient,
+    minibatch_estimates,
+    per_episode_gradients,
+)
 from gradvar.measure.oracle import OracleValues, oracle_values
 from gradvar.measure.reference import ReferenceBudget, stream_reference
 from gradvar.measure.stats import (
@@ -360,6 +365,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict,
     for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all)."""
     mc.validate()
+    keep_large_blocks_mapped()  # or the streamed chunks fragment the heap by gigabytes
     cfg = loaded.config
     names = measured_names(mc)
     # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
@@ -369,13 +375,17 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         names += (mc.ref_estimator,)
     streams = measurement_streams(mc.seed, loaded)
     kinds = needed_critics(names + (mc.ref_estimator,))
+    clock = _Stopwatch()
     critics = (
         fit_critic_sets(loaded, kinds, mc.fit, streams.fit)
         if mc.critics == "fitted"
         else _run_critics(loaded, kinds)
     )
+    clock.lap("critics")
     ref = _reference(loaded, mc, critics, streams)
+    clock.lap("reference")
     bank = _bank(loaded, mc, names, ref, streams)
+    clock.lap("bank and oracle")
 
     # one gradient pass streams every (form, weighting)
     q_est = mc.q_estimator or cfg.q_estimator
@@ -393,11 +403,14 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     )
     sinks = {}
     for f, e in keys:
+        auxiliary = fit_of(e)[0] in AUXILIARY
         for m in mc.batch_sizes:
-            only_m1 = fit_of(e)[0] in AUXILIARY or (hidden_ref and e == mc.ref_estimator)
-            if not (only_m1 and m != 1):
-                sinks[((f, e), m)] = StreamingEstimates(ref.g_ref, m, ref_groups=ref.groups)
+            if not ((auxiliary or (hidden_ref and e == mc.ref_estimator)) and m != 1):
+                # the auxiliary weightings' cosines are never reported: no alignment for them
+                groups = None if auxiliary else ref.groups
+                sinks[((f, e), m)] = StreamingEstimates(ref.g_ref, m, ref_groups=groups)
     minibatch_estimates(stream, list(mc.batch_sizes), sinks, estimators=keys)
+    clock.lap("gradients")
     by_form = {f: {(e, m): s for ((g, e), m), s in sinks.items() if g == f} for f in mc.forms}
     ref_noise = _ref_noise(mc, ref, by_form[mc.forms[0]].get((mc.ref_estimator, 1)))
     for s in sinks.values():
@@ -413,6 +426,8 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
             [parts[0]["decomposition"], _value_error_rows(bank, inputs, mc, meta, mc.forms[0])],
             ignore_index=True,
         )
+    clock.lap("statistics")
+    meta["seconds"] = clock.laps
     first = parts[0]["verdict"]
     return {
         "summary": pd.concat([p["summary"] for p in parts], ignore_index=True),
@@ -432,6 +447,19 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
             else first["statement"],
         },
     }
+
+
+class _Stopwatch:
+    """Wall-clock seconds per named stage, in order (what a measurement's time went to)."""
+
+    def __init__(self) -> None:
+        self.laps: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.laps[stage] = round(now - self._last, 3)
+        self._last = now
 
 
 #: How a statement names each form.

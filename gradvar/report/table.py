@@ -51,3 +51,6 @@ def print_table(results: dict[str, Any]) -> None:
                     )
                 )
         print("\nverdict: " + res["verdict"]["statement"])
+        if meta.get("seconds"):
+            spent = ", ".join(f"{k} {v:.0f} s" for k, v in meta["seconds"].items())
+            print(f"time: {spent}")

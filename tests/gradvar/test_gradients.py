@@ -323,3 +323,25 @@ def test_engine_into_streaming_estimates(tabular, tabular_naive):
         assert s.n_draws == k
         assert _rel_err(s.mean[None], explicit.mean(dim=0)[None]) < TOL
         assert s.sq_norms == pytest.approx(explicit.square().sum(1).numpy(), rel=1e-4)
+
+
+def test_streamed_chunks_do_not_fragment_the_heap():
+    """100 chunks of 24 MB streamed into a sink: with large blocks mapped the process stays
+    within tens of MB of where it started; glibc's default grew it by about 1.8 GB."""
+    from gradvar.measure.gradients import keep_large_blocks_mapped
+    from gradvar.measure.stats import StreamingEstimates
+
+    if not keep_large_blocks_mapped():
+        pytest.skip("not glibc: no mallopt")
+
+    def rss() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * 4096 / 1e9
+
+    p = 1_000_000
+    sink = StreamingEstimates(torch.randn(p, dtype=torch.float64), 1)
+    start = rss()
+    for _ in range(100):
+        chunk = torch.randn(3, 2, p)  # (E, b, P): the sink gets a view of one row
+        sink.add(chunk[0])
+    assert rss() - start < 0.3, f"grew by {rss() - start:.2f} GB"
