@@ -229,14 +229,20 @@ def one_form(frame: pd.DataFrame) -> pd.DataFrame:
 
 def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
     """Per checkpoint (one row each): per-episode variance M tr Cov and tr Cov against M
-    (log-log), and the cosine to g_ref against M with its 95% CI (Ilyas et al. 2020). One
-    weight form (:func:`one_form`)."""
+    (log-log), and the cosine against M with its 95% CI (Ilyas et al. 2020): to the true
+    gradient, noise-corrected, where it was measured, else the raw cosine to g_ref; a
+    reference that did not resolve G is said so in the panel. One weight form
+    (:func:`one_form`)."""
     summary = one_form(summary)
     steps = sorted(summary["checkpoint_steps"].unique())
     fig, axes = plt.subplots(len(steps), 3, figsize=(14, 3.6 * len(steps)), squeeze=False)
     unit = str(summary["unit"].iloc[0]) if "unit" in summary else "episodes"
     for row, step in zip(axes, steps):
         rows = summary[summary["checkpoint_steps"] == step]
+        # the noise-corrected cosine where it was measured (the raw one is shrunk by g_ref's
+        # own noise), and the reference's resolution said in the panel itself
+        corrected = "cos_true_mean" in rows and rows["cos_true_mean"].notna().any()
+        split = rows["ref_split_half_cos"].iloc[0] if "ref_split_half_cos" in rows else math.nan
         for est in [e for e in ESTIMATOR_STYLE if e in set(rows["estimator"])]:
             r = rows[rows["estimator"] == est].sort_values("batch_size")
             m = r["batch_size"].to_numpy()
@@ -249,7 +255,10 @@ def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
                 est,
             )
             _errorbar(row[1], m, r["trace_cov"], r["trace_cov_lo"], r["trace_cov_hi"], est)
-            _errorbar(row[2], m, r["cos_ref_mean"], r["cos_ref_lo"], r["cos_ref_hi"], est)
+            if corrected:
+                _errorbar(row[2], m, r["cos_true_mean"], r["cos_true_lo"], r["cos_true_hi"], est)
+            else:
+                _errorbar(row[2], m, r["cos_ref_mean"], r["cos_ref_lo"], r["cos_ref_hi"], est)
         for ax in row:
             _batch_axis(ax, rows["batch_size"])
             ax.set_xlabel(f"minibatch size M ({unit})")
@@ -259,8 +268,21 @@ def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
         row[0].set_title(f"per-{unit[:-1]} variance @ {step:,} steps")
         row[1].set_ylabel("tr Cov[g_M]  (squared grad norm)")
         row[1].set_title(f"minibatch covariance trace @ {step:,} steps")
-        row[2].set_ylabel("cos(g_M, g_ref)")
-        row[2].set_title(f"cosine to the reference (95% CI) @ {step:,} steps")
+        if corrected:
+            row[2].set_ylabel("E cos(g_M, G), noise-corrected")
+            row[2].set_title(f"cosine to the true gradient (95% CI) @ {step:,} steps")
+        else:
+            row[2].set_ylabel("cos(g_M, g_ref), raw")
+            row[2].set_title(f"cosine to the reference (95% CI) @ {step:,} steps")
+        if math.isfinite(split) and split < 0.99:
+            row[2].text(
+                0.02,
+                0.02,
+                f"reference not resolved (split-half cos {split:.2f})",
+                transform=row[2].transAxes,
+                fontsize=8,
+                color=_RED,
+            )
     _estimator_legend(fig, [e for e in ESTIMATOR_STYLE if e in set(summary["estimator"])])
     return _finish(fig, title, legend_rows=1 if len(steps) > 1 else 1.5)
 
