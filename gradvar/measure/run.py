@@ -555,24 +555,13 @@ def _form_results(
     }
 
 
-def _sq_mean_ci(sink: StreamingEstimates, mc: MeasureConfig) -> tuple[float, float, float]:
-    ci = bootstrap_ci(sink.sq_norms, confidence=mc.confidence, seed=mc.seed, n_resamples=mc.n_boot)
-    return ci.estimate, ci.lo, ci.hi
-
-
-def _sq_mean_exact_ci(
-    sink: StreamingEstimates, noise: StreamingEstimates | None, mc: MeasureConfig
+def _sq_mean_ci(
+    sink: StreamingEstimates, mc: MeasureConfig, noise: StreamingEstimates | None = None
 ) -> tuple[float, float, float]:
-    """E||g||^2 of a weighting with the oracle noise's E||g_noise||^2 removed (draw by draw:
-    the noise weighting is on the same draws), or as measured without a noise weighting."""
-    if noise is None:
-        return _sq_mean_ci(sink, mc)
-    ci = bootstrap_ci(
-        sink.sq_norms - noise.sq_norms,
-        confidence=mc.confidence,
-        seed=mc.seed,
-        n_resamples=mc.n_boot,
-    )
+    """E||g||^2 of a weighting with its CI; with ``noise`` (its split-rollout noise weighting,
+    on the same draws) the noise's E||g_noise||^2 removed draw by draw."""
+    values = sink.sq_norms if noise is None else sink.sq_norms - noise.sq_norms
+    ci = bootstrap_ci(values, confidence=mc.confidence, seed=mc.seed, n_resamples=mc.n_boot)
     return ci.estimate, ci.lo, ci.hi
 
 
@@ -617,7 +606,7 @@ def _decomposition(
             gap["hi"],
             f"Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1){exact}",
         )
-        diff = _sq_mean_exact_ci(sinks[("diff-oracle", 1)], sinks.get(("diff-oracle-noise", 1)), mc)
+        diff = _sq_mean_ci(sinks[("diff-oracle", 1)], mc, sinks.get(("diff-oracle-noise", 1)))
         row(
             "shpg_minus_hopg_sq",
             *diff,

@@ -697,12 +697,11 @@ def hierarchical_ratio(
     rng = np.random.default_rng(seed)
     fits = rng.integers(0, k, size=(n_boot, k))
     units = rng.integers(0, n, size=(n_boot, n))
-    # per resample: mean over its units for every fit, then over its fits
-    num_b = np.take_along_axis(num[:, None, :].repeat(n_boot, 1), units[None], axis=2).mean(2)
-    den_b = np.take_along_axis(den[:, None, :].repeat(n_boot, 1), units[None], axis=2).mean(2)
+    # per resample: the mean over its units for every fit (n_boot, K), then over its fits
+    num_b, den_b = num[:, units].mean(2).T, den[:, units].mean(2).T
     rows = np.arange(n_boot)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratios = num_b.T[rows, fits].mean(1) / den_b.T[rows, fits].mean(1)
+        ratios = num_b[rows, fits].mean(1) / den_b[rows, fits].mean(1)
     alpha = (1.0 - confidence) / 2.0
     lo, hi = (
         np.nanquantile(ratios, [alpha, 1.0 - alpha])

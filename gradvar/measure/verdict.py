@@ -19,7 +19,12 @@ import numpy as np
 import pandas as pd
 
 from gradvar.measure.estimators import NOISE_OF, with_fit
-from gradvar.measure.stats import hierarchical_ratio, paired_difference, paired_ratio
+from gradvar.measure.stats import (
+    hierarchical_ratio,
+    paired_difference,
+    paired_ratio,
+    squared_mean_norm,
+)
 
 
 def _side(lo: float, hi: float, null: float) -> str:
@@ -66,8 +71,8 @@ def _refits(sinks, mc) -> dict[str, Any]:
             mse_ratio_lo=mse["lo"],
             mse_ratio_hi=mse["hi"],
             lower_mse=_side(mse["lo"], mse["hi"], 1.0),
-            bias_sq_shpg=float(np.mean([e.pair_dot_values.mean() for e in err_s[:k]])),
-            bias_sq_hopg=float(np.mean([e.pair_dot_values.mean() for e in err_h[:k]])),
+            bias_sq_shpg=float(np.mean([squared_mean_norm(e)[0] for e in err_s[:k]])),
+            bias_sq_hopg=float(np.mean([squared_mean_norm(e)[0] for e in err_h[:k]])),
         )
     return out
 
