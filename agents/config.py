@@ -12,6 +12,7 @@ from dataclasses import dataclass, fields
 from importlib import resources
 from typing import Any, Literal, get_args
 
+from agents.solved import MIN_EVAL_EPISODES, solve_threshold
 from envs.errors import GradvarError
 
 AgentName = Literal["sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais"]
@@ -112,6 +113,10 @@ class TrainConfig:
     """Evaluate every this many env steps (0: only at the end); greedy and sampled returns."""
     eval_episodes: int = 32
     """Episodes per evaluation."""
+    stop_when_solved: bool = False
+    """End the run at the first evaluation that makes it solved (``agents.solved``: an
+    evaluation of >= 100 episodes and the last >= 100 training episodes both at 90% of the
+    env's optimum), before ``steps`` (needs ``eval_every`` and a built-in env's optimum)."""
     threads: int = 1
     """torch intra-op threads."""
     log_gradients: bool = False
@@ -168,6 +173,19 @@ class TrainConfig:
             )
         if any(not 0.0 <= m <= 1.0 for m in self.milestones):
             raise ConfigError(f"milestones must be fractions in [0, 1], got {self.milestones}")
+        if self.stop_when_solved and not self.eval_every:
+            raise ConfigError(
+                "stop_when_solved needs eval_every > 0 (a solve is confirmed by an evaluation)"
+            )
+        if self.stop_when_solved and self.eval_episodes < MIN_EVAL_EPISODES:
+            raise ConfigError(
+                f"stop_when_solved needs eval_episodes >= {MIN_EVAL_EPISODES}, "
+                f"got {self.eval_episodes}"
+            )
+        if self.stop_when_solved and solve_threshold(self.env) is None:
+            raise ConfigError(
+                f"stop_when_solved needs a built-in env with a known optimum, not {self.env!r}"
+            )
         if self.log_gradients and not self.shadow_critic:
             raise ConfigError("log_gradients needs shadow_critic=true (both critics are logged)")
         if self.log_gradients and self.agent.startswith("state"):

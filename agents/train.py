@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
@@ -32,6 +33,7 @@ from agents.config import TrainConfig
 from agents.io import atomic_write_text, package_version, source_commit
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
+from agents.solved import SolveWatch, solve_threshold
 from envs.errors import GradvarError
 
 
@@ -263,6 +265,7 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
         for stale in (out / "DONE", out / "metrics.parquet"):
             stale.unlink(missing_ok=True)
+    watch = _solve_watch(cfg, log.frame()) if cfg.stop_when_solved else None
 
     def write_config() -> None:
         atomic_write_text(
@@ -348,7 +351,8 @@ def train(
     )
     start = time.perf_counter()
     steps_at_start = counters.env_steps
-    while counters.env_steps < cfg.steps:
+    solved: dict[str, Any] | None = None  # the evaluation that confirmed a solve
+    while counters.env_steps < cfg.steps and solved is None:
         batch = sample_episodes(
             env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs), gen
         )
@@ -382,19 +386,28 @@ def train(
             "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9),
         }
         log.append(row)
+        if watch is not None:
+            watch.add_update(batch.batch_size, row["return_mean"])
         if writer is not None:
             for k, v in row.items():
                 if isinstance(v, float):
                     writer.add_scalar(k, v, counters.env_steps)
         if cfg.eval_every and counters.env_steps >= (counters.evals_done + 1) * cfg.eval_every:
-            eval_row()
+            evaluated = eval_row()
+            if watch is not None and watch.confirms(
+                evaluated["eval_return_sampled"], cfg.eval_episodes
+            ):
+                solved = evaluated
         keep_milestones(final=False)
         if counters.update % cfg.checkpoint_every == 0:
             save_checkpoint()
         bar.update(min(batch.num_steps, max(cfg.steps - bar.n, 0)))
         bar.set_postfix(ret=f"{row['return_mean']:.2f}", sps=f"{row['steps_per_second']:.0f}")
     bar.close()
-    final = eval_row(scheduled=False)
+    # a solved run ends on the evaluation that confirmed it, which is its final one
+    final = solved if solved is not None else eval_row(scheduled=False)
+    if solved is None and watch is not None:
+        solved = final if watch.confirms(final["eval_return_sampled"], cfg.eval_episodes) else None
     keep_milestones(final=True)
     save_checkpoint(final=True)
     if writer is not None:
@@ -405,8 +418,23 @@ def train(
         "final_eval_return_greedy": final["eval_return_greedy"],
         "final_eval_return_sampled": final["eval_return_sampled"],
     }
+    if cfg.stop_when_solved:
+        summary["solved_at"] = solved["env_steps"] if solved is not None else None
     atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
     return out
+
+
+def _solve_watch(cfg: TrainConfig, rows: pd.DataFrame) -> SolveWatch:
+    """The solve watch of ``cfg``'s run, fed with the training rows it already has (resume)."""
+    threshold = solve_threshold(cfg.env)
+    assert threshold is not None  # TrainConfig.validate checked it
+    watch = SolveWatch(threshold)
+    if len(rows):
+        train_rows = rows[rows["kind"] == "train"]
+        counts = np.concatenate([[0], train_rows["episodes"].to_numpy(dtype=np.int64)])
+        for episodes, mean in zip(np.diff(counts), train_rows["return_mean"].to_numpy()):
+            watch.add_update(int(episodes), float(mean))
+    return watch
 
 
 def _tensorboard(out: Path):

@@ -56,6 +56,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--shadow-critic", action="store_true", help="also train the other critic")
     p.add_argument(
+        "--stop-when-solved",
+        action="store_true",
+        help="end at the first evaluation that confirms a solve (docs/training.md; "
+        "needs eval_every and eval_episodes >= 100)",
+    )
+    p.add_argument(
         "--resume",
         action="store_true",
         help="continue an interrupted run in --out, or a finished one to a larger --steps",
@@ -87,6 +93,8 @@ def _train(args: argparse.Namespace) -> int:
         overrides["shadow_critic"] = True
     if args.tensorboard:
         overrides["tensorboard"] = True
+    if args.stop_when_solved:
+        overrides["stop_when_solved"] = True
     if args.log_gradients:
         overrides["log_gradients"] = True
         overrides["shadow_critic"] = True

@@ -1,11 +1,9 @@
 """When a run solves its env, and how stably it stays solved.
 
-"Solved" must not be luck: with one or two episodes per update, a short window of a still
-uniform Heaven-Hell policy can average 0.9 by chance. So a run is solved at the first
-evaluation of at least ``min_eval_episodes`` episodes whose sampled return reaches the
-threshold (``fraction`` of the env's optimum) while the mean training return over the last
-``window`` consecutive episodes also reaches it. The stability measure is the largest drop of
-that windowed training return below its running maximum after it first reaches the threshold.
+A run is solved by the rule of ``agents.solved`` (an evaluation of at least 100 episodes and
+the training return of the last 100 or more episodes both at 90% of the optimum). The
+stability measure is the largest drop of that windowed training return below its running
+maximum after it first reaches the threshold.
 """
 
 from __future__ import annotations
@@ -16,12 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from agents.solved import MIN_EVAL_EPISODES, SOLVED_FRACTION, WINDOW_EPISODES
 from gradvar.measure.stats import t_half_width
-
-#: Consecutive training episodes a window mean covers, at least.
-WINDOW_EPISODES = 100
-#: Episodes an evaluation must have to confirm a solve, at least.
-MIN_EVAL_EPISODES = 100
 
 
 @dataclass(frozen=True)
@@ -67,7 +61,7 @@ def solve(
     metrics: pd.DataFrame,
     optimum: float,
     eval_episodes: int,
-    fraction: float = 0.9,
+    fraction: float = SOLVED_FRACTION,
     window: int = WINDOW_EPISODES,
     min_eval_episodes: int = MIN_EVAL_EPISODES,
 ) -> Solve:
@@ -105,7 +99,7 @@ def solve_table(
     metrics: pd.DataFrame,
     optimum: dict[str, float],
     eval_episodes: dict[tuple[str, str, int], int],
-    fraction: float = 0.9,
+    fraction: float = SOLVED_FRACTION,
 ) -> pd.DataFrame:
     """One row per (env, agent, seed) of a sweep's metrics dataset with its :class:`Solve`
     figures; ``eval_episodes`` maps each (env, agent, seed) to its run's evaluation size."""

@@ -280,3 +280,35 @@ def test_entropy_weight_and_target_sync_count_the_batch_first(tmp_path, monkeypa
             expected.append(counted)
             last = counted
     assert synced == expected and len(synced) >= 3
+
+
+def test_stop_when_solved_ends_on_the_confirming_evaluation(tmp_path, monkeypatch):
+    """With a threshold every return reaches, the run ends at the first evaluation after 100
+    training episodes (not at ``steps``), and a run resumed from before that point stops at the
+    same step with the same rows (tests/studies/test_solve.py: the rule equals solve()'s)."""
+    monkeypatch.setattr(sys.modules["agents.train"], "solve_threshold", lambda env: -10.0)
+    cfg = dict(steps=20_000, eval_every=100, eval_episodes=100, stop_when_solved=True)
+    run = agents.train(tiny(**cfg), tmp_path / "solved")
+    m = metrics(run)
+    train_rows = m[m.kind == "train"]
+    assert train_rows.env_steps.max() < 20_000
+    assert m.kind.iloc[-1] == "eval"  # no extra final evaluation after the confirming one
+    first = train_rows.index[train_rows.episodes >= 100][0]
+    expected = m[(m.kind == "eval") & (m.index > first)].env_steps.iloc[0]
+    done = json.loads((run / "DONE").read_text())
+    assert done["solved_at"] == expected == m.env_steps.max()
+    # a run trained part of the way, then continued: the watch is rebuilt from its rows
+    part = agents.train(tiny(**{**cfg, "steps": 300}), tmp_path / "part")
+    assert json.loads((part / "DONE").read_text())["solved_at"] is None
+    final_of_part = len(metrics(part)) - 1  # its unscheduled final evaluation, kept
+    resumed = agents.train(tiny(**cfg), part, resume=True)
+    assert json.loads((resumed / "DONE").read_text())["solved_at"] == expected
+    got = metrics(resumed).drop(index=final_of_part).reset_index(drop=True)
+    pd.testing.assert_frame_equal(got, m)
+
+
+def test_stop_when_solved_names_what_it_needs():
+    with pytest.raises(ConfigError, match="needs eval_every"):
+        tiny(stop_when_solved=True, eval_episodes=100).validate()
+    with pytest.raises(ConfigError, match="eval_episodes >= 100"):
+        tiny(stop_when_solved=True, eval_every=100).validate()

@@ -100,3 +100,51 @@ def test_solve_summary_counts_unsolved_runs_as_beyond_their_budget():
     assert row.largest_drop_median == pytest.approx(0.1)
     mostly_unsolved = table.assign(steps_to_solve=pd.array([100, None, None, None], dtype="Int64"))
     assert solve_summary(mostly_unsolved).iloc[0].steps_median is None
+
+
+def test_the_online_watch_applies_the_same_rule_as_solve():
+    """agents.solved.SolveWatch (what stop_when_solved reads while training) and solve() (on the
+    finished metrics) agree update by update and on the confirming evaluation."""
+    from agents.solved import SolveWatch
+
+    rng = np.random.default_rng(0)
+    solved = 0
+    for _ in range(20):
+        n = 300
+        per_update = rng.integers(1, 6, n)
+        returns = np.clip(np.linspace(0, 1.2, n) + rng.normal(0, 0.3, n), -1, 1)
+        train = pd.DataFrame(
+            {
+                "kind": "train",
+                "update": np.arange(n),
+                "episodes": np.cumsum(per_update),
+                "return_mean": returns,
+                "env_steps": 20 * (np.arange(n) + 1),
+            }
+        )
+        evals = {20 * (k + 1): rng.uniform(0.5, 1.0) for k in range(0, n, 10)}
+        rows = pd.concat(
+            [
+                train,
+                pd.DataFrame(
+                    {
+                        "kind": "eval",
+                        "env_steps": list(evals),
+                        "eval_return_sampled": evals.values(),
+                    }
+                ),
+            ]
+        )
+        watch, online = SolveWatch(0.9), None
+        offline = window_means(train).to_numpy()
+        for k in range(n):
+            watch.add_update(int(per_update[k]), float(returns[k]))
+            got = watch.window_mean
+            assert (math.isnan(got) and math.isnan(offline[k])) or got == pytest.approx(offline[k])
+            step = 20 * (k + 1)
+            if online is None and step in evals and watch.confirms(evals[step], 100):
+                online = step
+        assert online == solve(rows, optimum=1.0, eval_episodes=100).steps
+        solved += online is not None
+    assert 0 < solved < 20  # both outcomes were exercised
+    assert not SolveWatch(0.0).confirms(1.0, 99)  # too small an evaluation never confirms
