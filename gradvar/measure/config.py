@@ -144,10 +144,11 @@ class MeasureConfig:
 _ENV_DEFAULTS: dict[str, tuple[dict[str, Any], int]] = {
     "cleaner": (
         {
-            "draws": 24,
+            "draws": 16,
             "oracle_rollouts": 2,
             "batch_sizes": (1, 2, 4),
             "fit": CriticFit(updates=40),
+            "refits": 2,
             "ref_max_episodes": 512,
         },
         20_000,
