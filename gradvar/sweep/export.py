@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 import envs
-from agents.io import atomic_write_parquet, atomic_write_text
+from agents.io import atomic_write_parquet, atomic_write_text, machine
 from gradvar.report.solve import solve
 from gradvar.sweep.jobs import job_dir, manifest_jobs
 from gradvar.sweep.spec import Job, SweepError
@@ -119,7 +118,7 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
                 "wall_seconds": float(metrics["wall_time"].max()),
                 "package_version": config.get("package_version"),
                 "source_commit": config.get("source_commit"),
-                "machine": f"{platform.node()}, {os.cpu_count()} cores, {platform.machine()}",
+                "machine": machine(),
             }
         )
     new_ids = {j.id for j in finished}
