@@ -1,6 +1,6 @@
-"""The measurement's gradient phase against its physical limit and the naive per-minibatch loop.
+"""The measurement's gradient phase and its streaming reference against their physical limits.
 
-Run: python benchmarks/measure.py [--episodes 256] [--threads 1]
+Run: python benchmarks/measure.py [--episodes 256] [--ref-episodes 2048] [--threads 1]
 
 For an untrained asym-ac policy at the default sizes on heavenhell-3 (cap 100) and cleaner, with a
 bank of N episodes, E = 10 weightings (6 estimators + 4 decomposition terms) and minibatch sizes
@@ -11,19 +11,39 @@ bank of N episodes, E = 10 weightings (6 estimators + 4 decomposition terms) and
   (n) the naive loop: for every M, draw and weighting, one backward over the draw's episodes
       (timed on a few draws per M and extrapolated, marked ~).
 and prints (m)/(a) and (n)/(m).
+
+Then, for every built-in env at its shipped config (untrained asym-ac policy at the default
+sizes, its own episode cap), the streaming reference as `gradvar measure` runs it by default
+(``mc-baseline`` weights from a history critic, chunks of 256 episodes sampled in one batched
+env, one forward and one backward of each chunk's summed weighted log-probabilities), over
+``--ref-episodes`` episodes, against its arithmetic limit: the forward and backward alone
+(``summed_gradient``) over the same number of episodes. Prints the reference's episodes per
+second and limit / reference (1 = no time outside the forward and backward; the target is
+>= 0.5).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import torch
 
+import envs
+from agents import LoadedAgent
 from agents.config import resolve
 from agents.rollout import sample_episodes
 from agents.train import build_agent, make_env
-from gradvar.measure.gradients import mean_gradient, minibatch_estimates, per_episode_gradients
+from gradvar.measure.critic_fit import CriticFit, fit_critics
+from gradvar.measure.estimators import WeightInputs, weights
+from gradvar.measure.gradients import (
+    mean_gradient,
+    minibatch_estimates,
+    per_episode_gradients,
+    summed_gradient,
+)
+from gradvar.measure.reference import ReferenceBudget, stream_reference
 from gradvar.measure.stats import StreamingEstimates
 
 SIZES = (1, 2, 4, 8, 16)
@@ -90,9 +110,38 @@ def naive_loop(agent, batch, w, draws_per_size: int = 3) -> float:
     return total
 
 
+def reference_rates(env: str, episodes: int) -> tuple[float, float, float]:
+    """(episodes/s of the streaming reference, seconds of it, seconds of its limit)."""
+    cfg = resolve(env, "asym-ac")
+    torch.manual_seed(0)
+    agent = build_agent(cfg).requires_grad_(False)
+    loaded = LoadedAgent(agent, cfg, 0, Path(env))
+    critic = fit_critics(loaded, ("h",), CriticFit(updates=1, episodes_per_update=2), seed=0)
+
+    def weigh(chunk):
+        with torch.no_grad():
+            values = {"h": critic["h"](chunk).double()}
+        return weights(("mc-baseline",), WeightInputs(chunk, cfg.gamma, values))
+
+    # a target no split half reaches: the reference runs to its episode budget
+    budget = ReferenceBudget(target=1 - 1e-12, max_episodes=episodes, max_seconds=1e9)
+    start = time.perf_counter()
+    streamed = stream_reference(loaded, weigh, budget, seed=1)
+    t_ref = time.perf_counter() - start
+    t_limit = 0.0
+    size = budget.chunk
+    for k in range(streamed.episodes // size):
+        chunk = loaded.sample(size, seed=100 + k)
+        w = weigh(chunk)
+        t_limit += timed(lambda: summed_gradient(agent, chunk, w))
+    t_limit *= streamed.episodes / (size * (streamed.episodes // size))
+    return streamed.episodes / t_ref, t_ref, t_limit
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=256)
+    parser.add_argument("--ref-episodes", type=int, default=2048)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -108,6 +157,16 @@ def main() -> None:
         print(
             f"{env:13s} {batch.batch_size:5d} {batch.num_steps:7d} {t_m:7.1f} {t_a:7.1f}"
             f" {t_n:8.1f} {t_m / t_a:5.2f} {t_n / t_m:6.1f}"
+        )
+    print()
+    print(
+        f"{'env':13s} {'N':>6s} {'episodes/s':>10s} {'ref s':>7s} {'limit s':>8s} {'limit/ref':>9s}"
+    )
+    for env in envs.names():
+        rate, t_ref, t_limit = reference_rates(env, args.ref_episodes)
+        print(
+            f"{env:13s} {args.ref_episodes:6d} {rate:10.1f} {t_ref:7.1f} {t_limit:8.1f}"
+            f" {t_limit / t_ref:9.2f}"
         )
 
 
