@@ -3,6 +3,7 @@
 Run: python benchmarks/time_to_solve.py [--envs heavenhell-3,car-flag,cleaner] [--seeds 5]
          [--agent asym-ac] [--cap 10000000] [--eval-every 20000] [--workers 1]
          [--out runs/time-to-solve] [--configs shipped,reference]
+         [--reference-code auto|none] [--reference-sources DIR]
 
 For every env, config and seed a run trains until it is solved (``--stop-when-solved``: an
 evaluation of 100 episodes and the last >= 100 training episodes both at 90% of the env's
@@ -18,6 +19,12 @@ runs share the machine, one core each. Prints, and writes to ``OUT/time_to_solve
 per run) and ``OUT/summary.csv``: per env and config, how many seeds solved, the median and
 range of minutes and of env steps to solve (an unsolved run counts as "> cap", so the median is
 "> cap" when half or more did not solve), the mean steps/s, and the ratio of the medians.
+
+The reference code's own time (config ``reference code``) is estimated as each ``reference``
+run's steps to solve divided by the reference code's throughput on that env, measured in the
+same invocation after the runs (``benchmarks/reference_code.py``: installed from its public
+repositories into ``OUT/reference-code``, or from ``--reference-sources``; skipped with a
+message where that fails, and with ``--reference-code none``).
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ from gradvar.sweep import (
 )
 
 CONFIGS = ("shipped", "reference")
+REFERENCE_CODE = "reference code"
 
 
 def spec_of(config: str, envs: list[str], agent: str, seeds: int, cap: int, eval_every: int):
@@ -145,11 +153,30 @@ def summarise(runs: pd.DataFrame) -> pd.DataFrame:
             }
         )
     table = pd.DataFrame(rows)
-    if set(table.get("config", [])) >= set(CONFIGS):
-        wide = table.pivot(index="env", columns="config", values="minutes_median")
-        ratio = (wide["reference"] / wide["shipped"]).rename("reference_over_shipped")
-        table = table.merge(ratio, left_on="env", right_index=True, how="left")
+    wide = table.pivot(index="env", columns="config", values="minutes_median")
+    for other in ("reference", REFERENCE_CODE):
+        if {"shipped", other} <= set(wide.columns):
+            ratio = (wide[other] / wide["shipped"]).rename(f"{other} / shipped")
+            table = table.merge(ratio, left_on="env", right_index=True, how="left")
     return table
+
+
+def reference_code_runs(runs: pd.DataFrame, workdir: Path, sources: Path | None) -> pd.DataFrame:
+    """The reference runs again as the reference code would take them: the same steps to
+    solve, at the reference code's own throughput on the env (none where it is unavailable)."""
+    from reference_code import reference_rate  # a sibling script
+
+    rows = []
+    for env, g in runs[runs["config"] == "reference"].groupby("env"):
+        rate = reference_rate(env, workdir, sources)
+        if rate is None:
+            continue
+        print(f"reference code on {env}: {rate:.0f} env steps/s", flush=True)
+        steps = g["solved_at"].astype(float).fillna(g["env_steps"].astype(float))
+        rows.append(
+            g.assign(config=REFERENCE_CODE, minutes=steps / rate / 60.0, steps_per_second=rate)
+        )
+    return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
 
 
 def main() -> None:
@@ -162,6 +189,8 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=20_000, help="env steps between evals")
     p.add_argument("--workers", type=int, default=1, help="runs at once, one core each")
     p.add_argument("--out", type=Path, default=Path("runs/time-to-solve"))
+    p.add_argument("--reference-code", choices=("auto", "none"), default="auto")
+    p.add_argument("--reference-sources", type=Path, help="local checkouts of the reference")
     args = p.parse_args()
     bad = sorted(set(args.configs) - set(CONFIGS))
     if bad:
@@ -173,6 +202,10 @@ def main() -> None:
         folder = run_config(config, spec, args.out, args.workers)
         frames.append(collect(config, folder, args.cap))
     runs = pd.concat([f for f in frames if len(f)], ignore_index=True)
+    if args.reference_code == "auto" and "reference" in args.configs:
+        workdir = args.out / "reference-code"
+        estimated = reference_code_runs(runs, workdir, args.reference_sources)
+        runs = pd.concat([runs, estimated], ignore_index=True)
     summary = summarise(runs)
     header = (
         f"# gradvar {package_version()} at {source_commit()}, {machine()}, "
