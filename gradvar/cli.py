@@ -162,7 +162,9 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--ref-max-episodes", type=int, help="streaming reference: episode budget")
     p.add_argument(
-        "--ref-max-seconds", type=float, help="streaming reference: time budget (default 120)"
+        "--ref-max-seconds",
+        type=float,
+        help="streaming reference: time budget in seconds (default 1800)",
     )
     p.add_argument("--unit", choices=UNITS, help="minibatch unit")
     p.add_argument("--estimators", type=split_list, help=f"subset of {', '.join(ESTIMATORS)}")

@@ -99,6 +99,10 @@ class MeasureConfig:
             raise MeasureError(f"unknown unit {self.unit!r}; valid: {', '.join(UNITS)}")
         if self.form not in FORM_CHOICES:
             raise MeasureError(f"unknown form {self.form!r}; valid: {', '.join(FORM_CHOICES)}")
+        try:
+            self.fit.validate()
+        except ValueError as err:
+            raise MeasureError(str(err)) from None
         if not (isinstance(self.refits, int) and self.refits >= 1):
             raise MeasureError(f"refits must be an integer >= 1, got {self.refits!r}")
         if self.critics not in CRITIC_SOURCES:

@@ -376,11 +376,11 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     streams = measurement_streams(mc.seed, loaded)
     kinds = needed_critics(names + (mc.ref_estimator,))
     clock = _Stopwatch()
-    critics = (
-        fit_critic_sets(loaded, kinds, mc.fit, streams.fit)
-        if mc.critics == "fitted"
-        else _run_critics(loaded, kinds)
-    )
+    if mc.critics == "fitted":
+        critics = fit_critic_sets(loaded, kinds, mc.fit, streams.fit)
+        fit_record = critics.record.to_dict()
+    else:
+        critics, fit_record = _run_critics(loaded, kinds), None
     clock.lap("critics")
     ref = _reference(loaded, mc, critics, streams)
     clock.lap("reference")
@@ -420,6 +420,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
             by_form[f].pop((mc.ref_estimator, 1))
 
     meta = _meta(loaded, mc, ref, bank)
+    meta["critic_fit"] = fit_record
     parts = [_form_results(by_form[f], f, mc, ref, bank, inputs, meta) for f in mc.forms]
     if bank.oracle is not None:  # the critics' value errors do not depend on the form
         parts[0]["decomposition"] = pd.concat(

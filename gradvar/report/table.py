@@ -51,6 +51,13 @@ def print_table(results: dict[str, Any]) -> None:
                     )
                 )
         print("\nverdict: " + res["verdict"]["statement"])
+        fitted = meta.get("critic_fit")
+        if fitted and fitted["checks"]:
+            why = {
+                "flat": "every held-out TD loss had stopped falling",
+                "budget": "the update budget was reached",
+            }[fitted["stopped_by"]]
+            print(f"critics: {fitted['updates']} updates each ({why})")
         if meta.get("seconds"):
             spent = ", ".join(f"{k} {v:.0f} s" for k, v in meta["seconds"].items())
             print(f"time: {spent}")
