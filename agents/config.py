@@ -12,6 +12,7 @@ from dataclasses import dataclass, fields
 from importlib import resources
 from typing import Any, Literal, get_args
 
+from agents.device import DEVICES
 from envs.errors import GradvarError
 
 AgentName = Literal["sym-ac", "asym-ac", "state-ac", "asym-ac-ais", "sym-ac-ais"]
@@ -114,6 +115,9 @@ class TrainConfig:
     """Episodes per evaluation."""
     threads: int = 1
     """torch intra-op threads."""
+    device: str = "cpu"
+    """Where the networks and the A2C update run: cpu or cuda (the envs stay on CPU). Where a
+    run runs, not what it is: a resume may change it."""
     log_gradients: bool = False
     """Log HOPG and SHPG estimates of every update into gradients.parquet (needs a shadow
     critic)."""
@@ -136,6 +140,8 @@ class TrainConfig:
         """Raise :class:`ConfigError` naming the first bad field and its valid values."""
         if self.agent not in AGENTS:
             raise ConfigError(f"unknown agent {self.agent!r}; valid: {', '.join(AGENTS)}")
+        if self.device not in DEVICES:
+            raise ConfigError(f"unknown device {self.device!r}; valid: {', '.join(DEVICES)}")
         if self.q_estimator not in Q_ESTIMATORS:
             raise ConfigError(
                 f"unknown q_estimator {self.q_estimator!r}; valid: {', '.join(Q_ESTIMATORS)}"
