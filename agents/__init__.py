@@ -51,7 +51,8 @@ class LoadedAgent:
     def sample(
         self, num_episodes: int, seed: int, belief: bool = False, greedy: bool = False
     ) -> EpisodeBatch:
-        """``num_episodes`` i.i.d. episodes of the policy, all played at once."""
+        """``num_episodes`` i.i.d. episodes of the policy, all played at once (on the agent's
+        device, with the actions drawn on CPU)."""
         env = make_env(self.config, num_episodes, seed=seed, belief=belief)
         gen = torch.Generator().manual_seed(seed)
         return sample_episodes(
@@ -73,8 +74,8 @@ def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
     return found
 
 
-def load_file(path: str | Path) -> LoadedAgent:
-    """The agent stored in one checkpoint file."""
+def load_file(path: str | Path, device: torch.device | str = "cpu") -> LoadedAgent:
+    """The agent stored in one checkpoint file, on ``device``."""
     data = load_checkpoint(path)
     cfg = TrainConfig.from_dict(json.loads(data["config"]))
     agent = build_agent(cfg)
@@ -84,7 +85,7 @@ def load_file(path: str | Path) -> LoadedAgent:
         raise CheckpointError(
             f"{path}: weights do not match the config's networks: {str(err).splitlines()[0]}"
         ) from None
-    agent.eval()
+    agent.to(device).eval()
     for p in agent.parameters():
         p.requires_grad_(False)
     return LoadedAgent(agent, cfg, int(json.loads(data["counters"])["env_steps"]), Path(path))

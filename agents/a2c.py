@@ -231,7 +231,7 @@ def update(
         if cfg.advantage_after_critic_step:
             values = agent.values(batch, "critic")
         adv = advantages(batch, values, cfg)
-    disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
+    disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32, device=adv.device)
     loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
     metrics["actor_grad_norm"] = _step(learner.actor_opt, loss, cfg.max_grad_norm)
     metrics.update(

@@ -55,7 +55,7 @@ class AISPredictor(nn.Module):
         """
         T = rewards.shape[1]
         z_t = z[:, :T]
-        steps = torch.arange(T)[None, :]
+        steps = torch.arange(T, device=rewards.device)[None, :]
         mask = (steps < lengths[:, None]).float()
         where = mask.bool() if bool((lengths < T).any()) else None
         if phi_s is None or not self.asymmetric:

@@ -1,11 +1,13 @@
 """Atomic checkpoint files that load with ``torch.load(weights_only=True)``.
 
 A checkpoint holds tensors, numbers, strings and plain containers only (the config and the numpy
-RNG state travel as JSON strings), so loading never unpickles code.
+RNG state travel as JSON strings), so loading never unpickles code. Its tensors are CPU tensors
+whatever device the run used, so it loads on any machine.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -27,8 +29,24 @@ class CheckpointError(ValueError, GradvarError):
 
 def save(path: Path, payload: dict[str, Any]) -> None:
     """Save ``payload`` (tensors and plain data) with the format marker, atomically."""
-    data = {"format": FORMAT, "format_version": FORMAT_VERSION, **payload}
+    data = {"format": FORMAT, "format_version": FORMAT_VERSION, **_on_cpu(payload)}
     atomic_write(path, lambda tmp: torch.save(data, tmp))
+
+
+def _on_cpu(value: Any) -> Any:
+    """``value`` with every tensor in it moved to CPU (CPU tensors are kept as they are)."""
+    if isinstance(value, torch.Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        out = copy.copy(value)  # keeps the type and attributes (a state dict's _metadata)
+        for key, item in value.items():
+            out[key] = _on_cpu(item)
+        return out
+    if isinstance(value, list):
+        return [_on_cpu(item) for item in value]
+    if isinstance(value, tuple):
+        return tuple(_on_cpu(item) for item in value)
+    return value
 
 
 def load(path: Path | str) -> dict[str, Any]:

@@ -300,4 +300,5 @@ class HistoryEncoder(nn.Module):
         return self.gru.step(self.inputs(prev_actions, obs, prev_rewards), h)
 
     def initial(self, batch: int) -> torch.Tensor:
-        return torch.zeros(batch, self.hidden_size)
+        """The zero initial state (batch, hidden), on the encoder's device."""
+        return self.gru.rnn.weight_hh_l0.new_zeros(batch, self.hidden_size)

@@ -21,7 +21,7 @@ def next_values(
     """(B, T+1) values V(x_0..x_T) -> (B, T) values of the next step, 0 where nothing follows."""
     nxt = values[:, 1:]
     T = nxt.shape[1]
-    t = torch.arange(T)[None, :]
+    t = torch.arange(T, device=values.device)[None, :]
     last = t == (lengths[:, None] - 1)
     zero_last = terminated if bootstrap_truncation else torch.ones_like(terminated)
     keep = (t < lengths[:, None]) & ~(last & zero_last[:, None])
@@ -40,22 +40,23 @@ def lambda_returns(
     the (T, T) matrix of discounts (in float64), not a Python loop over T.
     """
     B, T = rewards.shape
-    t = torch.arange(T)
+    t = torch.arange(T, device=rewards.device)
     last = t[None, :] == (lengths[:, None] - 1)
     real = t[None, :] < lengths[:, None]
     # in the rewards' dtype: a float32 factor would round gamma for float64 inputs
     keep = torch.where(last, 1.0, 1.0 - lam).to(rewards.dtype)
     c = torch.where(real, rewards + (gamma * keep) * next_vals, torch.zeros_like(rewards))
-    return (c.double() @ _discounts(T, gamma * lam)).to(rewards.dtype)
+    return (c.double() @ _discounts(T, gamma * lam, rewards.device)).to(rewards.dtype)
 
 
 @functools.lru_cache(maxsize=32)
-def _discounts(T: int, factor: float) -> torch.Tensor:
-    """(T, T) float64 with [t', t] = factor^(t' - t) for t' >= t, else 0 (read-only: cached).
+def _discounts(T: int, factor: float, device: torch.device) -> torch.Tensor:
+    """(T, T) float64 on ``device`` with [t', t] = factor^(t' - t) for t' >= t, else 0
+    (read-only: cached).
 
     Cached because every update asks for the same one twice (critic targets, advantages).
     """
-    t = torch.arange(T)
+    t = torch.arange(T, device=device)
     lag = (t[:, None] - t[None, :]).double()
     return torch.where(lag >= 0, factor ** lag.clamp(min=0), 0.0)
 
@@ -65,7 +66,7 @@ def n_step_returns(
 ) -> torch.Tensor:
     """sum_{k<m} gamma^k r_{t+k} + gamma^m V_{t+m}, m = min(n, T - t)."""
     B, T = rewards.shape
-    t = torch.arange(T)[None, :]
+    t = torch.arange(T, device=rewards.device)[None, :]
     remaining = (lengths[:, None] - t).clamp(min=0)
     m = remaining.clamp(max=n)
     out = torch.zeros_like(rewards)

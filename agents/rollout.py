@@ -51,7 +51,7 @@ class EpisodeBatch:
     @property
     def mask(self) -> torch.Tensor:
         """(B, T) float: 1 on real steps."""
-        t = torch.arange(self.horizon)
+        t = torch.arange(self.horizon, device=self.lengths.device)
         return (t[None, :] < self.lengths[:, None]).float()
 
     @property
@@ -63,19 +63,22 @@ class EpisodeBatch:
     def positions(self) -> torch.Tensor:
         """(B, T+1) bool: the positions 0..T_b of every episode (its steps and its last
         observation), the ones at which values are read."""
-        t = torch.arange(self.horizon + 1)
+        t = torch.arange(self.horizon + 1, device=self.lengths.device)
         return t[None, :] <= self.lengths[:, None]
 
     @property
     def prev_actions(self) -> torch.Tensor:
         """(B, T+1): a_{t-1}, with ``num_actions`` ("nothing yet") at t = 0."""
-        first = torch.full((self.batch_size, 1), self.num_actions, dtype=torch.long)
+        first = torch.full(
+            (self.batch_size, 1), self.num_actions, dtype=torch.long, device=self.actions.device
+        )
         return torch.cat([first, self.actions], dim=1)
 
     @property
     def prev_rewards(self) -> torch.Tensor:
         """(B, T+1): r_{t-1}, 0 at t = 0."""
-        return torch.cat([torch.zeros(self.batch_size, 1), self.rewards], dim=1)
+        first = torch.zeros(self.batch_size, 1, device=self.rewards.device)
+        return torch.cat([first, self.rewards], dim=1)
 
     @property
     def num_steps(self) -> int:
@@ -83,7 +86,7 @@ class EpisodeBatch:
 
     def returns(self, gamma: float = 1.0) -> torch.Tensor:
         """(B,) discounted return of each episode (undiscounted by default)."""
-        disc = gamma ** torch.arange(self.horizon, dtype=torch.float64)
+        disc = gamma ** torch.arange(self.horizon, dtype=torch.float64, device=self.rewards.device)
         return (self.rewards.double() * self.mask.double() * disc).sum(1)
 
     def select(self, idx: torch.Tensor | np.ndarray | slice) -> EpisodeBatch:
@@ -133,16 +136,20 @@ class EpisodeBatch:
         )
 
 
-def as_tensor(x: np.ndarray, copy: bool = True) -> torch.Tensor:
-    """Env arrays as the policy reads them: ints int64, bools as they are, floats float32.
+def as_tensor(x: np.ndarray, copy: bool = True, device: torch.device | str = "cpu") -> torch.Tensor:
+    """Env arrays as the policy reads them, on ``device``: ints int64, bools as they are,
+    floats float32.
 
-    A copy unless ``copy=False``, which shares ``x``'s memory where it has the dtype already.
+    A copy unless ``copy=False``, which on CPU shares ``x``'s memory where it has the dtype
+    already.
     """
     if x.dtype.kind in "iu":
-        return torch.from_numpy(x.astype(np.int64, copy=copy))
-    if x.dtype == np.bool_:
-        return torch.from_numpy(x.copy() if copy else x)
-    return torch.from_numpy(x.astype(np.float32, copy=copy))
+        tensor = torch.from_numpy(x.astype(np.int64, copy=copy))
+    elif x.dtype == np.bool_:
+        tensor = torch.from_numpy(x.copy() if copy else x)
+    else:
+        tensor = torch.from_numpy(x.astype(np.float32, copy=copy))
+    return tensor.to(device)
 
 
 @torch.no_grad()
@@ -156,9 +163,12 @@ def sample_episodes(
     """Play the first episode of every copy of ``env`` (after a reset) with the policy.
 
     All copies step together; a copy that has finished keeps stepping (auto-reset) but its data
-    is ignored, which costs less than reshaping the batch every step.
+    is ignored, which costs less than reshaping the batch every step. The batch lives on the
+    device of ``initial_hidden`` (the policy's); the sampling noise is drawn on the device of
+    ``generator``.
     """
     n = env.num_envs
+    device = initial_hidden.device
     num_actions = int(env.single_action_space.n)
     obs, info = env.reset()
     track_belief = "belief" in info
@@ -169,18 +179,22 @@ def sample_episodes(
     truncated = np.zeros(n, dtype=bool)
     running = np.ones(n, dtype=bool)
     h = initial_hidden
-    prev_a = torch.full((n,), num_actions, dtype=torch.long)
-    prev_r = torch.zeros(n)
+    prev_a = torch.full((n,), num_actions, dtype=torch.long, device=device)
+    prev_r = torch.zeros(n, device=device)
     while running.any():
-        logits, h = policy_step(prev_a, as_tensor(obs), prev_r, h)
+        logits, h = policy_step(prev_a, as_tensor(obs, device=device), prev_r, h)
         if greedy:
             actions = logits.argmax(-1)
         else:
             # Gumbel-max: argmax(logits + G), G = -log E, E ~ Exp(1), is a draw from
-            # softmax(logits) in three small ops; multinomial over softmax cost twice as much
-            noise = torch.empty_like(logits).exponential_(generator=generator).log_()
+            # softmax(logits) in three small ops; multinomial over softmax cost twice as much.
+            # The noise is drawn where the generator is (CPU in training), so the random
+            # stream, and so a resume from a checkpoint, is the same whatever the policy's device
+            noise = torch.empty_like(logits, device=generator.device)
+            noise = noise.exponential_(generator=generator).log_().to(device)
             actions = (logits - noise).argmax(-1)
-        obs, rewards, term, trunc, info = env.step(actions.numpy())
+        actions_np = actions.cpu().numpy()
+        obs, rewards, term, trunc, info = env.step(actions_np)
         done = term | trunc
         # the copies ending now report their last observation and state in the final_* entries
         next_obs, next_state = obs, info["state"]
@@ -190,7 +204,7 @@ def sample_episodes(
             next_state = np.where(_expand(done, next_state), info["final_state"], next_state)
             if track_belief:
                 next_belief = np.where(done[:, None], info["final_belief"], next_belief)
-        act_buf.append(actions.numpy())
+        act_buf.append(actions_np)
         rew_buf.append(rewards)
         obs_buf.append(next_obs)
         state_buf.append(next_state)
@@ -201,7 +215,7 @@ def sample_episodes(
         terminated |= ending & term
         truncated |= ending & trunc & ~term
         running &= ~done
-        prev_a, prev_r = actions, torch.from_numpy(rewards.astype(np.float32))
+        prev_a, prev_r = actions, torch.from_numpy(rewards.astype(np.float32)).to(device)
     T = len(act_buf)
     valid_next = np.arange(T + 1)[None, :] <= lengths[:, None]
     valid = np.arange(T)[None, :] < lengths[:, None]
@@ -210,16 +224,16 @@ def sample_episodes(
         # one copy of the buffers (Cleaner's states are 43 MB for 32 episodes), zeroed in place
         arr = np.stack(buf, axis=1)
         arr[~keep] = 0
-        return as_tensor(arr, copy=False)
+        return as_tensor(arr, copy=False, device=device)
 
     return EpisodeBatch(
         obs=stack(obs_buf, valid_next),
         states=stack(state_buf, valid_next),
         actions=stack(act_buf, valid),
         rewards=stack(rew_buf, valid),
-        lengths=torch.from_numpy(lengths),
-        terminated=torch.from_numpy(terminated),
-        truncated=torch.from_numpy(truncated),
+        lengths=torch.from_numpy(lengths).to(device),
+        terminated=torch.from_numpy(terminated).to(device),
+        truncated=torch.from_numpy(truncated).to(device),
         num_actions=num_actions,
         beliefs=stack(belief_buf, valid_next) if track_belief else None,
     )

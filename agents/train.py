@@ -6,9 +6,10 @@ every ``agents.rowlog.WRITE_SECONDS``, the newer rows travel in ``latest.pt``), 
 (``latest.pt`` and the kept milestones ``step_<env steps>.pt``) and ``DONE`` once finished.
 Checkpoints and metrics are written atomically, so a killed run resumes from the last checkpoint
 and reproduces exactly what an uninterrupted run with the same seed would have done.
-Resuming with a larger ``steps`` (the only field that may change) continues a run, a finished one
-too, to the new budget, as if it had been started with it; milestones of the new budget that the
-run has already passed get no checkpoint.
+Resuming with a larger ``steps`` continues a run, a finished one too, to the new budget, as if it
+had been started with it; milestones of the new budget that the run has already passed get no
+checkpoint. Besides ``steps`` only ``device`` may change on a resume (checkpoints hold CPU tensors
+and CPU random states, whatever the device).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from agents import checkpoint as ckpt
 from agents.a2c import Learner, update
 from agents.agent import Agent
 from agents.config import TrainConfig
+from agents.device import resolve_device
 from agents.io import atomic_write_text, package_version, source_commit
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
@@ -185,9 +187,14 @@ def _stored_config(out: Path) -> dict[str, Any]:
 
 def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: int) -> None:
     """A resumed run must have the stored config; only ``steps`` may change, upwards of the
-    env steps already taken (continuing to a larger budget, a finished run too)."""
+    env steps already taken (continuing to a larger budget, a finished run too), and the
+    device."""
     wanted = json.loads(json.dumps(cfg.to_dict()))
-    diff = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
+    # the device is where a run runs, not what it computes (and runs from before the field
+    # do not store it)
+    diff = {
+        k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v and k != "device"
+    }
     if set(diff) - {"steps"}:
         raise RunExistsError(
             f"--resume with a different config than the run's in {out} "
@@ -212,6 +219,7 @@ def train(
 ) -> Path:
     """Train ``cfg`` into ``out_dir``; returns the run directory."""
     cfg.validate()
+    device = resolve_device(cfg.device)  # before anything is written
     out = Path(out_dir)
     _check_out_dir(out, resume, force)
     if cfg.log_gradients and not hooks:
@@ -245,6 +253,8 @@ def train(
     agent = build_agent(cfg)
     if not cfg.seed_before_init:  # the reference quirk: init first, seed afterwards
         torch.manual_seed(cfg.seed)
+    # initialised on CPU and then moved, so a seed gives the same initial weights on any device
+    agent.to(device)
     learner = Learner.build(agent, cfg)
     env = make_env(cfg, cfg.episodes_per_update, seed=env_seed)
     gen = torch.Generator().manual_seed(act_seed)
