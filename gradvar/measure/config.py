@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.config import QEstimator
+from agents.device import DEVICES
 from envs.errors import GradvarError
 from gradvar.choices import (
     CRITIC_SOURCES,
@@ -80,8 +81,13 @@ class MeasureConfig:
     """Level of every confidence interval."""
     seed: int = 0
     """Seeds every bank, rollout, fit and bootstrap."""
+    device: str = "cpu"
+    """Where the agent, the critic fits, the oracle's policy steps and the gradient engine run:
+    cpu or cuda (the envs, the random draws and the statistics stay on CPU)."""
 
     def validate(self) -> MeasureConfig:
+        if self.device not in DEVICES:
+            raise MeasureError(f"unknown device {self.device!r}; valid: {', '.join(DEVICES)}")
         known = ESTIMATORS
         bad = [e for e in self.estimators if e not in known]
         if bad:

@@ -17,6 +17,7 @@ import torch
 from agents import LoadedAgent, sample_episodes
 from agents.a2c import critic_loss, q_hat
 from agents.critics import Critic, build_critic
+from agents.device import module_device
 from agents.train import make_env
 from gradvar.measure.estimators import fit_of, with_fit
 
@@ -72,7 +73,9 @@ def _fit(
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     names = [(with_fit(k, f), k, f) for f, k in wanted]
-    critics = {name: build_critic(k, cfg, *probe) for name, k, _ in names}
+    # initialised on CPU, then moved to the policy's device: the same critics on any device
+    device = module_device(loaded.agent)
+    critics = {name: build_critic(k, cfg, *probe).to(device) for name, k, _ in names}
     targets = {k: copy.deepcopy(c).requires_grad_(False) for k, c in critics.items()}
     opts = {
         k: torch.optim.Adam(c.parameters(), lr=fit.lr, eps=cfg.critic_eps, fused=True)

@@ -159,7 +159,7 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
         raise ValueError(f"unknown weight form {form!r}; valid: {', '.join(FORMS)}")
     b = inputs.batch
     if name in ("mc", "mc-baseline"):
-        zeros = torch.zeros(b.batch_size, b.horizon, dtype=torch.float64)
+        zeros = torch.zeros(b.batch_size, b.horizon, dtype=torch.float64, device=b.rewards.device)
         ret = q_estimates(b.rewards.double(), zeros, b.lengths, inputs.gamma, "mc")
         if name == "mc":
             return ret
@@ -199,6 +199,6 @@ def psi(name: str, inputs: WeightInputs, form: str = "q") -> torch.Tensor:
 def weights(names: tuple[str, ...], inputs: WeightInputs, form: str = "q") -> torch.Tensor:
     """(E, B, T) float32 weights gamma^t psi_t, zero past each episode's end."""
     b = inputs.batch
-    disc = inputs.gamma ** torch.arange(b.horizon, dtype=torch.float64)
+    disc = inputs.gamma ** torch.arange(b.horizon, dtype=torch.float64, device=b.rewards.device)
     mask = b.mask.double()
     return torch.stack([psi(n, inputs, form) * disc * mask for n in names]).float()

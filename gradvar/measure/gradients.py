@@ -212,10 +212,12 @@ def default_chunk(
 
 
 class _Workspace:
-    """Named scratch buffers kept across chunks (fresh memory costs page faults every chunk)."""
+    """Named scratch buffers on one device, kept across chunks (fresh memory costs page faults
+    every chunk)."""
 
-    def __init__(self) -> None:
+    def __init__(self, device: torch.device) -> None:
         self._buffers: dict[str, torch.Tensor] = {}
+        self._device = device
 
     def get(
         self, name: str, shape: tuple[int, ...], dtype: torch.dtype, zero: bool = False
@@ -223,7 +225,7 @@ class _Workspace:
         size = math.prod(shape)
         buf = self._buffers.get(name)
         if buf is None or buf.numel() < size or buf.dtype != dtype:
-            buf = torch.empty(size, dtype=dtype)
+            buf = torch.empty(size, dtype=dtype, device=self._device)
             self._buffers[name] = buf
         view = buf[:size].view(shape)
         return view.zero_() if zero else view
@@ -298,7 +300,7 @@ class _FusedActor:
             ):
                 raise NotImplementedError(f"fused engine: unsupported policy layer {m}")
         self.dtype = self.w_hh.dtype
-        self.workspace = _Workspace()
+        self.workspace = _Workspace(self.w_hh.device)
         self.reuse_output = reuse_output
 
     def _view(self, out: torch.Tensor, name: str, shape: tuple[int, ...]) -> torch.Tensor:
@@ -350,7 +352,7 @@ class _FusedActor:
         sorted_len = lengths[order]
         Ls = sorted_len.tolist()
         rows = order.tolist()
-        steps = torch.arange(T)
+        steps = torch.arange(T, device=lengths.device)
         active = (sorted_len[:, None] > steps[None, :]).sum(0).tolist()  # episodes alive at t
         valid = steps[None, :] < sorted_len[:, None]  # (b, T), sorted order
         starts = [0] * b
@@ -681,7 +683,7 @@ def naive_per_episode_gradients(
     dtype = next(agent.policy.parameters()).dtype
     w = _masked_weights(batch, weights, dtype)
     E, B, _ = w.shape
-    out = torch.empty(E, B, num_params(agent), dtype=dtype)
+    out = torch.empty(E, B, num_params(agent), dtype=dtype, device=w.device)
     with actor_requires_grad(agent):
         params = unique_actor_parameters(agent)
         for i in range(B):

@@ -53,6 +53,7 @@ import numpy as np
 import torch
 
 from agents import LoadedAgent
+from agents.device import module_device
 from agents.rollout import EpisodeBatch, as_tensor
 from agents.train import make_env
 
@@ -105,7 +106,8 @@ class OracleNoise:
 
 @dataclass
 class OracleValues:
-    """Oracle values of a frozen policy on a bank: (B, T) float64, zero at padded steps.
+    """Oracle values of a frozen policy on a bank: (B, T) float64 on the bank's device, zero at
+    padded steps (the ``points`` are on CPU).
 
     - ``q_state``  Qtilde(s_t, h_t, a_t) at the bank's true state;
     - ``q_hist``   Q(h_t, a_t) = sum_s b_t(s) Qtilde(s, h_t, a_t);
@@ -192,6 +194,7 @@ def rollout_returns(
     if num_jobs == 0:
         return np.zeros(0), np.zeros(0, dtype=np.int64)
     agent = loaded.agent
+    device = module_device(agent)
     n = int(min(chunk, num_jobs))
     env = make_env(loaded.config, n, seed=seed, belief=False)
     obs_np, _ = env.reset(seed=seed)
@@ -205,14 +208,16 @@ def rollout_returns(
     ret = np.zeros(n)
     disc = np.ones(n)
     h = agent.initial_hidden(n)
-    prev_a = torch.zeros(n, dtype=torch.long)
-    prev_r = torch.zeros(n)
-    obs = as_tensor(obs_np)
+    prev_a = torch.zeros(n, dtype=torch.long, device=device)
+    prev_r = torch.zeros(n, device=device)
+    obs = as_tensor(obs_np, device=device)
     next_job = 0
     actions = np.zeros(n, dtype=np.int64)
 
     def sample(logits: torch.Tensor) -> np.ndarray:
-        return torch.multinomial(torch.softmax(logits, -1), 1, generator=gen)[:, 0].numpy()
+        # on CPU, where the generator is: the same random stream whatever the policy's device
+        probs = torch.softmax(logits, -1).cpu()
+        return torch.multinomial(probs, 1, generator=gen)[:, 0].numpy()
 
     while True:
         free = np.flatnonzero(slot_job < 0)
@@ -258,9 +263,9 @@ def rollout_returns(
         lengths[slot_job[ended]] = steps[ended]
         slot_job[ended] = -1
         first[:] = False
-        prev_a = torch.from_numpy(actions.copy())
-        prev_r = torch.from_numpy(rewards.astype(np.float32))
-        obs = as_tensor(obs_np)
+        prev_a = torch.from_numpy(actions.copy()).to(device)
+        prev_r = torch.from_numpy(rewards.astype(np.float32)).to(device)
+        obs = as_tensor(obs_np, device=device)
     return out, lengths
 
 
@@ -268,10 +273,10 @@ def _starting_points(env, batch: EpisodeBatch) -> dict[str, np.ndarray]:
     """Every (episode, step < T_i, candidate state) of the bank, ordered by step, then episode."""
     if batch.beliefs is None:
         raise ValueError("oracle_values needs a bank sampled with belief=True")
-    states = batch.states.numpy()
-    beliefs = batch.beliefs.double().numpy()
+    states = batch.states.cpu().numpy()
+    beliefs = batch.beliefs.double().cpu().numpy()
     steps = np.arange(batch.horizon)
-    valid = steps[None, :] < batch.lengths.numpy()[:, None]
+    valid = steps[None, :] < batch.lengths.cpu().numpy()[:, None]
     ep, st = np.nonzero(valid)
     order = np.lexsort((ep, st))
     ep, st = ep[order], st[order]
@@ -349,7 +354,7 @@ def oracle_values(
     P = pts["episode"].shape[0]
     features = loaded.agent.features(batch)  # (B, T+1, H): memory of h_t after reading o_t
     memories = features[torch.from_numpy(pts["episode"]), torch.from_numpy(pts["step"])]
-    taken = batch.actions.numpy()[pts["episode"], pts["step"]].astype(np.int64)
+    taken = batch.actions.cpu().numpy()[pts["episode"], pts["step"]].astype(np.int64)
 
     # Job j: point j // (2R), kind (j // R) % 2 (0 = Q: forced a_t, 1 = V: sampled), copy j % R.
     def job_info(jobs: np.ndarray):
@@ -390,8 +395,8 @@ def oracle_values(
 
     noise, a_noise = noise_of(q_se**2), noise_of(q_se**2 + v_se**2)
 
-    def table(x: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(x.reshape(B, T))
+    def table(x: np.ndarray) -> torch.Tensor:  # on the bank's device, as the weights need it
+        return torch.from_numpy(x.reshape(B, T)).to(batch.lengths.device)
 
     split = None
     if R >= 2:

@@ -139,7 +139,8 @@ def stream_reference(
         for g in range(budget.groups):
             (child,) = seeds.spawn(1)
             chunk = loaded.sample(size, seed=int(child.generate_state(1)[0]), belief=belief)
-            total = summed_gradient(agent, chunk, weigh(chunk))[0].double()
+            # the sums, like all the statistics, are kept on CPU in float64
+            total = summed_gradient(agent, chunk, weigh(chunk))[0].double().cpu()
             sums = (
                 torch.zeros(budget.groups, total.shape[0], dtype=torch.float64)
                 if sums is None

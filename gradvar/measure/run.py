@@ -33,6 +33,7 @@ import torch
 import agents
 from agents import LoadedAgent
 from agents.critics import Critic
+from agents.device import resolve_device
 from agents.io import atomic_write_parquet, atomic_write_text, package_version, source_commit
 from agents.rollout import EpisodeBatch
 from gradvar.choices import CHECKPOINT_WORDS, split_list
@@ -124,7 +125,7 @@ def transition_bank(
     rng = np.random.default_rng(np.random.SeedSequence([seed, _KEEP_STREAM]))
     for attempt in range(20):
         pool = loaded.sample(pool_size, seed=seed + attempt, belief=belief)
-        lengths = pool.lengths.numpy()
+        lengths = pool.lengths.cpu().numpy()
         kept = np.flatnonzero(rng.random(len(lengths)) * lengths.max() < lengths)
         if len(kept) >= n:
             kept = kept[:n]
@@ -142,14 +143,15 @@ def _transition_stream(
         ep = torch.arange(start, min(start + block, len(steps)))
         t = torch.from_numpy(steps[start : start + block])
         sub = bank.select(ep)
-        one_hot = torch.zeros(w.shape[0], len(ep), sub.horizon)
+        one_hot = torch.zeros(w.shape[0], len(ep), sub.horizon, device=w.device)
         one_hot[:, torch.arange(len(ep)), t] = w[:, ep, t]
         yield from per_episode_gradients(agent, sub, one_hot)
 
 
 def _strip_states(batch: EpisodeBatch) -> EpisodeBatch:
     """The bank without states and beliefs (the score function needs neither)."""
-    return replace(batch, states=torch.zeros(batch.states.shape[:2]), beliefs=None)
+    states = torch.zeros(batch.states.shape[:2], device=batch.states.device)
+    return replace(batch, states=states, beliefs=None)
 
 
 class Streams(NamedTuple):
@@ -302,13 +304,14 @@ def _reference(
     )
     ref_w = weights((mc.ref_estimator,), ref_inputs, form)
     ref = mean_gradient(loaded.agent, _strip_states(ref_bank), ref_w)
-    g_ref = ref.mean[0].double()
-    halves = torch.stack([ref.half1[0], ref.half2[0]]).double()
+    # the reference, like all the statistics, is kept on CPU in float64
+    g_ref = ref.mean[0].double().cpu()
+    halves = torch.stack([ref.half1[0], ref.half2[0]]).double().cpu()
     if mc.unit == "transitions":
         # the per-transition mean; the halves' sums over their own steps likewise
         g_ref = g_ref * ref_n / ref_bank.num_steps
         n1 = ref_n // 2
-        steps = ref_bank.lengths.double()
+        steps = ref_bank.lengths.double().cpu()
         halves = halves * torch.tensor([n1, ref_n - n1]).double()[:, None]
         halves = halves / torch.stack([steps[:n1].sum(), steps[n1:].sum()])[:, None]
     d = (ref.half1[0] - ref.half2[0]).double()
@@ -363,7 +366,8 @@ def _ref_noise(mc: MeasureConfig, ref: Reference, sink: StreamingEstimates | Non
 
 def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
     """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict,
-    for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all)."""
+    for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all), computed
+    on the device of ``loaded``'s agent (:func:`measure` puts it on ``mc.device``)."""
     mc.validate()
     keep_large_blocks_mapped()  # or the streamed chunks fragment the heap by gigabytes
     cfg = loaded.config
@@ -677,7 +681,7 @@ def _value_error_rows(
         sq = torch.where(mask, sq, 0.0)
         # the steps of an episode are correlated: the episodes (their sums of squared errors
         # and their lengths) are what is resampled
-        per_episode = np.stack([sq.sum(1).numpy(), mask.sum(1).numpy()])
+        per_episode = np.stack([sq.sum(1).cpu().numpy(), mask.sum(1).cpu().numpy()])
         ci = bootstrap_ci(
             per_episode.astype(np.float64),
             ratio_of_means,
@@ -750,11 +754,13 @@ def measure(
     force: bool = False,
     extra_config: dict | None = None,
 ) -> dict[str, Any]:
-    """Measure every checkpoint in ``paths`` and write the results into ``out``."""
+    """Measure every checkpoint in ``paths`` on ``mc.device`` and write the results into
+    ``out``."""
     mc.validate()
+    device = resolve_device(mc.device)
     out = Path(out)
     check_out(out, force)
-    loaded = [agents.load_file(p) for p in paths]
+    loaded = [agents.load_file(p, device) for p in paths]
     results = [measure_checkpoint(run, mc) for run in loaded]
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(

@@ -129,7 +129,9 @@ def update_gradients(
     agent's (same Q estimator, float32, values of the online critics). One forward pass of the
     actor, one backward per estimate through ``torch.autograd.grad``: no ``.grad`` is touched.
     """
-    disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32)
+    disc = cfg.gamma ** torch.arange(
+        batch.horizon, dtype=torch.float32, device=batch.rewards.device
+    )
     w = {}
     with torch.no_grad():
         for name, kind in _KINDS.items():
