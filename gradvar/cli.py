@@ -14,6 +14,7 @@ from pathlib import Path
 import agents
 import envs
 from agents.config import AGENTS, Q_ESTIMATORS, ConfigError, parse_override, resolve
+from agents.device import DEVICES, resolve_device
 from envs.errors import GradvarError
 from gradvar.choices import (
     CHECKPOINT_WORDS,
@@ -62,6 +63,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
     p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument(
+        "--device", choices=DEVICES, help="where the networks and updates run (default cpu)"
+    )
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tb")
     p.add_argument(
         "--log-gradients",
@@ -80,7 +84,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     overrides = dict(parse_override(s) for s in args.set)
-    for key, value in (("steps", args.steps), ("seed", args.seed), ("threads", args.threads)):
+    for key, value in (
+        ("steps", args.steps),
+        ("seed", args.seed),
+        ("threads", args.threads),
+        ("device", args.device),
+    ):
         if value is not None:
             overrides[key] = value
     if args.shadow_critic:
@@ -192,6 +201,12 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
         default=min(os.cpu_count() or 1, 4),
         help="torch threads (default: the machine's cores, at most 4; recorded in config.json)",
     )
+    p.add_argument(
+        "--device",
+        choices=DEVICES,
+        help="where the agent, critic fits, oracle rollouts and gradients run, and the "
+        "default training run (default cpu)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite finished results in --out")
 
 
@@ -238,6 +253,7 @@ def _measure(args: argparse.Namespace) -> int:
             ("noise_correction", args.noise_correction),
             ("refits", args.refits),
             ("seed", args.seed),
+            ("device", args.device),
         )
         if v is not None
     }
@@ -251,13 +267,19 @@ def _measure(args: argparse.Namespace) -> int:
     if args.fit_updates is not None:
         mc = replace(mc, fit=replace(mc.fit, updates=args.fit_updates))
     mc.validate()
+    resolve_device(mc.device)  # before any training or measuring
     # the thread count can change float rounding, so it is part of what a result depends on
     extra = {"threads": args.threads}
     if args.checkpoint is None and args.run is None:
         cfg = resolve(
             env,
             "asym-ac",
-            {"steps": args.train_steps or train_steps, "seed": args.seed, "shadow_critic": True},
+            {
+                "steps": args.train_steps or train_steps,
+                "seed": args.seed,
+                "shadow_critic": True,
+                "device": mc.device,
+            },
         )
         run_dir = out / "train"
         print(f"training asym-ac on {env} for {cfg.steps} env steps into {run_dir} ...")
@@ -393,6 +415,12 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="slurm: wait until every job has ended (local and ray always wait)",
     )
+    where.add_argument(
+        "--device",
+        choices=DEVICES,
+        help="where every job trains and measures (ray, slurm: one GPU per job with cuda; "
+        "default: the jobs' configs, cpu)",
+    )
     r.add_argument(
         "--force", action="store_true", help="use --out although its manifest holds another spec"
     )
@@ -485,10 +513,13 @@ def _sweep_run(args: argparse.Namespace) -> int:
         "mem_gb": args.mem_gb,
         "cluster": args.submitit_cluster,
         "wait": args.wait,
+        "device": args.device,
     }
     options = ExecutorOptions.from_dict(
         {**executor, **{k: v for k, v in where.items() if v is not None}}
     )
+    if options.kind == "local" and options.device is not None:
+        resolve_device(options.device)  # the jobs run here: fail once, not once per job
     jobs = sweep.prepare(spec, out, force=args.force)
     print(f"sweep of {len(jobs)} job(s) in {out} ({options.kind} executor)", flush=True)
     bar = tqdm(total=len(jobs), unit="job", desc="sweep", disable=not sys.stderr.isatty())

@@ -41,6 +41,7 @@ from gradvar.sweep import env_label, load_dataset
 _NOT_VARIANT = {
     "seed",
     "threads",
+    "device",
     "tensorboard",
     "package_version",
     "source_commit",

@@ -11,6 +11,7 @@ import socket
 import time
 import traceback
 from collections.abc import Iterator
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -187,8 +188,13 @@ def _outcome(job: Job, outcome: str, start: float, error: str | None = None) -> 
     }
 
 
-def run_job(sweep_dir: str | os.PathLike, job: dict[str, Any] | Job) -> dict[str, Any]:
+def run_job(
+    sweep_dir: str | os.PathLike, job: dict[str, Any] | Job, device: str | None = None
+) -> dict[str, Any]:
     """Run one job to completion in this process: train (resuming), measure, write its rows.
+
+    ``device`` (cpu or cuda) replaces the device of the job's training and measurement configs;
+    None keeps theirs. It is where the job runs, not what it is, so the job keeps its id.
 
     The entry point of every executor. It never raises for a failing job: the error goes to the
     job's error.txt and the returned outcome (``{"id", "outcome", "error", "seconds"}`` with
@@ -209,7 +215,7 @@ def run_job(sweep_dir: str | os.PathLike, job: dict[str, Any] | Job) -> dict[str
         (jdir / "error.txt").unlink(missing_ok=True)
         _log_attempt(jdir, "start")
         try:
-            _train_and_measure(Path(sweep_dir), job, jdir)
+            _train_and_measure(Path(sweep_dir), job, jdir, device)
         except Exception as err:  # any failure of this job is its own: report it, go on
             text = error_text(err)
             atomic_write_text(jdir / "error.txt", text)
@@ -220,17 +226,21 @@ def run_job(sweep_dir: str | os.PathLike, job: dict[str, Any] | Job) -> dict[str
     return _outcome(job, "done", start)
 
 
-def _train_and_measure(out: Path, job: Job, jdir: Path) -> None:
+def _train_and_measure(out: Path, job: Job, jdir: Path, device: str | None) -> None:
     import agents
     from gradvar.measure import checkpoint_paths, measure
     from gradvar.measure.training_log import training_hooks
 
     cfg = TrainConfig.from_dict(job.config)
+    if device is not None:
+        cfg = cfg.replace(device=device)
     run = agents.train(cfg, jdir / "run", resume=True, progress=False, hooks=training_hooks(cfg))
     measured = {}
     if job.measure is not None:
         spec = MeasureSpec.from_dict(job.measure)
         mc = spec.config(job.env, job.measure_seed)
+        if device is not None:
+            mc = replace(mc, device=device)
         for token in spec.checkpoints:
             mdir = jdir / "measure" / token
             # verdict.json is written last: present means this checkpoint's results are whole

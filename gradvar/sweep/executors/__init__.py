@@ -35,7 +35,7 @@ def execute(
     """Run ``jobs`` with the executor ``options.kind``; returns their outcomes."""
     options.validate()
     if options.kind == "local":
-        return run_local(sweep_dir, jobs, options.workers or cores(), report)
+        return run_local(sweep_dir, jobs, options.workers or cores(), report, options.device)
     if options.kind == "ray":
         return run_ray(sweep_dir, jobs, options, report)
     return run_slurm(sweep_dir, jobs, options, report)

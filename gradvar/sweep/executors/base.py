@@ -10,6 +10,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from agents.device import DEVICES
 from gradvar.sweep.jobs import error_text, record_failure
 from gradvar.sweep.spec import Job, SweepError
 
@@ -54,6 +55,10 @@ class ExecutorOptions:
     """slurm: submitit's cluster; ``local`` runs the array as local processes (for testing)."""
     wait: bool = False
     """slurm: wait for the array to finish (local and ray always wait)."""
+    device: str | None = None
+    """cpu or cuda: where every job trains and measures (ray and slurm then ask one GPU per
+    job); None: each job's own config (cpu by default). Not part of a job's id, so a sweep can
+    be continued on another device."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ExecutorOptions:
@@ -70,6 +75,8 @@ class ExecutorOptions:
             raise SweepError(
                 f"unknown submitit cluster {self.cluster!r}; valid: {', '.join(SUBMITIT_CLUSTERS)}"
             )
+        if self.device is not None and self.device not in DEVICES:
+            raise SweepError(f"unknown device {self.device!r}; valid: {', '.join(DEVICES)}")
         for name in ("workers", "array_parallelism", "cpus_per_task", "time"):
             value = getattr(self, name)
             if value is not None and int(value) < 1:

@@ -39,10 +39,10 @@ def _init_pool_worker(parent: int) -> None:
 
 
 def run_local(
-    sweep_dir: Path, jobs: list[Job], workers: int, report: Report
+    sweep_dir: Path, jobs: list[Job], workers: int, report: Report, device: str | None = None
 ) -> list[dict[str, Any]]:
     """A pool of ``workers`` processes on this machine, started with spawn (torch and fork do
-    not mix), each with one torch thread."""
+    not mix), each with one torch thread; ``device`` as :func:`gradvar.sweep.run_job`'s."""
     outcomes = []
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(
@@ -52,7 +52,7 @@ def run_local(
         initargs=(os.getpid(),),
     )
     try:
-        futures = {pool.submit(run_job, str(sweep_dir), job.to_dict()): job for job in jobs}
+        futures = {pool.submit(run_job, str(sweep_dir), job.to_dict(), device): job for job in jobs}
         for future in as_completed(futures):
             job = futures[future]
             try:

@@ -30,10 +30,17 @@ def run_ray(
         else:
             ray.init(num_cpus=options.workers or cores(), include_dashboard=False)
     try:
-        # a task whose worker dies is retried: the job resumes from its latest checkpoint
-        task = ray.remote(num_cpus=options.cpus_per_task, max_retries=2)(run_job)
+        # a task whose worker dies is retried: the job resumes from its latest checkpoint;
+        # Ray hides the GPUs from a task that asks for none
+        task = ray.remote(
+            num_cpus=options.cpus_per_task,
+            num_gpus=1 if options.device == "cuda" else 0,
+            max_retries=2,
+        )(run_job)
         pending = {
-            task.options(name=f"gradvar-sweep-{job.id}").remote(str(sweep_dir), job.to_dict()): job
+            task.options(name=f"gradvar-sweep-{job.id}").remote(
+                str(sweep_dir), job.to_dict(), options.device
+            ): job
             for job in jobs
         }
         outcomes = []

@@ -22,12 +22,13 @@ class SubmititTask:
     the job or its time runs out submitit requeues it; the requeued job resumes the run from
     its latest checkpoint, so resubmitting the same call is all a requeue needs."""
 
-    def __init__(self, sweep_dir: str):
+    def __init__(self, sweep_dir: str, device: str | None = None):
         self.sweep_dir = sweep_dir
+        self.device = device
 
     def __call__(self, job: dict[str, Any]) -> dict[str, Any]:
         init_worker()
-        return run_job(self.sweep_dir, job)
+        return run_job(self.sweep_dir, job, self.device)
 
     def checkpoint(self, job: dict[str, Any]):
         from submitit.helpers import DelayedSubmission
@@ -57,12 +58,16 @@ def run_slurm(
     }
     if options.mem_gb is not None:
         params["mem_gb"] = options.mem_gb
+    if options.device == "cuda":
+        params["gpus_per_node"] = 1
     if options.partition is not None:
         params["slurm_partition"] = options.partition
     if options.array_parallelism is not None:
         params["slurm_array_parallelism"] = options.array_parallelism
     executor.update_parameters(**params)
-    handles = executor.map_array(SubmititTask(str(sweep_dir)), [job.to_dict() for job in jobs])
+    handles = executor.map_array(
+        SubmititTask(str(sweep_dir), options.device), [job.to_dict() for job in jobs]
+    )
     ids = sorted({h.job_id.split("_")[0] for h in handles})
     print(
         f"submitted {len(handles)} job(s) to {options.cluster} as {', '.join(ids)}; "
