@@ -17,6 +17,7 @@ import torch
 
 import agents
 from agents.a2c import Learner
+from agents.checkpoint import save as save_checkpoint
 from agents.config import AGENTS, ConfigError, TrainConfig, resolve
 from agents.train import entropy_weight
 from gradvar.cli import main
@@ -280,3 +281,63 @@ def test_entropy_weight_and_target_sync_count_the_batch_first(tmp_path, monkeypa
             expected.append(counted)
             last = counted
     assert synced == expected and len(synced) >= 3
+
+
+TINY_ARGS = [
+    "--env",
+    "heavenhell-3",
+    "--agent",
+    "asym-ac",
+    "--steps",
+    "600",
+    "--seed",
+    "3",
+    *(
+        item
+        for field in (
+            "episodes_per_update=4",
+            "hidden_size=16",
+            "embed_size=8",
+            "head_sizes=[32]",
+            "ais_hidden=16",
+            "max_episode_steps=50",
+            "checkpoint_every=2",
+            "eval_episodes=4",
+        )
+        for item in ("--set", field)
+    ),
+]
+
+
+def test_device_cpu_runs_the_default_path_and_a_resume_may_change_the_device(
+    tmp_path, crash_on_write
+):
+    assert main(["train", *TINY_ARGS, "--device", "cpu", "--out", str(tmp_path / "cpu")]) == 0
+    assert json.loads((tmp_path / "cpu" / "config.json").read_text())["device"] == "cpu"
+    default = agents.train(tiny(), tmp_path / "default")
+    pd.testing.assert_frame_equal(metrics(tmp_path / "cpu"), metrics(default))
+    wa = agents.load(tmp_path / "cpu").agent.state_dict()
+    wb = agents.load(default).agent.state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # a checkpoint written on a GPU, or before the device was recorded, resumes here
+    for stored in ("cuda", None):
+        killed = tmp_path / f"killed-{stored}"
+        with pytest.raises(KeyboardInterrupt):
+            agents.train(tiny(), killed, hooks=(crash_on_write(2),))
+        latest = killed / "checkpoints" / "latest.pt"
+        data = agents.load_checkpoint(latest)
+        config = json.loads(data["config"])
+        config.pop("device")
+        if stored is not None:
+            config["device"] = stored
+        save_checkpoint(latest, {**data, "config": json.dumps(config)})
+        agents.train(tiny(), killed, resume=True)
+        pd.testing.assert_frame_equal(metrics(killed), metrics(default))
+
+
+def test_cuda_without_a_gpu_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "run"
+    assert main(["train", *TINY_ARGS, "--device", "cuda", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == "gradvar train: error: cuda requested but no GPU is visible\n"
+    assert not out.exists()

@@ -8,6 +8,7 @@ import pytest
 
 import agents
 import envs
+from agents.device import DeviceError
 from envs.errors import GradvarError
 from gradvar import cli
 from gradvar.measure import MeasureError
@@ -20,6 +21,7 @@ USER_ERRORS = [
     agents.ConfigError,
     agents.CheckpointError,
     agents.RunExistsError,
+    DeviceError,
     envs.UnknownEnvError,
     envs.PomdpFormatError,
     MeasureError,

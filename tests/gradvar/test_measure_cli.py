@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 import agents
 from agents.config import resolve
@@ -270,3 +271,41 @@ def test_q_estimator_option_records_what_the_measurement_used(run, tmp_path, giv
         == 0
     )
     assert json.loads((out / "config.json").read_text())["measure"]["q_estimator"] == stored
+
+
+def test_device_cpu_is_the_default_path_and_cuda_without_a_gpu_is_one_line(
+    run, tmp_path, monkeypatch, capsys
+):
+    # a reference stopped by its episodes, not its seconds (which depend on the speed)
+    budget = ["--ref-max-seconds", "600", "--ref-max-episodes", "64"]
+    args = [*TINY, *budget, "--estimators", "mc,hopg,shpg-oracle"]
+    out, default = tmp_path / "cpu", tmp_path / "default"
+    assert main(["measure", "--run", str(run), "--out", str(out), *args, "--device", "cpu"]) == 0
+    assert main(["measure", "--run", str(run), "--out", str(default), *args]) == 0
+    assert json.loads((out / "config.json").read_text())["measure"]["device"] == "cpu"
+    for name in ("summary", "estimates", "decomposition"):
+        frame = pd.read_parquet(out / f"{name}.parquet")
+        pd.testing.assert_frame_equal(frame, pd.read_parquet(default / f"{name}.parquet"))
+    capsys.readouterr()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    bad = tmp_path / "cuda"
+    assert main(["measure", "--run", str(run), "--out", str(bad), *TINY, "--device", "cuda"]) == 2
+    assert (
+        capsys.readouterr().err == "gradvar measure: error: cuda requested but no GPU is visible\n"
+    )
+    assert not bad.exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_train_and_measure_on_cuda(tmp_path):
+    """Where a GPU is visible: the default training run and the measurement on it, every
+    estimator; checkpoints hold CPU tensors and load without a GPU."""
+    out = tmp_path / "m"
+    args = ["--env", "heavenhell-3", "--train-steps", "300", "--device", "cuda"]
+    assert main(["measure", *args, "--out", str(out), *TINY]) == 0
+    assert json.loads((out / "train" / "config.json").read_text())["device"] == "cuda"
+    assert json.loads((out / "config.json").read_text())["measure"]["device"] == "cuda"
+    assert (out / "verdict.json").exists()
+    data = agents.load_checkpoint(out / "train" / "checkpoints" / "latest.pt")
+    assert all(v.device.type == "cpu" for v in data["agent"].values())
+    assert next(agents.load(out / "train").agent.parameters()).device.type == "cpu"

@@ -15,11 +15,13 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 from agents.config import ConfigError
 from envs import UnknownEnvError
 from gradvar.cli import main
 from gradvar.sweep import (
+    ExecutorOptions,
     SweepError,
     attempts,
     expand,
@@ -30,6 +32,7 @@ from gradvar.sweep import (
     load_spec,
     manifest_jobs,
     prepare,
+    run_job,
     sweep_status,
 )
 
@@ -428,3 +431,22 @@ def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, ca
     assert main(["sweep", "export", str(reference), "--to", str(dest)]) == 0
     assert len(pd.read_csv(dest / "runs.csv")) == 9
     assert len(pd.read_parquet(dest / "curves.parquet")) == len(curves)
+
+
+def test_the_device_is_where_jobs_run_not_what_they_are(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "sweep"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    # the local executor runs the jobs here: refused once, before any job starts
+    assert main(sweep_args(out, "--device", "cuda")) == 2
+    assert capsys.readouterr().err == "gradvar sweep: error: cuda requested but no GPU is visible\n"
+    assert not out.exists()
+    # a job gets the device it runs on (cuda, which this process cannot see, then cpu) and keeps
+    # its id: nothing of the device is in the spec
+    spec = load_spec(changes={"envs": ["heavenhell-3"], "agents": ["asym-ac"], "steps": 200})[0]
+    (job,) = prepare(spec, out)
+    failed = run_job(out, job, "cuda")
+    assert failed["outcome"] == "failed" and "no GPU is visible" in failed["error"]
+    assert run_job(out, job, "cpu")["outcome"] == "done"
+    assert json.loads((job_dir(out, job.id) / "run" / "config.json").read_text())["device"] == "cpu"
+    with pytest.raises(SweepError, match=r"unknown device 'tpu'; valid: cpu, cuda"):
+        ExecutorOptions.from_dict({"device": "tpu"})
