@@ -617,21 +617,32 @@ def _decomposition(
             *diff,
             f"E||g_S - g_H||^2: the gap when the cross term vanishes (transitions){exact}",
         )
+        noise_sink = sinks.get(("state-sampling-noise", 1))
+        # per transition the term is linear in Var_{s|h}, whose Monte-Carlo bias is exactly
+        # sum_s b(1-b) se_s^2 in expectation, so removing it draw by draw is unbiased; per
+        # episode the term is a squared norm of a sum of square roots, where it is not
+        removed = mc.unit == "transitions" and mc.noise_correction and noise_sink is not None
         row(
             "state_sampling_term",
-            *_sq_mean_ci(sinks[("state-sampling", 1)], mc),
-            "E[||gamma^t grad log pi||^2 Var_{s|h} Qtilde] (exact per transition)"
+            *_sq_mean_ci(sinks[("state-sampling", 1)], mc, noise_sink if removed else None),
+            "E[||gamma^t grad log pi||^2 Var_{s|h} Qtilde] (exact per transition"
+            + (", Monte-Carlo noise removed)" if removed else ")")
             if mc.unit == "transitions"
             else "E||sum_t gamma^t grad log pi sqrt(Var_{s|h} Qtilde)||^2 (episode units: "
-            "not the gap; see shpg_minus_hopg_sq and the cross term)",
+            "not the gap, see shpg_minus_hopg_sq and the cross term; with the oracle's "
+            "Monte-Carlo noise in it, see oracle_noise_term)",
         )
-        if ("state-sampling-noise", 1) in sinks:
+        if noise_sink is not None:
             row(
                 "oracle_noise_term",
-                *_sq_mean_ci(sinks[("state-sampling-noise", 1)], mc),
+                *_sq_mean_ci(noise_sink, mc),
                 "the Monte-Carlo noise of the oracle values, E[||gamma^t grad log pi||^2 "
-                "sum_s b(1-b) se_s^2], expected in state_sampling_term: subtract it for "
-                "exact-critic values",
+                "sum_s b(1-b) se_s^2]"
+                + (
+                    ", removed from state_sampling_term"
+                    if removed
+                    else ", expected in state_sampling_term"
+                ),
             )
         if mc.unit == "episodes":
             row(

@@ -498,6 +498,25 @@ def test_pair_form_removes_the_oracle_noise_at_two_rollouts(tmp_path_factory, fo
         se, se_raw = bias.std() / np.sqrt(bias.size), bias_raw.std() / np.sqrt(bias.size)
         assert abs(bias.mean()) < 4 * se, (kind, bias.mean(), se, truth.mean())
         assert bias_raw.mean() > 4 * se_raw, (kind, bias_raw.mean(), se_raw, truth.mean())
+    # the state-sampling variance Var_{s|h}: its noise table is its Monte-Carlo bias, so the
+    # difference is unbiased for the exact one per transition (what the transition unit's
+    # state_sampling_term removes draw by draw)
+    exact_var = {
+        "q": hist((q_ex - hist(q_ex).numpy().reshape(-1)[flat]) ** 2),
+        "advantage": hist(
+            ((q_ex - v_ex) - (hist(q_ex) - hist(v_ex)).numpy().reshape(-1)[flat]) ** 2
+        ),
+    }[form]
+    raw_var, noise_var = {
+        "q": (values.q_var_state, values.q_var_state_noise),
+        "advantage": (values.a_var_state, values.a_var_state_noise),
+    }[form]
+    truth = exact_var[mask].numpy()
+    bias_raw = raw_var[mask].numpy() - truth
+    bias = (raw_var - noise_var)[mask].numpy() - truth
+    se, se_raw = bias.std() / np.sqrt(bias.size), bias_raw.std() / np.sqrt(bias.size)
+    assert abs(bias.mean()) < 4 * se, (bias.mean(), se, truth.mean())
+    assert bias_raw.mean() > 4 * se_raw, (bias_raw.mean(), se_raw, truth.mean())
     # the noise weightings have mean zero: no bias
     for est in ("hopg-oracle-noise", "shpg-oracle-noise", "diff-oracle-noise"):
         g = mc[est]

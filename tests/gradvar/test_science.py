@@ -311,6 +311,44 @@ def test_transition_unit_reports_the_policys_return_and_length(noisy):
     )
 
 
+def test_transition_units_remove_the_oracle_noise_from_the_state_sampling_term(noisy):
+    """Per transition the term is linear in Var_{s|h}, so the noise term is removed from it
+    draw by draw (tests/gradvar/test_oracle.py: that difference is unbiased); per episode it
+    is left as it is and said so."""
+    import dataclasses
+
+    from gradvar.measure import MeasureConfig, measure_checkpoint
+
+    loaded, _, _ = noisy
+    mc = MeasureConfig(
+        batch_sizes=(1,),
+        draws=64,
+        ref_episodes=200,
+        ref_target=None,
+        estimators=("hopg-oracle", "shpg-oracle"),
+        ref_estimator="mc",
+        unit="transitions",
+        oracle_rollouts=2,
+        form="q",
+        n_boot=20,
+    )
+
+    def terms(config):
+        d = measure_checkpoint(loaded, config)["decomposition"].set_index("term")
+        return d["value"], d["note"]
+
+    value, note = terms(mc)
+    raw, raw_note = terms(dataclasses.replace(mc, noise_correction=False))
+    assert value["state_sampling_term"] == pytest.approx(
+        raw["state_sampling_term"] - raw["oracle_noise_term"], rel=1e-9
+    )
+    assert raw["oracle_noise_term"] > 0
+    assert "noise removed" in note["state_sampling_term"]
+    assert "noise removed" not in raw_note["state_sampling_term"]
+    per_episode, episode_note = terms(dataclasses.replace(mc, unit="episodes"))
+    assert "noise in it" in episode_note["state_sampling_term"]
+
+
 def test_runs_measured_at_equal_steps_are_independent_and_a_rerun_is_identical(noisy):
     """Two runs at the same env steps (here: the same weights, another run seed) get their own
     banks, critic initialisations and fits; one checkpoint measured twice gets the same."""
