@@ -239,7 +239,14 @@ def conclusions(
             "hopg": "HOPG has lower variance than SHPG, as Rao-Blackwellisation predicts",
             "tie": "the two do not differ significantly (as when P(s|h) is nearly a point "
             "mass: the state-sampling term is small)",
-            "undetermined": "the comparison is undetermined",
+            "undetermined": "the comparison is undetermined"
+            + (
+                " (with the oracle values' Monte-Carlo noise removed, a variance is not "
+                "resolved above zero: the noise of the rollouts swamps it; more "
+                "--oracle-rollouts resolve it)"
+                if oracle["noise_corrected"]
+                else ""
+            ),
         }[oracle["lower_variance"]]
         lines.append(f"With oracle critics, {word}: {_fmt(oracle)}.")
     sides = (learned and learned["lower_variance"], oracle and oracle["lower_variance"])

@@ -60,3 +60,20 @@ def test_every_case_has_a_sentence_that_matches_its_flags(learned, oracle, unit)
         assert "open" in text
     if explanation:
         assert "so does its explanation" in text
+
+
+def test_an_oracle_ratio_swamped_by_its_noise_says_what_resolves_it():
+    from gradvar.measure.verdict import conclusions
+
+    nan = float("nan")
+    oracle = {
+        "variance_ratio_shpg_over_hopg": nan,
+        "variance_ratio_lo": nan,
+        "variance_ratio_hi": nan,
+        "lower_variance": "undetermined",
+        "noise_corrected": True,
+    }
+    text = conclusions(None, oracle, {}, "episodes")["statement"]
+    assert "undetermined" in text and "--oracle-rollouts" in text
+    raw = conclusions(None, {**oracle, "noise_corrected": False}, {}, "episodes")["statement"]
+    assert "--oracle-rollouts" not in raw
