@@ -18,6 +18,11 @@ from typing import Any
 
 import pandas as pd
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
 __all__ = [
     "atomic_write",
     "atomic_write_text",
@@ -60,11 +65,25 @@ def atomic_write_parquet(path: str | os.PathLike, frame: pd.DataFrame) -> None:
 
 
 def package_version() -> str:
-    """The installed gradvar version, ``0+unknown`` when it is not installed."""
+    """The gradvar version of the code that runs: that of the source tree's ``pyproject.toml``
+    when it runs from a checkout (another checkout than the installed one may be first on
+    ``sys.path``), else the installed metadata's; ``0+unknown`` when neither is there."""
+    declared = _source_version(Path(__file__).resolve().parent.parent / "pyproject.toml")
+    if declared is not None:
+        return declared
     try:
         return metadata.version("gradvar")
     except metadata.PackageNotFoundError:
         return "0+unknown"
+
+
+def _source_version(pyproject: Path) -> str | None:
+    """The version a gradvar ``pyproject.toml`` declares; None if there is none."""
+    try:
+        project = tomllib.loads(pyproject.read_text()).get("project", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return None
+    return project.get("version") if project.get("name") == "gradvar" else None
 
 
 @functools.cache

@@ -373,3 +373,16 @@ def test_cuda_without_a_gpu_is_one_line_and_writes_nothing(tmp_path, monkeypatch
     assert main(["train", *TINY_ARGS, "--device", "cuda", "--out", str(out)]) == 2
     assert capsys.readouterr().err == "gradvar train: error: cuda requested but no GPU is visible\n"
     assert not out.exists()
+
+
+def test_package_version_is_the_running_source_trees(tmp_path, monkeypatch):
+    """A checkout run through PYTHONPATH records its own version, not the installed one's."""
+    import agents.io as io
+
+    tree = tmp_path / "checkout"
+    (tree / "agents").mkdir(parents=True)
+    (tree / "pyproject.toml").write_text('[project]\nname = "gradvar"\nversion = "9.8.7"\n')
+    monkeypatch.setattr(io, "__file__", str(tree / "agents" / "io.py"))
+    assert io.package_version() == "9.8.7"
+    (tree / "pyproject.toml").write_text('[project]\nname = "other"\nversion = "1.0"\n')
+    assert io.package_version() == importlib.metadata.version("gradvar")
