@@ -8,7 +8,10 @@ A results folder may hold, at any depth:
   ``decomposition.parquet`` and ``estimates.parquet``);
 * a sweep's hive-partitioned dataset ``dataset/{metrics,measure}/env=E/agent=A/seed=S/*.parquet``.
   A sweep also writes each job as a normal run dir, which walking finds; dataset rows are used
-  only for (env, agent, seed, job) that no run dir or measure dir already covers.
+  only for (env, agent, seed, job) that no run dir or measure dir already covers;
+* a sweep export (``gradvar sweep export``): ``curves.parquet`` + ``runs.csv``, its binned
+  training rows and whole evaluation rows read as metrics rows of the jobs that neither a run
+  dir nor the dataset covers (what learning curves and final returns need).
 
 Everything is returned as tidy DataFrames with ``env``, ``agent``, ``seed`` and ``variant``
 columns. ``variant`` is the agent plus the config fields that differ between the runs of one
@@ -36,6 +39,7 @@ from gradvar.measure.stats import log_t_interval, t_half_width
 from gradvar.measure.training_log import FILE_NAME as GRADIENTS_FILE
 from gradvar.measure.verdict import conclusions
 from gradvar.sweep import env_label, load_dataset
+from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_RUNS
 
 #: Config fields that do not change what a run learns: never part of a variant label.
 _NOT_VARIANT = {
@@ -434,8 +438,9 @@ def _measured_run(config: dict[str, Any]) -> tuple[str, str, int] | None:
     return env_label(first.get("env", "?")), str(first.get("agent", "?")), int(first.get("seed", 0))
 
 
-def _walk(root: Path) -> tuple[list[Run], list[Measurement]]:
-    runs, measurements = [], []
+def _walk(root: Path) -> tuple[list[Run], list[Measurement], list[Path]]:
+    """Run dirs, measure dirs and sweep exports (``gradvar sweep export``) under ``root``."""
+    runs, measurements, exports = [], [], []
     for here, dirs, files in os.walk(root):
         top = Path(here) == root
         dirs[:] = sorted(
@@ -443,6 +448,8 @@ def _walk(root: Path) -> tuple[list[Run], list[Measurement]]:
             for d in dirs
             if not d.startswith(".") and d not in _SKIP_DIRS and not (top and d in _SKIP_AT_ROOT)
         )
+        if EXPORT_CURVES in files and EXPORT_RUNS in files:
+            exports.append(Path(here))
         if "config.json" not in files:
             continue
         path = Path(here)
@@ -465,7 +472,19 @@ def _walk(root: Path) -> tuple[list[Run], list[Measurement]]:
             verdict = _read_json(path / "verdict.json")
             if who is not None and verdict is not None:
                 measurements.append(Measurement(path, *who, config, verdict))
-    return runs, measurements
+    return runs, measurements, exports
+
+
+def _exported(exports: list[Path], covered: set[tuple[str, str, int]]) -> pd.DataFrame | None:
+    """The binned curves of sweep exports, for (env, agent, seed) no run dir covers: what
+    learning curves and final returns read (evaluation rows whole, training rows binned)."""
+    frames = [pd.read_parquet(path / EXPORT_CURVES) for path in exports]
+    if not frames:
+        return None
+    frame = pd.concat(frames, ignore_index=True)
+    keys = list(zip(frame["env"], frame["agent"], frame["seed"]))
+    frame = frame[[k not in covered for k in keys]].reset_index(drop=True)
+    return frame if len(frame) else None
 
 
 def _dataset(root: Path, name: str, covered: set[tuple[str, str, int]]) -> pd.DataFrame | None:
@@ -485,8 +504,13 @@ def discover(root: str | os.PathLike) -> Results:
     root = Path(root).expanduser().resolve()
     if not root.is_dir():
         raise ResultsError(f"results folder {root} does not exist")
-    runs, measurements = _walk(root)
+    runs, measurements, exports = _walk(root)
     metrics = _dataset(root, "metrics", {r.key for r in runs})
+    exported = _exported(exports, {r.key for r in runs})
+    if exported is not None and metrics is not None:  # a job in both: its full rows
+        exported = exported[~exported["job_id"].isin(set(metrics["job_id"]))]
+    if exported is not None and len(exported):
+        metrics = exported if metrics is None else pd.concat([metrics, exported], ignore_index=True)
     measure = _dataset(root, "measure", {m.key for m in measurements})
     if metrics is not None:
         for (env, agent, seed, job), _ in metrics.groupby(["env", "agent", "seed", "job_id"]):

@@ -11,6 +11,9 @@ import pandas as pd
 from agents.io import atomic_write_parquet
 from gradvar.sweep.spec import Job, SweepError, env_label
 
+#: The files of a sweep export (``gradvar sweep export``): binned curves, solves, provenance.
+EXPORT_CURVES, EXPORT_SOLVES, EXPORT_RUNS = "curves.parquet", "solves.csv", "runs.csv"
+
 DATASET_KINDS = ("metrics", "measure")
 
 

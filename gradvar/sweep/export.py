@@ -30,6 +30,7 @@ import pandas as pd
 import envs
 from agents.io import atomic_write_parquet, atomic_write_text, machine
 from gradvar.report.solve import solve
+from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_RUNS, EXPORT_SOLVES
 from gradvar.sweep.jobs import job_dir, manifest_jobs
 from gradvar.sweep.spec import Job, SweepError
 
@@ -122,9 +123,9 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
             }
         )
     new_ids = {j.id for j in finished}
-    kept = _merge(out / "runs.csv", pd.DataFrame(runs), new_ids)
-    _merge(out / "solves.csv", pd.DataFrame(solves), new_ids)
-    _merge(out / "curves.parquet", pd.concat(curves, ignore_index=True), new_ids)
+    kept = _merge(out / EXPORT_RUNS, pd.DataFrame(runs), new_ids)
+    _merge(out / EXPORT_SOLVES, pd.DataFrame(solves), new_ids)
+    _merge(out / EXPORT_CURVES, pd.concat(curves, ignore_index=True), new_ids)
     return Export(runs=len(finished), kept=kept, out=out)
 
 

@@ -7,6 +7,7 @@ the same dataset rows (timing columns aside), one file per job.
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -431,6 +432,19 @@ def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, ca
     assert main(["sweep", "export", str(reference), "--to", str(dest)]) == 0
     assert len(pd.read_csv(dest / "runs.csv")) == 9
     assert len(pd.read_parquet(dest / "curves.parquet")) == len(curves)
+    # an export is a results folder: its curves are the jobs' metrics rows, once each, also
+    # when the sweep folder it came from is found beside it
+    from gradvar.report.results import discover, learning_curves
+
+    found = discover(dest).metrics()
+    assert set(found["run"]) == {f"dataset:{j.id}" for j in manifest_jobs(reference)}
+    assert len(found) == len(curves) and len(learning_curves(found))
+    both = tmp_path / "both"
+    shutil.copytree(dest, both / "export")
+    shutil.copytree(reference, both / "sweep")
+    together = discover(both).metrics()
+    assert not together["run"].str.startswith("dataset:").any()  # the run dirs' full rows
+    assert len(together) == len(discover(reference).metrics())
 
 
 def test_the_device_is_where_jobs_run_not_what_they_are(tmp_path, monkeypatch, capsys):
