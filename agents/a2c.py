@@ -17,7 +17,8 @@ from agents.agent import Agent
 from agents.config import TrainConfig
 from agents.critics import Critic
 from agents.returns import next_values, q_estimates
-from agents.rollout import EpisodeBatch
+from agents.rollout import EpisodeBatch, seed_means
+from agents.stacked import seed_grad_norms
 
 
 @dataclass
@@ -107,16 +108,27 @@ def _grad_norm(opt: torch.optim.Optimizer) -> float:
     return float(torch.stack(grads).norm()) if grads else 0.0
 
 
-def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float | None) -> float:
-    """One optimiser step on ``loss``; returns the gradient norm before any clipping."""
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float | None) -> list[float]:
+    """One optimiser step on ``loss`` (a number, or one per seed of a stacked agent); returns
+    each seed's gradient norm before any clipping (each seed clipped on its own)."""
     opt.zero_grad(set_to_none=True)
-    loss.backward()
-    if max_norm is None:
-        norm = _grad_norm(opt)
+    if loss.dim() == 0:
+        loss.backward()
+        if max_norm is None:
+            norms = [_grad_norm(opt)]
+        else:
+            norms = [float(nn.utils.clip_grad_norm_(_with_grad(opt), max_norm))]
     else:
-        norm = float(nn.utils.clip_grad_norm_(_with_grad(opt), max_norm))
+        # the seeds' parameters are disjoint slices, so the sum's gradient is each seed's own
+        loss.sum().backward()
+        norms = seed_grad_norms(_with_grad(opt), loss.shape[0], max_norm).tolist()
     opt.step()
-    return norm
+    return norms
+
+
+def _per_seed(x: torch.Tensor) -> list[float]:
+    """A loss (0-dim for one seed, (seeds,) for a stacked agent) as one float per seed."""
+    return [float(x)] if x.dim() == 0 else x.tolist()
 
 
 def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -128,17 +140,24 @@ def q_hat(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.
 
 
 def critic_loss(values: torch.Tensor, targets: torch.Tensor, batch: EpisodeBatch) -> torch.Tensor:
-    """Mean over episodes of sum_t (V(x_t) - y_t)^2; ``values`` (B, T+1), ``targets`` (B, T)."""
-    return (((values[:, : batch.horizon] - targets) ** 2) * batch.mask).sum(1).mean()
+    """Mean over episodes of sum_t (V(x_t) - y_t)^2; ``values`` (B, T+1), ``targets`` (B, T).
+
+    One mean per seed, (seeds,), for the batch of a stacked agent.
+    """
+    per_episode = (((values[:, : batch.horizon] - targets) ** 2) * batch.mask).sum(1)
+    return seed_means(per_episode, batch.seeds)
 
 
 def explained_variance(values: torch.Tensor, targets: torch.Tensor, batch: EpisodeBatch) -> float:
     """1 - Var(y - V) / Var(y) over the batch's real steps (``values`` (B, T+1), ``targets``
     (B, T)): 1 for a critic that predicts its targets, 0 for a constant, below 0 for worse;
     NaN when the targets do not vary."""
-    mask = batch.mask.bool()
+    return _explained_variance(values[:, : batch.horizon], targets, batch.mask.bool())
+
+
+def _explained_variance(values: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> float:
     y = targets[mask].double()
-    resid = y - values[:, : batch.horizon][mask].double()
+    resid = y - values[mask].double()
     var_y = float(y.var(unbiased=False)) if y.numel() else 0.0
     if var_y == 0.0:
         return float("nan")
@@ -151,8 +170,9 @@ def _critic_step(
     batch: EpisodeBatch,
     cfg: TrainConfig,
     features: torch.Tensor | None,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """One critic step; returns the values before the step (no grad) and its metrics."""
+) -> tuple[torch.Tensor, dict[str, list[float]]]:
+    """One critic step; returns the values before the step (no grad) and its metrics, one
+    per seed."""
     agent = learner.agent
     crit = agent.critic_named(which)
     target = learner.target if which == "critic" else learner.target_shadow
@@ -168,12 +188,24 @@ def _critic_step(
         y = q_hat(batch, target(batch, tgt_features), cfg)
     loss = critic_loss(values, y, batch)
     norm = _step(opt, loss, cfg.max_grad_norm)
-    return values.detach(), {
-        f"{which}_loss": float(loss.detach()),
+    values = values.detach()
+    # of the values the loss was taken on (before the step), as SB3 and TorchRL log it
+    if batch.seeds == 1:
+        explained = [explained_variance(values, y, batch)]
+    else:
+        v, mask = values[:, : batch.horizon], batch.mask.bool()
+        explained = [_explained_variance(v[rows], y[rows], mask[rows]) for rows in _blocks(batch)]
+    return values, {
+        f"{which}_loss": _per_seed(loss.detach()),
         f"{which}_grad_norm": norm,
-        # of the values the loss was taken on (before the step), as SB3 and TorchRL log it
-        f"{which}_explained_variance": explained_variance(values.detach(), y, batch),
+        f"{which}_explained_variance": explained,
     }
+
+
+def _blocks(batch: EpisodeBatch) -> list[slice]:
+    """The rows of each seed's episodes in a stacked agent's batch."""
+    per_seed = batch.batch_size // batch.seeds
+    return [slice(k * per_seed, (k + 1) * per_seed) for k in range(batch.seeds)]
 
 
 def advantages(batch: EpisodeBatch, values: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -186,16 +218,17 @@ def actor_objective(
     batch: EpisodeBatch,
     weights: torch.Tensor,
     features: torch.Tensor | None = None,
-    entropy_weight: float = 0.0,
+    entropy_weight: float | torch.Tensor = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss, mean entropy): mean over episodes of sum_t gamma^t psi_t (-log pi) - w H.
 
-    ``weights`` is gamma^t psi_t (B, T), already discounted and masked.
+    ``weights`` is gamma^t psi_t (B, T), already discounted and masked. For the batch of a
+    stacked agent both are (seeds,), one mean per seed, and w may be one per seed.
     """
     logp, entropy = agent.log_probs(batch, features)
     mask = batch.mask
-    pg = (weights * -logp * mask).sum(1).mean()
-    ent = (entropy * mask).sum(1).mean()
+    pg = seed_means((weights * -logp * mask).sum(1), batch.seeds)
+    ent = seed_means((entropy * mask).sum(1), batch.seeds)
     return pg - entropy_weight * ent, ent
 
 
@@ -203,8 +236,21 @@ def update(
     learner: Learner, batch: EpisodeBatch, cfg: TrainConfig, entropy_weight: float
 ) -> dict[str, float]:
     """One update: AIS step (if any), critic and shadow steps, then the actor step."""
+    if batch.seeds != 1:
+        raise ValueError("a batch of several seeds is updated by update_seeds")
+    return update_seeds(learner, batch, cfg, entropy_weight)[0]
+
+
+def update_seeds(
+    learner: Learner,
+    batch: EpisodeBatch,
+    cfg: TrainConfig,
+    entropy_weight: float | torch.Tensor,
+) -> list[dict[str, float]]:
+    """:func:`update` of every seed of a batch (one, or a stacked agent's ``batch.seeds``);
+    returns each seed's metrics. ``entropy_weight`` is one number or (seeds,)."""
     agent = learner.agent
-    metrics: dict[str, float] = {}
+    metrics: dict[str, list[float]] = {}
     if agent.ais is not None:
         z = agent.features(batch)
         phi_s = agent.critic.state_encoder(batch.states) if agent.ais.asymmetric else None
@@ -217,9 +263,10 @@ def update(
             cfg.detach_ais_targets,
             cfg.ais_weight_z,
             cfg.ais_weight_s,
+            seeds=batch.seeds,
         )
         metrics["ais_grad_norm"] = _step(learner.ais_opt, losses["total"], cfg.max_grad_norm)
-        metrics.update({f"ais_loss_{k}": float(v.detach()) for k, v in losses.items()})
+        metrics.update({f"ais_loss_{k}": _per_seed(v.detach()) for k, v in losses.items()})
 
     shared_features = agent.features(batch) if agent.shared and "h" in agent.critic.kind else None
     values, m = _critic_step(learner, "critic", batch, cfg, shared_features)
@@ -234,11 +281,16 @@ def update(
     disc = cfg.gamma ** torch.arange(batch.horizon, dtype=torch.float32, device=adv.device)
     loss, ent = actor_objective(agent, batch, disc * adv, entropy_weight=entropy_weight)
     metrics["actor_grad_norm"] = _step(learner.actor_opt, loss, cfg.max_grad_norm)
-    metrics.update(
-        {
-            "actor_loss": float(loss.detach()),
-            "entropy": float(ent.detach()) * batch.batch_size / batch.num_steps,
-            "advantage_mean": float(adv.sum() / batch.mask.sum()),
-        }
-    )
-    return metrics
+    metrics["actor_loss"] = _per_seed(loss.detach())
+    if batch.seeds == 1:
+        metrics["entropy"] = [float(ent.detach()) * batch.batch_size / batch.num_steps]
+        metrics["advantage_mean"] = [float(adv.sum() / batch.mask.sum())]
+    else:
+        seeds = batch.seeds
+        steps = batch.lengths.view(seeds, -1).sum(1).double()
+        per_seed = batch.batch_size // seeds
+        metrics["entropy"] = (ent.detach().double() * per_seed / steps).tolist()
+        metrics["advantage_mean"] = (
+            adv.view(seeds, -1).sum(1) / batch.mask.view(seeds, -1).sum(1)
+        ).tolist()
+    return [{k: v[i] for k, v in metrics.items()} for i in range(batch.seeds)]

@@ -34,6 +34,7 @@ class Agent(nn.Module):
         self.num_actions = int(action_space.n)
         self.hidden_size = cfg.hidden_size
         self.shared = cfg.encoder_shared
+        self.seeds = 1  # agents.stacked.stack_agents makes agents of several seeds
 
         self.actor_encoder = history_encoder(cfg, obs_space, self.num_actions)
         kind = CRITIC_OF_AGENT[cfg.agent]
@@ -145,7 +146,7 @@ class Agent(nn.Module):
             logp = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
             return torch.stack([logp, -(logp_all.exp() * logp_all).sum(-1)], dim=-1)
 
-        where = batch.mask.bool() if batch.padded else None
+        where = batch.mask.bool() if batch.skip_padding else None
         out = on_positions(logp_and_entropy, [features[:, : batch.horizon], batch.actions], where)
         return out[..., 0], out[..., 1]
 

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from agents.networks import apply_to_parts, on_positions, output_linear, trunk
+from agents.rollout import seed_means
 
 
 class AISPredictor(nn.Module):
@@ -47,17 +48,19 @@ class AISPredictor(nn.Module):
         detach: bool,
         weight_z: float = 1.0,
         weight_s: float = 1.0,
+        seeds: int = 1,
     ) -> dict[str, torch.Tensor]:
-        """Per-episode-mean losses, averaged over episodes.
+        """Per-episode-mean losses, averaged over each seed's episodes: (seeds,) each.
 
         z (B, T+1, H): Z_t; phi_a (B, T, da): phi_a(a_t); phi_s (B, T+1, ds): phi_s(s_t);
-        rewards (B, T). Returns ``reward``, ``next_z``, ``state`` and ``total``.
+        rewards (B, T); ``seeds`` > 1 for the seed blocks of a stacked agent (whose heads then
+        run on every position). Returns ``reward``, ``next_z``, ``state`` and ``total``.
         """
         T = rewards.shape[1]
         z_t = z[:, :T]
         steps = torch.arange(T, device=rewards.device)[None, :]
         mask = (steps < lengths[:, None]).float()
-        where = mask.bool() if bool((lengths < T).any()) else None
+        where = mask.bool() if seeds == 1 and bool((lengths < T).any()) else None
         if phi_s is None or not self.asymmetric:
             parts, constant = [z_t, phi_a], [False, False]
         else:
@@ -84,8 +87,8 @@ class AISPredictor(nn.Module):
             loss_s = torch.zeros_like(loss_r)
         total = loss_r + weight_z * loss_z + weight_s * loss_s
         return {
-            "reward": loss_r.mean(),
-            "next_z": loss_z.mean(),
-            "state": loss_s.mean(),
-            "total": total.mean(),
+            "reward": seed_means(loss_r, seeds),
+            "next_z": seed_means(loss_z, seeds),
+            "state": seed_means(loss_s, seeds),
+            "total": seed_means(total, seeds),
         }

@@ -59,7 +59,7 @@ class Critic(nn.Module):
         if "s" in self.kind:
             parts.append(self.state_encoder(batch.states))
             constant.append(self.state_encoder_fixed)
-        where = batch.positions if batch.padded else None
+        where = batch.positions if batch.skip_padding else None
         return on_positions(
             lambda rows: apply_to_parts(self.head, rows, constant), parts, where
         ).squeeze(-1)

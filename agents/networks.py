@@ -197,6 +197,8 @@ def apply_to_parts(
     if not any(constant):
         return net(torch.cat(parts, dim=-1))
     first = net[0]
+    if not isinstance(first, nn.Linear):  # a seed-stacked layer (agents.stacked)
+        return net[1:](first.on_parts(parts))
     out, start = first.bias, 0
     for part in parts:
         width = part.shape[-1]

@@ -39,6 +39,9 @@ class EpisodeBatch:
     truncated: torch.Tensor
     num_actions: int
     beliefs: torch.Tensor | None = None
+    seeds: int = 1
+    """How many seeds' episodes the batch holds, in equal blocks, seed-major: the batch of a
+    seed-stacked agent (``agents.stacked``), whose every block meets its own seed's weights."""
 
     @property
     def batch_size(self) -> int:
@@ -58,6 +61,12 @@ class EpisodeBatch:
     def padded(self) -> bool:
         """Whether some episode is shorter than the batch (the positions past it are padding)."""
         return bool((self.lengths < self.horizon).any())
+
+    @property
+    def skip_padding(self) -> bool:
+        """Whether the heads run on the real positions only: in a padded batch of one seed (a
+        stacked agent's layers need the equal seed blocks of every position, and mask them)."""
+        return self.seeds == 1 and self.padded
 
     @property
     def positions(self) -> torch.Tensor:
@@ -134,6 +143,14 @@ class EpisodeBatch:
             num_actions=first.num_actions,
             beliefs=beliefs,
         )
+
+
+def seed_means(x: torch.Tensor, seeds: int) -> torch.Tensor:
+    """(B,) per-episode values -> (seeds,) means over each seed's block of episodes; one seed
+    gives the plain mean (a 0-dim tensor, as before seeds existed)."""
+    if seeds == 1:
+        return x.mean()
+    return x.view(seeds, -1).mean(1)
 
 
 def as_tensor(x: np.ndarray, copy: bool = True, device: torch.device | str = "cpu") -> torch.Tensor:
