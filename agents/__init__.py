@@ -1,7 +1,8 @@
 """Actor-critic learners for POMDPs: sym-ac, asym-ac, state-ac and the AIS variants.
 
-Public API: :class:`TrainConfig`, :func:`train`, :func:`load`, :func:`list_checkpoints`, and the
-:class:`Agent` methods ``log_probs``, ``values``, ``policy_step`` used by the measurement harness.
+Public API: :class:`TrainConfig`, :func:`train`, :func:`train_lockstep`, :func:`load`,
+:func:`list_checkpoints`, and the :class:`Agent` methods ``log_probs``, ``values``,
+``policy_step`` used by the measurement harness.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from agents.agent import Agent
 from agents.checkpoint import CheckpointError
 from agents.checkpoint import load as load_checkpoint
 from agents.config import AGENTS, ConfigError, TrainConfig, resolve
+from agents.lockstep import train_lockstep
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.train import RunExistsError, build_agent, make_env, train
 
@@ -35,6 +37,7 @@ __all__ = [
     "resolve",
     "sample_episodes",
     "train",
+    "train_lockstep",
     "make_env",
 ]
 

@@ -123,6 +123,10 @@ class TrainConfig:
     device: str = "cpu"
     """Where the networks and the A2C update run: cpu or cuda (the envs stay on CPU). Where a
     run runs, not what it is: a resume may change it."""
+    lockstep: int = 1
+    """How many seeds shared the process, trained together as one seed-stacked agent
+    (``agents.train_lockstep`` sets it; 1: the run trained alone). Where a run runs, not what
+    it is: a resume may change it."""
     log_gradients: bool = False
     """Log HOPG and SHPG estimates of every update into gradients.parquet (needs a shadow
     critic)."""
@@ -161,6 +165,7 @@ class TrainConfig:
             "checkpoint_every",
             "eval_episodes",
             "threads",
+            "lockstep",
             "target_update_steps",
             "entropy_steps",
             "log_gradients_ref_every",

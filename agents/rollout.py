@@ -184,17 +184,51 @@ def sample_episodes(
     device of ``initial_hidden`` (the policy's); the sampling noise is drawn on the device of
     ``generator``.
     """
-    n = env.num_envs
+    return sample_seed_blocks([env], policy_step, initial_hidden, [generator], greedy)
+
+
+@torch.no_grad()
+def sample_seed_blocks(
+    envs: list[BatchedEnv],
+    policy_step: PolicyStep,
+    initial_hidden: torch.Tensor,
+    generators: list[torch.Generator],
+    greedy: bool = False,
+) -> EpisodeBatch:
+    """:func:`sample_episodes` of several seeds at once: seed k's episodes come from
+    ``envs[k]`` (all with the same number of copies) and its actions from ``generators[k]``,
+    with one ``policy_step`` for all (a seed-stacked agent's: rows seed-major); the batch has
+    ``seeds = len(envs)``.
+
+    A seed's env steps, and its generator draws, only while some copy of its own runs, so each
+    seed's streams advance exactly as in a run of that seed alone, whatever the others' episode
+    lengths. Rows of a seed that has finished are fed its last observation; their outputs are
+    ignored.
+    """
+    blocks = len(envs)
+    per = envs[0].num_envs
+    n = per * blocks
+    rows = [slice(k * per, (k + 1) * per) for k in range(blocks)]
     device = initial_hidden.device
-    num_actions = int(env.single_action_space.n)
-    obs, info = env.reset()
-    track_belief = "belief" in info
-    obs_buf, state_buf, act_buf, rew_buf = [obs], [info["state"]], [], []
-    belief_buf = [info["belief"]] if track_belief else []
+    num_actions = int(envs[0].single_action_space.n)
+    resets = [env.reset() for env in envs]
+    track_belief = "belief" in resets[0][1]
+
+    def joined(parts: list[np.ndarray]) -> np.ndarray:
+        return parts[0] if blocks == 1 else np.concatenate(parts)
+
+    obs_parts = [o for o, _ in resets]
+    state_parts = [info["state"] for _, info in resets]
+    belief_parts = [info["belief"] for _, info in resets] if track_belief else []
+    obs = joined(obs_parts)
+    obs_buf, state_buf, act_buf, rew_buf = [obs], [joined(state_parts)], [], []
+    belief_buf = [joined(belief_parts)] if track_belief else []
     lengths = np.zeros(n, dtype=np.int64)
     terminated = np.zeros(n, dtype=bool)
     truncated = np.zeros(n, dtype=bool)
     running = np.ones(n, dtype=bool)
+    active = [True] * blocks  # whose env still steps: some copy of that seed runs
+    last_rewards: list[np.ndarray] = []
     h = initial_hidden
     prev_a = torch.full((n,), num_actions, dtype=torch.long, device=device)
     prev_r = torch.zeros(n, device=device)
@@ -207,31 +241,64 @@ def sample_episodes(
             # softmax(logits) in three small ops; multinomial over softmax cost twice as much.
             # The noise is drawn where the generator is (CPU in training), so the random
             # stream, and so a resume from a checkpoint, is the same whatever the policy's device
-            noise = torch.empty_like(logits, device=generator.device)
-            noise = noise.exponential_(generator=generator).log_().to(device)
-            actions = (logits - noise).argmax(-1)
+            if blocks == 1:
+                noise = torch.empty_like(logits, device=generators[0].device)
+                noise = noise.exponential_(generator=generators[0])
+            else:
+                noise = torch.ones(logits.shape, device=generators[0].device)
+                for k, gen in enumerate(generators):
+                    if active[k]:
+                        noise[rows[k]].exponential_(generator=gen)
+            actions = (logits - noise.log_().to(device)).argmax(-1)
         actions_np = actions.cpu().numpy()
-        obs, rewards, term, trunc, info = env.step(actions_np)
-        done = term | trunc
-        # the copies ending now report their last observation and state in the final_* entries
-        next_obs, next_state = obs, info["state"]
-        next_belief = info.get("belief")
-        if done.any():
-            next_obs = np.where(_expand(done, obs), info["final_obs"], obs)
-            next_state = np.where(_expand(done, next_state), info["final_state"], next_state)
+        rew_parts, term_parts, trunc_parts = [], [], []
+        next_obs_parts, next_state_parts, next_belief_parts = [], [], []
+        for k, env in enumerate(envs):
+            if not active[k]:  # nothing of it is kept: repeat its last outputs
+                rew_parts.append(np.zeros_like(last_rewards[k]))
+                term_parts.append(np.zeros(per, dtype=bool))
+                trunc_parts.append(np.zeros(per, dtype=bool))
+                next_obs_parts.append(obs_parts[k])
+                next_state_parts.append(state_parts[k])
+                if track_belief:
+                    next_belief_parts.append(belief_parts[k])
+                continue
+            o, rewards, term, trunc, info = env.step(actions_np[rows[k]])
+            done = term | trunc
+            # the copies ending now report their last observation and state in final_* entries
+            next_obs, next_state = o, info["state"]
+            next_belief = info.get("belief")
+            if done.any():
+                next_obs = np.where(_expand(done, o), info["final_obs"], o)
+                next_state = np.where(_expand(done, next_state), info["final_state"], next_state)
+                if track_belief:
+                    next_belief = np.where(done[:, None], info["final_belief"], next_belief)
+            obs_parts[k], state_parts[k] = o, info["state"]
             if track_belief:
-                next_belief = np.where(done[:, None], info["final_belief"], next_belief)
+                belief_parts[k] = info["belief"]
+            rew_parts.append(rewards)
+            term_parts.append(term)
+            trunc_parts.append(trunc)
+            next_obs_parts.append(next_obs)
+            next_state_parts.append(next_state)
+            if track_belief:
+                next_belief_parts.append(next_belief)
+        last_rewards = rew_parts
+        obs, rewards = joined(obs_parts), joined(rew_parts)
+        term, trunc = joined(term_parts), joined(trunc_parts)
+        done = term | trunc
         act_buf.append(actions_np)
         rew_buf.append(rewards)
-        obs_buf.append(next_obs)
-        state_buf.append(next_state)
+        obs_buf.append(joined(next_obs_parts))
+        state_buf.append(joined(next_state_parts))
         if track_belief:
-            belief_buf.append(next_belief)
+            belief_buf.append(joined(next_belief_parts))
         lengths += running
         ending = running & done
         terminated |= ending & term
         truncated |= ending & trunc & ~term
         running &= ~done
+        active = [bool(running[r].any()) for r in rows]
         prev_a, prev_r = actions, torch.from_numpy(rewards.astype(np.float32)).to(device)
     T = len(act_buf)
     valid_next = np.arange(T + 1)[None, :] <= lengths[:, None]
@@ -253,6 +320,7 @@ def sample_episodes(
         truncated=torch.from_numpy(truncated).to(device),
         num_actions=num_actions,
         beliefs=stack(belief_buf, valid_next) if track_belief else None,
+        seeds=blocks,
     )
 
 

@@ -64,6 +64,10 @@ class TrainHook(Protocol):
         checkpoint resumed from)."""
 
 
+#: Config fields that say where a run runs, not what it computes: a resume may change them.
+WHERE_IT_RUNS = ("device", "lockstep")
+
+
 def env_options(cfg: TrainConfig) -> dict[str, Any]:
     """The env options a config implies."""
     return {"time_in_state": True} if cfg.time_in_state else {}
@@ -92,7 +96,8 @@ def entropy_weight(cfg: TrainConfig, env_steps: int) -> float:
     return cfg.entropy_start + (cfg.entropy_end - cfg.entropy_start) * frac
 
 
-def _seeds(seed: int) -> tuple[int, int, int]:
+def stream_seeds(seed: int) -> tuple[int, int, int]:
+    """The seeds of a run's env stream, action stream and evaluation stream, from its seed."""
     env_ss, act_ss, eval_ss = np.random.SeedSequence(seed).spawn(3)
     return tuple(
         int(s.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
@@ -106,7 +111,7 @@ def evaluate(agent: Agent, cfg: TrainConfig, index: int) -> dict[str, float]:
 
     Uses its own env and generator seeded by (seed, index) so evaluating never changes training.
     """
-    eval_seed = _seeds(cfg.seed)[2] + index
+    eval_seed = stream_seeds(cfg.seed)[2] + index
     out = {}
     policy = agent.frozen_policy_step()
     for mode in ("greedy", "sampled"):
@@ -130,16 +135,10 @@ class Counters:
     milestones_done: list[int] = field(default_factory=list)
 
 
-def checkpoint_payload(
-    cfg: TrainConfig,
-    learner: Learner,
-    gen: torch.Generator,
-    env,
-    counters: Counters,
-) -> dict[str, Any]:
+def learner_state(learner: Learner) -> dict[str, Any]:
+    """What a checkpoint holds of a learner: its agent's, target critics' and optimisers'
+    states."""
     return {
-        "config": json.dumps(cfg.to_dict()),
-        "package_version": package_version(),
         "agent": learner.agent.state_dict(),
         "target": learner.target.state_dict(),
         "target_shadow": learner.target_shadow.state_dict() if learner.target_shadow else None,
@@ -147,13 +146,32 @@ def checkpoint_payload(
             learner.target_encoder.state_dict() if learner.target_encoder is not None else None
         ),
         "optimisers": {k: v.state_dict() for k, v in learner.optimisers().items()},
+    }
+
+
+def checkpoint_payload(
+    cfg: TrainConfig,
+    learner: dict[str, Any],
+    gen: torch.Generator,
+    env,
+    counters: Counters,
+) -> dict[str, Any]:
+    """A checkpoint's contents: ``learner`` is :func:`learner_state`'s, the random states and
+    counters those of the run."""
+    return {
+        "config": json.dumps(cfg.to_dict()),
+        "package_version": package_version(),
+        **learner,
         "action_rng": gen.get_state(),
         "env_rng": json.dumps(env.rng.bit_generator.state),
         "counters": json.dumps(counters.__dict__),
     }
 
 
-def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) -> Counters:
+def restore_checkpoint(
+    data: dict[str, Any], learner: Learner, gen: torch.Generator, env
+) -> Counters:
+    """Load checkpoint ``data`` into a learner, generator and env; returns its counters."""
     learner.agent.load_state_dict(data["agent"])
     learner.target.load_state_dict(data["target"])
     if learner.target_shadow is not None:
@@ -170,7 +188,8 @@ def _restore(data: dict[str, Any], learner: Learner, gen: torch.Generator, env) 
     return Counters(**json.loads(data["counters"]))
 
 
-def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
+def check_out_dir(out: Path, resume: bool, force: bool) -> None:
+    """Refuse to overwrite a run in ``out`` unless resuming or forced."""
     done, latest = out / "DONE", out / "checkpoints" / "latest.pt"
     if force or resume:
         return
@@ -182,20 +201,23 @@ def _check_out_dir(out: Path, resume: bool, force: bool) -> None:
         )
 
 
-def _stored_config(out: Path) -> dict[str, Any]:
+def stored_config(out: Path) -> dict[str, Any]:
+    """The config.json of the run in ``out`` ({} when there is none)."""
     path = out / "config.json"
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def _check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: int) -> None:
+def check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: int) -> None:
     """A resumed run must have the stored config; only ``steps`` may change, upwards of the
     env steps already taken (continuing to a larger budget, a finished run too), and the
-    device."""
+    device and lockstep."""
     wanted = json.loads(json.dumps(cfg.to_dict()))
-    # the device is where a run runs, not what it computes (and runs from before the field
-    # do not store it)
+    # the device and the lockstep group are where a run runs, not what it computes (and runs
+    # from before the fields do not store them)
     diff = {
-        k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v and k != "device"
+        k: (stored.get(k), v)
+        for k, v in wanted.items()
+        if stored.get(k) != v and k not in WHERE_IT_RUNS
     }
     if set(diff) - {"steps"}:
         raise RunExistsError(
@@ -221,9 +243,14 @@ def train(
 ) -> Path:
     """Train ``cfg`` into ``out_dir``; returns the run directory."""
     cfg.validate()
+    if cfg.lockstep != 1:
+        raise ValueError(
+            f"lockstep={cfg.lockstep}: seeds trained in lockstep run through "
+            "agents.train_lockstep, which sets it"
+        )
     device = resolve_device(cfg.device)  # before anything is written
     out = Path(out_dir)
-    _check_out_dir(out, resume, force)
+    check_out_dir(out, resume, force)
     if cfg.log_gradients and not hooks:
         raise ValueError(
             "log_gradients needs a gradient-logging hook passed as hooks= "
@@ -234,11 +261,11 @@ def train(
     data = ckpt.load(latest) if resuming else None
     stored = ckpt.config_of(data) if data is not None else None
     if data is not None:
-        _check_resume(out, stored, cfg, json.loads(data["counters"])["env_steps"])
+        check_resume(out, stored, cfg, json.loads(data["counters"])["env_steps"])
     done = out / "DONE"
     extending = False
     if resume and done.exists():
-        if (stored if stored is not None else _stored_config(out)).get("steps") == cfg.steps:
+        if (stored if stored is not None else stored_config(out)).get("steps") == cfg.steps:
             return out
         if data is None:
             raise RunExistsError(
@@ -249,7 +276,7 @@ def train(
         # until then the finished run stays as it was
         extending = True
     torch.set_num_threads(cfg.threads)
-    env_seed, act_seed, _ = _seeds(cfg.seed)
+    env_seed, act_seed, _ = stream_seeds(cfg.seed)
     if cfg.seed_before_init:
         torch.manual_seed(cfg.seed)
     agent = build_agent(cfg)
@@ -263,7 +290,7 @@ def train(
     log = RowLog("metrics")
     counters = Counters()
     if data is not None:
-        counters = _restore(data, learner, gen, env)
+        counters = restore_checkpoint(data, learner, gen, env)
         log.restore(
             out / "metrics.parquet",
             data,
@@ -275,7 +302,7 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
         for stale in (out / "DONE", out / "metrics.parquet"):
             stale.unlink(missing_ok=True)
-    watch = _solve_watch(cfg, log.frame()) if cfg.stop_when_solved else None
+    watch = solve_watch(cfg, log.frame()) if cfg.stop_when_solved else None
 
     def write_config() -> None:
         atomic_write_text(
@@ -310,7 +337,11 @@ def train(
             states.update(hook.state())
         ckpt.save(
             latest,
-            {**checkpoint_payload(cfg, learner, gen, env, counters), **log.state(), **states},
+            {
+                **checkpoint_payload(cfg, learner_state(learner), gen, env, counters),
+                **log.state(),
+                **states,
+            },
         )
 
     def keep_milestones(final: bool) -> None:
@@ -320,7 +351,7 @@ def train(
                 counters.milestones_done.append(m)
                 ckpt.save(
                     out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
-                    checkpoint_payload(cfg, learner, gen, env, counters),
+                    checkpoint_payload(cfg, learner_state(learner), gen, env, counters),
                 )
 
     def eval_row(scheduled: bool = True) -> dict[str, Any]:
@@ -434,7 +465,7 @@ def train(
     return out
 
 
-def _solve_watch(cfg: TrainConfig, rows: pd.DataFrame) -> SolveWatch:
+def solve_watch(cfg: TrainConfig, rows: pd.DataFrame) -> SolveWatch:
     """The solve watch of ``cfg``'s run, fed with the training rows it already has (resume)."""
     threshold = solve_threshold(cfg.env)
     assert threshold is not None  # TrainConfig.validate checked it

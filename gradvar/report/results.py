@@ -42,6 +42,7 @@ _NOT_VARIANT = {
     "seed",
     "threads",
     "device",
+    "lockstep",
     "tensorboard",
     "package_version",
     "source_commit",
