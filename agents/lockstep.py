@@ -140,6 +140,23 @@ def _recover_commit(outs: list[Path]) -> None:
             path.unlink()
 
 
+def resumable_together(out_dirs: Sequence[str | Path]) -> bool:
+    """Whether :func:`train_lockstep` can take up these run directories together: their
+    unfinished runs are all fresh or all at the same update (as a lockstep run leaves them).
+
+    Finishes or undoes an interrupted group checkpoint first, as a resume would.
+    """
+    outs = [Path(o) for o in out_dirs]
+    _recover_commit(outs)
+    updates = set()
+    for out in outs:
+        latest = out / "checkpoints" / "latest.pt"
+        if (out / "DONE").exists():
+            continue
+        updates.add(json.loads(ckpt.load(latest)["counters"])["update"] if latest.exists() else 0)
+    return len(updates) <= 1
+
+
 def _stacked_learner(cfg: TrainConfig, states: list[dict[str, Any]], device) -> Learner:
     """One learner of every seed's learner state (``agents.train.learner_state``'s format)."""
     # templates only: their weights are replaced by the states below

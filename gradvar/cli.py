@@ -431,6 +431,13 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         help="where every job trains and measures (ray, slurm: one GPU per job with cuda; "
         "default: the jobs' configs, cpu)",
     )
+    where.add_argument(
+        "--lockstep",
+        type=int,
+        metavar="K",
+        help="local: train up to K jobs that differ only in their seed in one process, as one "
+        "seed-stacked agent (default 1: one process per job)",
+    )
     r.add_argument(
         "--force", action="store_true", help="use --out although its manifest holds another spec"
     )
@@ -524,6 +531,7 @@ def _sweep_run(args: argparse.Namespace) -> int:
         "cluster": args.submitit_cluster,
         "wait": args.wait,
         "device": args.device,
+        "lockstep": args.lockstep,
     }
     options = ExecutorOptions.from_dict(
         {**executor, **{k: v for k, v in where.items() if v is not None}}

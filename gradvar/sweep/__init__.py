@@ -53,10 +53,12 @@ from gradvar.sweep.jobs import (
     is_running,
     job_dir,
     job_lock,
+    lockstep_groups,
     manifest_jobs,
     prepare,
     read_manifest,
     record_failure,
+    run_group,
     run_job,
 )
 from gradvar.sweep.spec import (
@@ -97,7 +99,9 @@ __all__ = [
     "prepare",
     "read_manifest",
     "record_failure",
+    "run_group",
     "run_job",
+    "lockstep_groups",
     "CHECKPOINT_WORDS",
     "Job",
     "MeasureSpec",

@@ -215,26 +215,131 @@ def run_job(
         (jdir / "error.txt").unlink(missing_ok=True)
         _log_attempt(jdir, "start")
         try:
-            _train_and_measure(Path(sweep_dir), job, jdir, device)
+            run = _train(_train_config(job, device), jdir / "run")
+            _measure_and_write(Path(sweep_dir), job, run, device)
         except Exception as err:  # any failure of this job is its own: report it, go on
-            text = error_text(err)
-            atomic_write_text(jdir / "error.txt", text)
-            _log_attempt(jdir, "failed", error=text.splitlines()[0])
-            return _outcome(job, "failed", start, text.splitlines()[0])
-        atomic_write_text(jdir / "DONE", json.dumps({"finished": _now(), "id": job.id}))
-        _log_attempt(jdir, "finished")
+            return _failed(jdir, job, err, start)
+        _finished(jdir, job)
     return _outcome(job, "done", start)
 
 
-def _train_and_measure(out: Path, job: Job, jdir: Path, device: str | None) -> None:
+def run_group(
+    sweep_dir: str | os.PathLike, jobs: list[dict[str, Any] | Job], device: str | None = None
+) -> list[dict[str, Any]]:
+    """:func:`run_job` of jobs that differ only in their seed, trained together in this process
+    (``agents.train_lockstep``); returns their outcomes in order.
+
+    Each job keeps :func:`run_job`'s bookkeeping (its lock, attempts.jsonl, error.txt, DONE,
+    measurement and dataset parts). A failure of the shared training fails every job trained;
+    a failing measurement fails its own job only. Jobs whose runs were started apart (their
+    checkpoints at different updates, e.g. by a sweep without lockstep) train one by one.
+    """
+    from agents.lockstep import resumable_together, train_lockstep
+
+    jobs = [j if isinstance(j, Job) else Job.from_dict(j) for j in jobs]
+    start = time.perf_counter()
+    outcomes: dict[str, dict[str, Any]] = {}
+    with contextlib.ExitStack() as locks:
+        ready = []
+        for job in jobs:
+            jdir = job_dir(sweep_dir, job.id)
+            if not locks.enter_context(job_lock(jdir)):
+                outcomes[job.id] = _outcome(job, "busy", start)
+            elif (jdir / "DONE").exists():
+                outcomes[job.id] = _outcome(job, "skipped", start)
+            elif job.config is None:
+                atomic_write_text(jdir / "error.txt", f"{job.error}\n")
+                outcomes[job.id] = _outcome(job, "failed", start, job.error)
+            else:
+                (jdir / "error.txt").unlink(missing_ok=True)
+                _log_attempt(jdir, "start")
+                ready.append(job)
+        runs = [job_dir(sweep_dir, job.id) / "run" for job in ready]
+        cfgs = [_train_config(job, device) for job in ready]
+        trained = []
+        if len(ready) > 1 and resumable_together(runs):
+            try:
+                train_lockstep(cfgs, runs, resume=True, progress=False)
+                trained = list(zip(ready, runs))
+            except Exception as err:  # the shared training failed: so did every job of it
+                for job, run in zip(ready, runs):
+                    outcomes[job.id] = _failed(run.parent, job, err, start)
+        else:
+            for job, cfg, run in zip(ready, cfgs, runs):
+                try:
+                    trained.append((job, _train(cfg, run)))
+                except Exception as err:
+                    outcomes[job.id] = _failed(run.parent, job, err, start)
+        for job, run in trained:
+            try:
+                _measure_and_write(Path(sweep_dir), job, run, device)
+            except Exception as err:
+                outcomes[job.id] = _failed(run.parent, job, err, start)
+                continue
+            _finished(run.parent, job)
+            outcomes[job.id] = _outcome(job, "done", start)
+    return [outcomes[job.id] for job in jobs]
+
+
+def lockstep_groups(jobs: list[Job], size: int) -> list[list[Job]]:
+    """``jobs`` in groups of up to ``size`` that differ only in their seed (env, agent and the
+    rest of the config alike), in the order of their first job; a job that cannot train in
+    lockstep (no config, gradient logging, tensorboard) is a group of its own.
+
+    Grouping the whole sweep, not only its pending jobs, keeps a group the same across reruns,
+    so a killed group resumes with the seeds it had.
+    """
+    groups: dict[str, list[list[Job]]] = {}
+    alone: list[list[Job]] = []
+    order: list[tuple[str, int] | list[Job]] = []
+    for job in jobs:
+        config = job.config
+        if config is None or config.get("log_gradients") or config.get("tensorboard"):
+            alone.append([job])
+            order.append(alone[-1])
+            continue
+        key = json.dumps(
+            {"config": {k: v for k, v in config.items() if k != "seed"}, "measure": job.measure},
+            sort_keys=True,
+        )
+        chunks = groups.setdefault(key, [])
+        if not chunks or len(chunks[-1]) == size:
+            chunks.append([])
+            order.append((key, len(chunks) - 1))
+        chunks[-1].append(job)
+    return [item if isinstance(item, list) else groups[item[0]][item[1]] for item in order]
+
+
+def _train_config(job: Job, device: str | None) -> TrainConfig:
+    cfg = TrainConfig.from_dict(job.config)
+    return cfg.replace(device=device) if device is not None else cfg
+
+
+def _failed(jdir: Path, job: Job, err: BaseException, start: float) -> dict[str, Any]:
+    """Record a failure of ``job`` (error.txt, attempts.jsonl); returns its outcome."""
+    text = error_text(err)
+    atomic_write_text(jdir / "error.txt", text)
+    _log_attempt(jdir, "failed", error=text.splitlines()[0])
+    return _outcome(job, "failed", start, text.splitlines()[0])
+
+
+def _finished(jdir: Path, job: Job) -> None:
+    atomic_write_text(jdir / "DONE", json.dumps({"finished": _now(), "id": job.id}))
+    _log_attempt(jdir, "finished")
+
+
+def _train(cfg: TrainConfig, run: Path) -> Path:
     import agents
-    from gradvar.measure import checkpoint_paths, measure
     from gradvar.measure.training_log import training_hooks
 
-    cfg = TrainConfig.from_dict(job.config)
-    if device is not None:
-        cfg = cfg.replace(device=device)
-    run = agents.train(cfg, jdir / "run", resume=True, progress=False, hooks=training_hooks(cfg))
+    return agents.train(cfg, run, resume=True, progress=False, hooks=training_hooks(cfg))
+
+
+def _measure_and_write(out: Path, job: Job, run: Path, device: str | None) -> None:
+    """The job's measurement (if its spec asks) of its finished run, then its dataset parts."""
+    from gradvar.measure import checkpoint_paths, measure
+
+    jdir = job_dir(out, job.id)
     measured = {}
     if job.measure is not None:
         spec = MeasureSpec.from_dict(job.measure)

@@ -30,6 +30,7 @@ from gradvar.sweep import (
     job_lock,
     load_dataset,
     load_spec,
+    lockstep_groups,
     manifest_jobs,
     prepare,
     run_job,
@@ -450,3 +451,27 @@ def test_the_device_is_where_jobs_run_not_what_they_are(tmp_path, monkeypatch, c
     assert json.loads((job_dir(out, job.id) / "run" / "config.json").read_text())["device"] == "cpu"
     with pytest.raises(SweepError, match=r"unknown device 'tpu'; valid: cpu, cuda"):
         ExecutorOptions.from_dict({"device": "tpu"})
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_trains_each_seed_group_together_and_keeps_the_ids(reference, tmp_path):
+    out = tmp_path / "sweep"
+    assert main(sweep_args(out, "--workers", "2", "--lockstep", "2")) == 0
+    check_complete(out)
+    # where jobs run, not what they are: the same jobs, ids and spec digest
+    ours, theirs = (json.loads((d / "manifest.json").read_text()) for d in (out, reference))
+    assert ours["spec_digest"] == theirs["spec_digest"]
+    assert [j["id"] for j in ours["jobs"]] == [j["id"] for j in theirs["jobs"]]
+    for job in manifest_jobs(out):
+        config = json.loads((job_dir(out, job.id) / "run" / "config.json").read_text())
+        assert config["lockstep"] == 2 and config["seed"] == job.seed
+    assert list(rows(out).columns) == list(rows(reference).columns)
+    groups = lockstep_groups(manifest_jobs(out), 2)
+    assert [len(g) for g in groups] == [2, 2, 2, 2]
+    assert all(len({(j.env, j.agent) for j in g}) == 1 for g in groups)
+    assert [len(g) for g in lockstep_groups(manifest_jobs(out), 3)] == [2] * 4
+    assert ExecutorOptions.from_dict({"lockstep": 4}).lockstep == 4
+    with pytest.raises(SweepError, match="lockstep runs with the local executor only, not ray"):
+        ExecutorOptions.from_dict({"kind": "ray", "lockstep": 2})
+    with pytest.raises(SweepError, match="executor lockstep must be >= 1, got 0"):
+        ExecutorOptions.from_dict({"lockstep": 0})

@@ -23,19 +23,25 @@ from gradvar.sweep.executors.base import (
 from gradvar.sweep.executors.local import run_local
 from gradvar.sweep.executors.ray import run_ray
 from gradvar.sweep.executors.slurm import run_slurm
-from gradvar.sweep.jobs import is_running, job_dir
+from gradvar.sweep.jobs import is_running, job_dir, lockstep_groups
 from gradvar.sweep.spec import Job
 
 __all__ = ["EXECUTORS", "SUBMITIT_CLUSTERS", "ExecutorOptions", "Report", "execute", "run_jobs"]
 
 
 def execute(
-    sweep_dir: Path, jobs: list[Job], options: ExecutorOptions, report: Report
+    sweep_dir: Path,
+    jobs: list[Job],
+    options: ExecutorOptions,
+    report: Report,
+    groups: list[list[Job]] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run ``jobs`` with the executor ``options.kind``; returns their outcomes."""
+    """Run ``jobs`` with the executor ``options.kind``; returns their outcomes. ``groups``
+    (local only) partitions them into jobs trained together; None: one job each."""
     options.validate()
     if options.kind == "local":
-        return run_local(sweep_dir, jobs, options.workers or cores(), report, options.device)
+        groups = groups if groups is not None else [[job] for job in jobs]
+        return run_local(sweep_dir, groups, options.workers or cores(), report, options.device)
     if options.kind == "ray":
         return run_ray(sweep_dir, jobs, options, report)
     return run_slurm(sweep_dir, jobs, options, report)
@@ -49,7 +55,8 @@ def run_jobs(
 ) -> list[dict[str, Any]]:
     """Run every job of a prepared sweep that is not done through the executor ``options``.
 
-    ``options`` is a :class:`ExecutorOptions`; ``report`` is called with each
+    ``options`` is a :class:`ExecutorOptions` (with ``lockstep`` > 1, jobs that differ only in
+    their seed train in groups of up to that many); ``report`` is called with each
     job and its outcome as it ends (done jobs are reported as ``skipped`` at once). Jobs running
     elsewhere (their lock is held) are left to that process and reported as ``busy``. Returns
     the outcomes; a SLURM submission that does not wait returns only those of unsubmitted jobs.
@@ -70,6 +77,15 @@ def run_jobs(
             continue
         outcomes.append(outcome)
         report(job, outcome)
+    groups = None
+    if options.lockstep > 1:
+        # grouped over the whole sweep, then cut to the jobs to run (see lockstep_groups)
+        pending = {job.id for job in todo}
+        groups = [
+            [job for job in group if job.id in pending]
+            for group in lockstep_groups(jobs, options.lockstep)
+        ]
+        groups = [group for group in groups if group]
     if todo:
-        outcomes += execute(out, todo, options, report)
+        outcomes += execute(out, todo, options, report, groups)
     return outcomes

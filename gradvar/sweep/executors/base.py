@@ -59,6 +59,10 @@ class ExecutorOptions:
     """cpu or cuda: where every job trains and measures (ray and slurm then ask one GPU per
     job); None: each job's own config (cpu by default). Not part of a job's id, so a sweep can
     be continued on another device."""
+    lockstep: int = 1
+    """local: train up to this many jobs that differ only in their seed in one process, as one
+    seed-stacked agent (``agents.train_lockstep``); 1: one process per job. Not part of a job's
+    id either."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ExecutorOptions:
@@ -77,7 +81,9 @@ class ExecutorOptions:
             )
         if self.device is not None and self.device not in DEVICES:
             raise SweepError(f"unknown device {self.device!r}; valid: {', '.join(DEVICES)}")
-        for name in ("workers", "array_parallelism", "cpus_per_task", "time"):
+        if self.lockstep != 1 and self.kind != "local":
+            raise SweepError(f"lockstep runs with the local executor only, not {self.kind}")
+        for name in ("workers", "array_parallelism", "cpus_per_task", "time", "lockstep"):
             value = getattr(self, name)
             if value is not None and int(value) < 1:
                 raise SweepError(f"executor {name} must be >= 1, got {value}")

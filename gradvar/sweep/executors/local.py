@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from gradvar.sweep.executors.base import Report, crashed_outcome, init_worker
-from gradvar.sweep.jobs import run_job
+from gradvar.sweep.jobs import run_group, run_job
 from gradvar.sweep.spec import Job
 
 
@@ -39,28 +39,46 @@ def _init_pool_worker(parent: int) -> None:
 
 
 def run_local(
-    sweep_dir: Path, jobs: list[Job], workers: int, report: Report, device: str | None = None
+    sweep_dir: Path,
+    groups: list[list[Job]],
+    workers: int,
+    report: Report,
+    device: str | None = None,
 ) -> list[dict[str, Any]]:
     """A pool of ``workers`` processes on this machine, started with spawn (torch and fork do
-    not mix), each with one torch thread; ``device`` as :func:`gradvar.sweep.run_job`'s."""
+    not mix), each with one torch thread; ``device`` as :func:`gradvar.sweep.run_job`'s.
+
+    Each group of ``groups`` runs in one task: a job alone through ``run_job``, several (that
+    differ only in their seed) through ``run_group``.
+    """
     outcomes = []
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(
-        max_workers=max(1, min(workers, len(jobs))),
+        max_workers=max(1, min(workers, len(groups))),
         mp_context=context,
         initializer=_init_pool_worker,
         initargs=(os.getpid(),),
     )
     try:
-        futures = {pool.submit(run_job, str(sweep_dir), job.to_dict(), device): job for job in jobs}
+        futures = {}
+        for group in groups:
+            if len(group) == 1:
+                future = pool.submit(run_job, str(sweep_dir), group[0].to_dict(), device)
+            else:
+                future = pool.submit(
+                    run_group, str(sweep_dir), [job.to_dict() for job in group], device
+                )
+            futures[future] = group
         for future in as_completed(futures):
-            job = futures[future]
+            group = futures[future]
             try:
-                outcome = future.result()
+                result = future.result()
+                results = [result] if len(group) == 1 else result
             except Exception as err:  # the worker died (e.g. the OOM killer): BrokenProcessPool
-                outcome = crashed_outcome(sweep_dir, job, err)
-            outcomes.append(outcome)
-            report(job, outcome)
+                results = [crashed_outcome(sweep_dir, job, err) for job in group]
+            for job, outcome in zip(group, results):
+                outcomes.append(outcome)
+                report(job, outcome)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     return outcomes
