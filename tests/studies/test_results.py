@@ -56,6 +56,18 @@ def test_runs_of_different_configs_are_never_averaged_as_seeds(results_dir, layo
     assert set(gr.final_returns(found.metrics())["runs"]) == {2}
 
 
+def test_where_a_run_ran_names_no_variant(results_dir, layout, tmp_path):
+    """Seeds trained alone and in lockstep, on one device or another, pool as one variant."""
+    for i, seed in enumerate(layout.seeds):
+        run = tmp_path / f"seed{seed}"
+        shutil.copytree(results_dir / layout.env / "sym-ac" / f"seed{seed}", run)
+        config = json.loads((run / "config.json").read_text())
+        where = {"lockstep": 4, "threads": 2} if i % 2 else {"lockstep": 1, "device": "cuda"}
+        (run / "config.json").write_text(json.dumps({**config, **where}))
+    found = gr.discover(tmp_path)
+    assert sorted(set(found.variants().values())) == ["sym-ac"]
+
+
 def _sweep_dataset(results_dir, layout, out) -> None:
     """The layout `gradvar sweep` writes, from the real runs' metrics."""
     for agent in layout.agents:
