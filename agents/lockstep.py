@@ -88,12 +88,9 @@ class _Seed:
     summary: dict[str, Any] | None = None
     """Set once it has finished: what DONE says."""
     solved: dict[str, Any] | None = None
+    """The evaluation that confirmed a solve (``stop_when_solved``)."""
     steps_at_start: int = 0
     resumed: bool = False
-
-    @property
-    def latest(self) -> Path:
-        return self.out / "checkpoints" / "latest.pt"
 
 
 def _same_but_seed(cfgs: Sequence[TrainConfig]) -> None:

@@ -30,7 +30,7 @@ import envs
 from agents import checkpoint as ckpt
 from agents.a2c import Learner, update
 from agents.agent import Agent
-from agents.config import TrainConfig
+from agents.config import ConfigError, TrainConfig
 from agents.device import resolve_device
 from agents.io import atomic_write_text, package_version, source_commit
 from agents.rollout import EpisodeBatch, sample_episodes
@@ -244,9 +244,9 @@ def train(
     """Train ``cfg`` into ``out_dir``; returns the run directory."""
     cfg.validate()
     if cfg.lockstep != 1:
-        raise ValueError(
+        raise ConfigError(
             f"lockstep={cfg.lockstep}: seeds trained in lockstep run through "
-            "agents.train_lockstep, which sets it"
+            "agents.train_lockstep (gradvar sweep --lockstep), which sets it"
         )
     device = resolve_device(cfg.device)  # before anything is written
     out = Path(out_dir)

@@ -170,6 +170,8 @@ def test_a_kill_inside_a_group_checkpoint_is_finished_or_undone(tmp_path, monkey
 
 
 def test_refuses_what_it_cannot_train_together(tmp_path):
+    with pytest.raises(agents.ConfigError, match="lockstep=2: seeds trained in lockstep run"):
+        agents.train(tiny().replace(lockstep=2), tmp_path / "alone")
     with pytest.raises(ValueError, match=r"differ only in seed; these differ: \['actor_lr'\]"):
         agents.train_lockstep(
             [tiny(seed=1), tiny(seed=2, actor_lr=0.0123)], [tmp_path / "a", tmp_path / "b"]
