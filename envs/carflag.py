@@ -100,6 +100,10 @@ class CarFlagCore(BatchedCore):
         support[:, 2] = [-1.0, 1.0]
         return support
 
+    def reward_bound(self) -> float:
+        """1: the only reward is +1 or -1 at the end of the road."""
+        return 1.0
+
     def set_states(self, idx: np.ndarray, states: np.ndarray, elapsed: np.ndarray) -> None:
         """Put copies ``idx`` into ``states`` (``[x, v, heaven]`` rows); the side is then known.
 

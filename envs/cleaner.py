@@ -145,6 +145,10 @@ class CleanerCore(BatchedCore):
         """The one candidate state, ``state`` itself, shape ``(1, *state_shape)``."""
         return np.asarray(state, dtype=np.float32)[None]
 
+    def reward_bound(self) -> float:
+        """2: each robot cleans at most one cell per step."""
+        return 2.0
+
     def set_states(self, idx: np.ndarray, states: np.ndarray, elapsed: np.ndarray) -> None:
         """Decode robots and dirt of copies ``idx`` from one-hot ``states``, at step ``elapsed``.
 

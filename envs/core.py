@@ -71,6 +71,10 @@ class BatchedCore(ABC):
     def belief_support(self, state: np.ndarray) -> np.ndarray:
         """The K candidate states that ``beliefs()`` weights, for a copy in ``state``."""
 
+    def reward_bound(self) -> float | None:
+        """The largest |reward| of one step (None: not known), for bounds on values."""
+        return None
+
     @abstractmethod
     def set_states(self, idx: np.ndarray, states: np.ndarray, elapsed: np.ndarray) -> None:
         """Put copies ``idx`` into hidden ``states`` after ``elapsed`` steps (for oracle rollouts).

@@ -572,6 +572,10 @@ class TabularCore(BatchedCore):
     def belief_support(self, state: np.ndarray) -> np.ndarray:
         return np.arange(self.model.num_states)
 
+    def reward_bound(self) -> float:
+        """The largest |R[a, s, s', o]| of the model."""
+        return float(np.abs(self.model.R.distinct_values()).max())
+
     def set_states(self, idx: np.ndarray, states: np.ndarray, elapsed: np.ndarray) -> None:
         """Put copies ``idx`` into ``states``; ``elapsed`` is unused (the model has no clock)."""
         idx = np.asarray(idx, dtype=np.int64)
