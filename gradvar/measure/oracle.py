@@ -22,6 +22,11 @@ Conventions and choices:
   time-limited problem, and they depend on t through the cap (the GRU memory carries no clock).
 - Only the first episode after ``set_state`` counts: a copy's return stops at its first end
   (terminated or truncated) and whatever the same-step autoreset started is ignored.
+- ``horizon`` k (None: none) also stops every rollout after k steps, dropping the discounted
+  rest of its return: each value then misses at most R_max (gamma^k + ... + gamma^(n-1)) of
+  it, for rewards bounded by R_max and n the steps left before the cap
+  (``gradvar.measure.plan.truncation_bias_bound``). A horizon at or above the steps left
+  changes nothing, bit for bit.
 - Every starting point of the whole bank, times 2 (Q, V) times ``num_rollouts``, is one job. The
   jobs run on one batched env of ``chunk`` copies (the run's env: same cap and options) as a pool:
   a copy whose rollout ends is refilled with the next job before the next step, so no copy idles
@@ -140,6 +145,8 @@ class OracleValues:
     rollout_steps: int
     #: The split-rollout noise tables (None with one rollout, which has no second half).
     noise: OracleNoise | None = None
+    #: Steps after which every rollout was stopped (None: at the episode's end only).
+    horizon: int | None = None
 
     def squared_errors(self, values: torch.Tensor, kind: str) -> torch.Tensor:
         """(B, T) per-step (values - V_exact)^2 for V(h) (``kind`` "h") or V(s, h) ("hs"),
@@ -182,12 +189,16 @@ def rollout_returns(
     gamma: float,
     seed: int,
     chunk: int = 4096,
+    horizon: int | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Discounted return and length of the first episode of every job, both (num_jobs,).
 
     Each job restarts an env copy in its state after its elapsed steps, takes its first action
     (or samples it from the policy head on its memory), then follows the policy. Copies run as
-    a refilled pool of ``min(chunk, num_jobs)``; jobs are started in index order.
+    a refilled pool of ``min(chunk, num_jobs)``; jobs are started in index order. ``horizon``
+    (None: none) ends a job's return after that many steps. ``progress`` is called after every
+    env step with the steps simulated so far (all copies together).
     """
     if num_jobs == 0:
         return np.zeros(0), np.zeros(0, dtype=np.int64)
@@ -210,6 +221,7 @@ def rollout_returns(
     obs = as_tensor(obs_np)
     next_job = 0
     actions = np.zeros(n, dtype=np.int64)
+    done_steps = 0
 
     def sample(logits: torch.Tensor) -> np.ndarray:
         return torch.multinomial(torch.softmax(logits, -1), 1, generator=gen)[:, 0].numpy()
@@ -254,6 +266,11 @@ def rollout_returns(
         disc[active] *= gamma
         steps[active] += 1
         ended = active & (terminated | truncated)
+        if horizon is not None:
+            ended |= active & (steps >= horizon)
+        if progress is not None:
+            done_steps += int(active.sum())
+            progress(done_steps)
         out[slot_job[ended]] = ret[ended]
         lengths[slot_job[ended]] = steps[ended]
         slot_job[ended] = -1
@@ -332,16 +349,22 @@ def oracle_values(
     seed: int,
     gamma: float | None = None,
     chunk: int = 4096,
+    horizon: int | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> OracleValues:
     """Monte-Carlo oracle values Qtilde, Vtilde, Q, V of the frozen policy on ``batch``.
 
     ``batch`` must come from ``loaded``'s policy, sampled with ``belief=True`` (see the module
     docstring for the conventions). ``gamma`` defaults to the run's training discount.
+    ``horizon`` (None: none) stops every rollout after that many steps; ``progress`` is called
+    with the rollout steps simulated so far (see :func:`rollout_returns`).
     """
     if num_rollouts < 1:
         raise ValueError(f"num_rollouts must be >= 1, got {num_rollouts}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if horizon is not None and horizon < 1:
+        raise ValueError(f"horizon must be >= 1 or None, got {horizon}")
     gamma = float(loaded.config.gamma if gamma is None else gamma)
     R = int(num_rollouts)
     probe = make_env(loaded.config, 1, seed=0, belief=False)
@@ -358,7 +381,9 @@ def oracle_values(
         first_actions = np.where(is_v, -1, taken[p])
         return pts["state"][p], pts["step"][p], memories[torch.from_numpy(p)], first_actions
 
-    returns, lengths = rollout_returns(loaded, P * 2 * R, job_info, gamma, seed, chunk)
+    returns, lengths = rollout_returns(
+        loaded, P * 2 * R, job_info, gamma, seed, chunk, horizon, progress
+    )
     returns = returns.reshape(P, 2, R)
     q, q_se = _mean_se(returns[:, 0])
     v, v_se = _mean_se(returns[:, 1])
@@ -436,4 +461,5 @@ def oracle_values(
         points=points,
         rollout_steps=int(lengths.sum()),
         noise=split,
+        horizon=horizon,
     )
