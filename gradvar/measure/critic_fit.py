@@ -10,6 +10,7 @@ targets of a truncated episode stop at the cap, as the measured objective does.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -47,16 +48,25 @@ def fit_critics(
 
 
 def fit_critic_sets(
-    loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit, seed: int
+    loaded: LoadedAgent,
+    kinds: tuple[str, ...],
+    fit: CriticFit,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
 ) -> dict[str, Critic]:
     """Critics for ``kinds`` written with their fit (``h``, ``hs``, ``s``, ``h@2``, ...), all
-    fitted in one pass (:func:`fit_critics`); a kind only some fits ask for is fitted in those."""
+    fitted in one pass (:func:`fit_critics`); a kind only some fits ask for is fitted in those.
+    ``progress`` is called after every update with the updates done."""
     wanted = sorted({fit_of(name)[::-1] for name in kinds})  # (fit, kind), fit 1's first
-    return _fit(loaded, wanted, fit, seed) if wanted else {}
+    return _fit(loaded, wanted, fit, seed, progress) if wanted else {}
 
 
 def _fit(
-    loaded: LoadedAgent, wanted: list[tuple[int, str]], fit: CriticFit, seed: int
+    loaded: LoadedAgent,
+    wanted: list[tuple[int, str]],
+    fit: CriticFit,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
 ) -> dict[str, Critic]:
     """Fit one critic per (fit, kind) of ``wanted``.
 
@@ -101,6 +111,8 @@ def _fit(
             opts[name].zero_grad(set_to_none=True)
             loss.backward()
             opts[name].step()
+        if progress is not None:
+            progress(step + 1)
     for c in critics.values():
         c.eval().requires_grad_(False)
     return critics

@@ -116,6 +116,7 @@ def stream_reference(
     budget: ReferenceBudget,
     seed: int,
     belief: bool = False,
+    progress: Callable[[int], None] | None = None,
 ) -> StreamedReference:
     """Grow g_ref chunk by chunk until ``budget`` says stop (see the module docstring).
 
@@ -123,7 +124,7 @@ def stream_reference(
     for the same seed and budget, and independent of every other bank of the measurement.
     A stop is checked after every round of ``groups`` chunks, so every group holds as many
     chunks as every other; chunks shrink below ``budget.chunk`` where a round of them would
-    pass ``max_episodes``.
+    pass ``max_episodes``. ``progress`` is called after every chunk with the episodes so far.
     """
     budget.validate()
     agent = loaded.agent
@@ -150,6 +151,8 @@ def stream_reference(
             steps += chunk.num_steps
             returns_sum += float(chunk.returns().sum())
             n += chunk.batch_size
+            if progress is not None:
+                progress(n)
         half = budget.groups // 2
         split = split_half_cosine(
             sums[:half].sum(0) / counts[:half].sum(), sums[half:].sum(0) / counts[half:].sum()
