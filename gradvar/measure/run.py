@@ -10,6 +10,9 @@ Per checkpoint:
    oracle values (Monte-Carlo continuations from set states) and critic values;
 4. one pass of the batched gradient engine streams per-unit gradients of every estimator into
    minibatch draws for every M and into streaming statistics (no N x P matrix is stored).
+Before them, a plan (:class:`gradvar.measure.plan.Planner`) states the work and time of each
+stage, named as the stage times that every measurement records; the oracle's rollouts stop at
+its horizon (``oracle_horizon``).
 The unit is the episode (the i.i.d. unit) or, with ``unit="transitions"``, single transitions
 (the paper's formula; g_ref is then the per-transition mean): i.i.d. draws of the policy's
 transitions, one from each of ``draws`` x the largest M episodes (:func:`transition_bank`), so
@@ -21,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -58,6 +61,7 @@ from gradvar.measure.gradients import (
     per_episode_gradients,
 )
 from gradvar.measure.oracle import OracleValues, oracle_values
+from gradvar.measure.plan import Log, Planner, planned_rollout_steps
 from gradvar.measure.reference import ReferenceBudget, stream_reference
 from gradvar.measure.stats import (
     ReferenceGroups,
@@ -246,9 +250,14 @@ def measured_names(mc: MeasureConfig) -> tuple[str, ...]:
 
 
 def _reference(
-    loaded: LoadedAgent, mc: MeasureConfig, critics: dict[str, Critic], streams: Streams
+    loaded: LoadedAgent,
+    mc: MeasureConfig,
+    critics: dict[str, Critic],
+    streams: Streams,
+    plan: Planner,
 ) -> Reference:
-    """g_ref on its own episodes: a fixed bank, or streamed until it resolves G."""
+    """g_ref on its own episodes: a fixed bank, or streamed until it resolves G (``plan``
+    reports the progress)."""
     cfg = loaded.config
     q_est = mc.q_estimator or cfg.q_estimator
     form = mc.forms[0]  # every form's estimators have the same mean G
@@ -270,7 +279,9 @@ def _reference(
             )
             return weights((mc.ref_estimator,), chunk_inputs, form)
 
-        streamed = stream_reference(loaded, weigh, budget, streams.reference)
+        planned = plan.stages["reference"].episodes
+        progress = plan.progress("reference", planned, "episodes", upto=True)
+        streamed = stream_reference(loaded, weigh, budget, streams.reference, progress=progress)
         return Reference(
             g_ref=streamed.mean,
             episodes=streamed.episodes,
@@ -292,7 +303,7 @@ def _reference(
     oracle_ref = needs_oracle((mc.ref_estimator,))
     ref_bank = loaded.sample(ref_n, seed=streams.reference, belief=oracle_ref)
     ref_oracle = (
-        oracle_values(loaded, ref_bank, mc.oracle_rollouts, streams.rollouts + 1)
+        _oracle(loaded, mc, ref_bank, streams.rollouts + 1, plan, "reference")
         if oracle_ref
         else None
     )
@@ -327,8 +338,31 @@ def _reference(
     )
 
 
+def _oracle(
+    loaded: LoadedAgent,
+    mc: MeasureConfig,
+    batch: EpisodeBatch,
+    seed: int,
+    plan: Planner,
+    stage: str,
+) -> OracleValues:
+    """Oracle values on ``batch`` with the plan's horizon, their progress reported in
+    ``stage``."""
+    horizon = plan.horizon.horizon
+    total = planned_rollout_steps(batch, mc.oracle_rollouts, horizon)
+    progress = plan.progress(stage, total, "oracle rollout steps")
+    return oracle_values(
+        loaded, batch, mc.oracle_rollouts, seed, horizon=horizon, progress=progress
+    )
+
+
 def _bank(
-    loaded: LoadedAgent, mc: MeasureConfig, names: tuple[str, ...], ref: Reference, streams
+    loaded: LoadedAgent,
+    mc: MeasureConfig,
+    names: tuple[str, ...],
+    ref: Reference,
+    streams: Streams,
+    plan: Planner,
 ) -> Bank:
     """The measurement bank of draws x max M units, with oracle values where needed."""
     bank_n = mc.draws * mc.max_batch
@@ -342,7 +376,7 @@ def _bank(
         pool = int(math.ceil(1.2 * bank_n * longest * ref.episodes / max(rb.num_steps, 1))) + 8
         episodes, steps_drawn = transition_bank(loaded, bank_n, pool, streams.bank, belief)
     oracle = (
-        oracle_values(loaded, episodes, mc.oracle_rollouts, streams.rollouts) if belief else None
+        _oracle(loaded, mc, episodes, streams.rollouts, plan, "bank and oracle") if belief else None
     )
     return Bank(episodes, oracle, steps_drawn)
 
@@ -361,9 +395,25 @@ def _ref_noise(mc: MeasureConfig, ref: Reference, sink: StreamingEstimates | Non
     return ref.episodes * tr_sigma / ref.bank.num_steps**2
 
 
-def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]:
+def _counted(
+    stream: Iterator[torch.Tensor], progress: Callable[[float], None]
+) -> Iterator[torch.Tensor]:
+    """``stream``'s (E, b, P) blocks, ``progress`` called with the units done after each."""
+    done = 0
+    for block in stream:
+        yield block
+        done += block.shape[1]
+        progress(done)
+
+
+def measure_checkpoint(
+    loaded: LoadedAgent, mc: MeasureConfig, log: Log | None = None
+) -> dict[str, Any]:
     """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict,
-    for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all)."""
+    for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all).
+
+    ``log`` gets the plan before the stages, progress lines while they run and a line as
+    each ends (:class:`gradvar.measure.plan.Planner`)."""
     mc.validate()
     keep_large_blocks_mapped()  # or the streamed chunks fragment the heap by gigabytes
     cfg = loaded.config
@@ -376,15 +426,24 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
     streams = measurement_streams(mc.seed, loaded)
     kinds = needed_critics(names + (mc.ref_estimator,))
     clock = _Stopwatch()
+    plan = Planner.make(loaded, mc, names, kinds, log)
+    clock.on_lap = plan.finished
+    clock.lap("plan")
     critics = (
-        fit_critic_sets(loaded, kinds, mc.fit, streams.fit)
+        fit_critic_sets(
+            loaded,
+            kinds,
+            mc.fit,
+            streams.fit,
+            progress=plan.progress("critics", mc.fit.updates, "updates"),
+        )
         if mc.critics == "fitted"
         else _run_critics(loaded, kinds)
     )
     clock.lap("critics")
-    ref = _reference(loaded, mc, critics, streams)
+    ref = _reference(loaded, mc, critics, streams, plan)
     clock.lap("reference")
-    bank = _bank(loaded, mc, names, ref, streams)
+    bank = _bank(loaded, mc, names, ref, streams, plan)
     clock.lap("bank and oracle")
 
     # one gradient pass streams every (form, weighting)
@@ -409,7 +468,8 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
                 # the auxiliary weightings' cosines are never reported: no alignment for them
                 groups = None if auxiliary else ref.groups
                 sinks[((f, e), m)] = StreamingEstimates(ref.g_ref, m, ref_groups=groups)
-    minibatch_estimates(stream, list(mc.batch_sizes), sinks, estimators=keys)
+    units = plan.progress("gradients", bank.episodes.batch_size, mc.unit)
+    minibatch_estimates(_counted(stream, units), list(mc.batch_sizes), sinks, estimators=keys)
     clock.lap("gradients")
     by_form = {f: {(e, m): s for ((g, e), m), s in sinks.items() if g == f} for f in mc.forms}
     ref_noise = _ref_noise(mc, ref, by_form[mc.forms[0]].get((mc.ref_estimator, 1)))
@@ -428,6 +488,7 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
         )
     clock.lap("statistics")
     meta["seconds"] = clock.laps
+    meta.update(plan.meta(clock.laps))
     first = parts[0]["verdict"]
     return {
         "summary": pd.concat([p["summary"] for p in parts], ignore_index=True),
@@ -450,16 +511,20 @@ def measure_checkpoint(loaded: LoadedAgent, mc: MeasureConfig) -> dict[str, Any]
 
 
 class _Stopwatch:
-    """Wall-clock seconds per named stage, in order (what a measurement's time went to)."""
+    """Wall-clock seconds per named stage, in order (what a measurement's time went to);
+    ``on_lap`` (if set) is told each stage's seconds as it ends."""
 
     def __init__(self) -> None:
         self.laps: dict[str, float] = {}
+        self.on_lap: Callable[[str, float], None] | None = None
         self._last = time.perf_counter()
 
     def lap(self, stage: str) -> None:
         now = time.perf_counter()
         self.laps[stage] = round(now - self._last, 3)
         self._last = now
+        if self.on_lap is not None:
+            self.on_lap(stage, self.laps[stage])
 
 
 #: How a statement names each form.
@@ -749,13 +814,15 @@ def measure(
     out: Path,
     force: bool = False,
     extra_config: dict | None = None,
+    log: Log | None = None,
 ) -> dict[str, Any]:
-    """Measure every checkpoint in ``paths`` and write the results into ``out``."""
+    """Measure every checkpoint in ``paths`` and write the results into ``out`` (``log``: see
+    :func:`measure_checkpoint`)."""
     mc.validate()
     out = Path(out)
     check_out(out, force)
     loaded = [agents.load_file(p) for p in paths]
-    results = [measure_checkpoint(run, mc) for run in loaded]
+    results = [measure_checkpoint(run, mc, log) for run in loaded]
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(
         out / "config.json",

@@ -6,6 +6,8 @@ from typing import Any
 
 import pandas as pd
 
+from gradvar.measure.plan import OracleHorizon, format_seconds
+
 
 def print_table(results: dict[str, Any]) -> None:
     """Per checkpoint: per-unit variance and cosine to g_ref by estimator and M, then the
@@ -18,6 +20,8 @@ def print_table(results: dict[str, Any]) -> None:
             f"return {meta['bank_return_mean']:.3f}), reference {meta['ref_episodes']} "
             f"episodes, split-half cosine {meta['ref_split_half_cos']:.3f}"
         )
+        if meta.get("oracle_horizon") and meta.get("oracle_rollout_steps"):
+            print(OracleHorizon(**meta["oracle_horizon"]).describe())
         # the first critic fit's rows (the verdict pools every fit and names their range)
         summ = summ[~summ["estimator"].str.contains("@")]
         index = ["form", "estimator"] if "form" in summ else ["estimator"]
@@ -52,5 +56,16 @@ def print_table(results: dict[str, Any]) -> None:
                 )
         print("\nverdict: " + res["verdict"]["statement"])
         if meta.get("seconds"):
-            spent = ", ".join(f"{k} {v:.0f} s" for k, v in meta["seconds"].items())
-            print(f"time: {spent}")
+            planned = meta.get("plan", {}).get("stages", {})
+            print(
+                "time: "
+                + ", ".join(_spent(k, v, planned.get(k)) for k, v in meta["seconds"].items())
+            )
+
+
+def _spent(stage: str, seconds: float, plan: dict[str, Any] | None) -> str:
+    """A stage's seconds, and its planned time where it was planned."""
+    if plan is None:
+        return f"{stage} {seconds:.0f} s"
+    bound = "at most " if plan["upper_bound"] else ""
+    return f"{stage} {seconds:.0f} s (planned {bound}{format_seconds(plan['planned_seconds'])})"

@@ -357,8 +357,9 @@ def test_runs_measured_at_equal_steps_are_independent_and_a_rerun_is_identical(n
     first, again, theirs_result = (measure_checkpoint(x, mc) for x in (loaded, loaded, other))
     pd.testing.assert_frame_equal(first["summary"], again["summary"])
 
-    def timeless(meta):  # everything but the times the stages took
-        return {**meta, "reference": {**meta["reference"], "seconds": None}, "seconds": None}
+    def timeless(meta):  # everything but the times the stages took and were planned to take
+        reference = {**meta["reference"], "seconds": None}
+        return {**meta, "reference": reference, "seconds": None, "plan": None}
 
     assert timeless(first["meta"]) == timeless(again["meta"])
     assert not first["summary"]["trace_cov"].equals(theirs_result["summary"]["trace_cov"])
