@@ -7,6 +7,7 @@ clear line and exit with status 2; anything else is a bug and keeps its tracebac
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 from pathlib import Path
@@ -186,6 +187,12 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refits", type=int, help="independent fits of the learned critics (default 3)")
     p.add_argument("--oracle-rollouts", type=int, help="MC rollouts per oracle value")
     p.add_argument(
+        "--oracle-horizon",
+        metavar="N|auto|none",
+        help="stop every oracle rollout after N steps (the bound on the bias this adds is "
+        "reported); auto (default): where gamma^N <= 0.01, if shorter than the episodes; none",
+    )
+    p.add_argument(
         "--no-noise-correction",
         dest="noise_correction",
         action="store_false",
@@ -209,6 +216,12 @@ def _measure(args: argparse.Namespace) -> int:
     import torch
 
     from gradvar.measure import check_out, checkpoint_paths, defaults_for, measure
+    from gradvar.measure.plan import (
+        EpisodeWork,
+        episode_work,
+        long_episode_defaults,
+        parse_horizon,
+    )
     from gradvar.report.table import print_table
 
     torch.set_num_threads(args.threads)
@@ -255,6 +268,8 @@ def _measure(args: argparse.Namespace) -> int:
         changes["ref_target"] = None
     if changes.get("q_estimator") == "run":
         changes["q_estimator"] = None  # MeasureConfig's "the run's own"
+    if args.oracle_horizon is not None:
+        changes["oracle_horizon"] = parse_horizon(args.oracle_horizon)
     mc = replace(mc, **changes)
     if args.fit_updates is not None:
         mc = replace(mc, fit=replace(mc.fit, updates=args.fit_updates))
@@ -277,8 +292,17 @@ def _measure(args: argparse.Namespace) -> int:
             agents.train(cfg, run_dir, force=True)
         paths = checkpoint_paths(run_dir, args.checkpoints)
         extra["trained_here"] = str(run_dir)
-    print(f"measuring {len(paths)} checkpoint(s) of {env} ...")
-    results = measure(paths, mc, out, force=args.force, extra_config=extra)
+    works = [episode_work(agents.load_file(p), mc) for p in paths]
+    mc, note = long_episode_defaults(mc, functools.reduce(EpisodeWork.most, works), changes)
+    if note:
+        print(note)
+    mc.validate()
+    print(f"measuring {len(paths)} checkpoint(s) of {env} ...", flush=True)
+
+    def log(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    results = measure(paths, mc, out, force=args.force, extra_config=extra, log=log)
     print_table(results)
     print(f"results written to {out}")
     return 0
