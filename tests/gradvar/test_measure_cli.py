@@ -9,6 +9,7 @@ import pytest
 import agents
 from agents.config import resolve
 from gradvar.cli import main
+from gradvar.measure.plan import truncation_bias_bound
 
 TINY = [
     "--batch-sizes",
@@ -270,3 +271,26 @@ def test_q_estimator_option_records_what_the_measurement_used(run, tmp_path, giv
         == 0
     )
     assert json.loads((out / "config.json").read_text())["measure"]["q_estimator"] == stored
+
+
+def test_the_plan_progress_and_oracle_horizon_are_printed_and_recorded(run, tmp_path, capsys):
+    out = tmp_path / "h"
+    estimators = ["--estimators", "hopg-oracle,shpg-oracle", "--oracle-horizon", "5"]
+    assert main(["measure", "--run", str(run), "--out", str(out), *TINY, *estimators]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.startswith("plan for the checkpoint at ")
+    assert "oracle rollout steps; at most about " in captured.err
+    for stage in ("critics", "reference", "bank and oracle", "gradients"):
+        assert f"\n{stage}: done in " in captured.err
+    assert "oracle rollouts stop after 5 steps: each oracle value is within " in captured.out
+    assert "time: plan " in captured.out and "gradients " in captured.out
+    assert "(planned at most " in captured.out  # the streamed reference's budget
+    checkpoint = json.loads((out / "verdict.json").read_text())["checkpoints"][0]
+    horizon = checkpoint["oracle_horizon"]
+    assert horizon["setting"] == 5 and horizon["horizon"] == 5
+    gamma = agents.load_file(checkpoint["checkpoint"]).config.gamma
+    bound = truncation_bias_bound(gamma, 5, 30, horizon["reward_bound"])
+    assert horizon["bias_bound"] == pytest.approx(bound) and bound > 0
+    stages = checkpoint["plan"]["stages"]
+    assert list(stages) == ["critics", "reference", "bank and oracle", "gradients"]
+    assert all(s["seconds"] == checkpoint["seconds"][name] for name, s in stages.items())
