@@ -16,6 +16,7 @@ critics get the same number of updates, and the curve is reported with the resul
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -112,13 +113,18 @@ def fit_critics(
 
 
 def fit_critic_sets(
-    loaded: LoadedAgent, kinds: tuple[str, ...], fit: CriticFit, seed: int
+    loaded: LoadedAgent,
+    kinds: tuple[str, ...],
+    fit: CriticFit,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
 ) -> FittedCritics:
     """Critics for ``kinds`` written with their fit (``h``, ``hs``, ``s``, ``h@2``, ...), all
-    fitted in one pass (:func:`fit_critics`); a kind only some fits ask for is fitted in those."""
+    fitted in one pass (:func:`fit_critics`); a kind only some fits ask for is fitted in those.
+    ``progress`` is called after every update with the updates done."""
     wanted = sorted({fit_of(name)[::-1] for name in kinds})  # (fit, kind), fit 1's first
     if wanted:
-        return _fit(loaded, wanted, fit, seed)
+        return _fit(loaded, wanted, fit, seed, progress)
     empty = FittedCritics()
     empty.record = FitRecord(0, "fixed", [], {})
     return empty
@@ -132,7 +138,11 @@ def _held_out_loss(critic: Critic, batch, cfg) -> float:
 
 
 def _fit(
-    loaded: LoadedAgent, wanted: list[tuple[int, str]], fit: CriticFit, seed: int
+    loaded: LoadedAgent,
+    wanted: list[tuple[int, str]],
+    fit: CriticFit,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
 ) -> FittedCritics:
     """Fit one critic per (fit, kind) of ``wanted``.
 
@@ -201,6 +211,8 @@ def _fit(
             loss.backward()
             opts[name].step()
         done = step + 1
+        if progress is not None:
+            progress(done)
     if held_out is not None and stopped_by == "budget":  # the curve's end, at the budget
         checks.append(done)
         for name in critics:
