@@ -220,7 +220,9 @@ def test_bad_horizons_get_one_clear_line(capsys, tmp_path):
         with pytest.raises(MeasureError, match="integer >= 1, 'auto' or None"):
             MeasureConfig(oracle_horizon=bad).validate()
     out = tmp_path / "m"
-    assert main(["measure", "--env", "heavenhell-3", "--out", str(out), "--oracle-horizon", "0"])
+    # --threads 1: `gradvar measure` sets torch's threads for the whole process
+    argv = ["measure", "--env", "heavenhell-3", "--out", str(out), "--threads", "1"]
+    assert main([*argv, "--oracle-horizon", "0"])
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "error: oracle horizon must be an integer >= 1" in err
     assert not out.exists()
