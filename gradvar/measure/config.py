@@ -74,7 +74,8 @@ class MeasureConfig:
     """Monte-Carlo rollouts per (step, candidate state) for the oracle values."""
     oracle_horizon: int | str | None = "auto"
     """Steps after which every oracle rollout stops (its bias bound is reported); "auto": where
-    gamma^k <= 0.01, if below the episode cap (gradvar.measure.plan.auto_horizon); None: none."""
+    gamma^k <= 0.01, if below the episode cap (gradvar.measure.plan.auto_horizon); None (or
+    "none", as a sweep's TOML writes it): none."""
     noise_correction: bool = True
     """Remove the oracle values' Monte-Carlo noise from the exact-critic numbers by the
     split-rollout pair form (needs oracle_rollouts >= 2)."""
@@ -126,8 +127,10 @@ class MeasureConfig:
         if self.oracle_rollouts < 1:
             raise MeasureError("oracle_rollouts must be >= 1")
         h = self.oracle_horizon
-        if h not in ("auto", None) and (type(h) is not int or h < 1):
-            raise MeasureError(f"oracle_horizon must be an integer >= 1, 'auto' or None, got {h!r}")
+        if h not in ("auto", "none", None) and (type(h) is not int or h < 1):
+            raise MeasureError(
+                f"oracle_horizon must be an integer >= 1, 'auto' or 'none', got {h!r}"
+            )
         if self.noise_correction and self.oracle_rollouts < 2:
             raise MeasureError(
                 f"oracle_rollouts {self.oracle_rollouts} leaves no estimate of the oracle's "

@@ -217,8 +217,10 @@ def test_bad_horizons_get_one_clear_line(capsys, tmp_path):
     assert parse_horizon("AUTO") == "auto" and parse_horizon("none") is None
     assert parse_horizon("25") == 25
     for bad in (0, -1, "never", 2.5, True):
-        with pytest.raises(MeasureError, match="integer >= 1, 'auto' or None"):
+        with pytest.raises(MeasureError, match="integer >= 1, 'auto' or 'none'"):
             MeasureConfig(oracle_horizon=bad).validate()
+    # a sweep's TOML has no null: "none" says it
+    MeasureConfig(oracle_horizon="none").validate()
     out = tmp_path / "m"
     # --threads 1: `gradvar measure` sets torch's threads for the whole process
     argv = ["measure", "--env", "heavenhell-3", "--out", str(out), "--threads", "1"]
