@@ -244,7 +244,7 @@ def conclusions(
                 " (with the oracle values' Monte-Carlo noise removed, a variance is not "
                 "resolved above zero: the noise of the rollouts swamps it; more "
                 "--oracle-rollouts resolve it)"
-                if oracle["noise_corrected"]
+                if oracle.get("noise_corrected")
                 else ""
             ),
         }[oracle["lower_variance"]]
