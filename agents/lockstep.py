@@ -56,11 +56,9 @@ from agents.train import (
     entropy_weight,
     evaluate,
     learner_state,
-    make_env,
-    restore_checkpoint,
     solve_watch,
+    start_run,
     stored_config,
-    stream_seeds,
 )
 
 #: A seed's checkpoint written in the first phase of a group checkpoint (see :func:`_commit`).
@@ -371,26 +369,8 @@ def _open_seed(cfg: TrainConfig, out: Path, resume: bool, device) -> _Seed | Non
         )
     if data is not None:
         check_resume(out, stored, cfg, json.loads(data["counters"])["env_steps"])
-    env_seed, act_seed, _ = stream_seeds(cfg.seed)
-    if cfg.seed_before_init:
-        torch.manual_seed(cfg.seed)
-    agent = build_agent(cfg)
-    if not cfg.seed_before_init:  # the reference quirk: init first, seed afterwards
-        torch.manual_seed(cfg.seed)
-    agent.to(device)
-    learner = Learner.build(agent, cfg)
-    env = make_env(cfg, cfg.episodes_per_update, seed=env_seed)
-    gen = torch.Generator().manual_seed(act_seed)
-    log = RowLog("metrics")
-    counters = Counters()
-    if data is not None:
-        counters = restore_checkpoint(data, learner, gen, env)
-        log.restore(
-            out / "metrics.parquet",
-            data,
-            legacy=lambda frame: frame[frame["update"] <= counters.update],
-        )
-    else:
+    _, learner, env, gen, log, counters = start_run(cfg, device, out, data)
+    if data is None:
         out.mkdir(parents=True, exist_ok=True)
         for stale in (out / "DONE", out / "metrics.parquet", out / "checkpoints" / NEXT):
             stale.unlink(missing_ok=True)

@@ -232,6 +232,35 @@ def check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: int
         )
 
 
+def start_run(
+    cfg: TrainConfig, device: torch.device, out: Path, data: dict[str, Any] | None
+) -> tuple[Agent, Learner, Any, torch.Generator, RowLog, Counters]:
+    """A run's agent, learner, env, action generator, metrics log and counters: seeded from
+    ``cfg.seed`` for a fresh run, or restored from the checkpoint ``data`` (with the rows of
+    ``out/metrics.parquet`` up to it)."""
+    env_seed, act_seed, _ = stream_seeds(cfg.seed)
+    if cfg.seed_before_init:
+        torch.manual_seed(cfg.seed)
+    agent = build_agent(cfg)
+    if not cfg.seed_before_init:  # the reference quirk: init first, seed afterwards
+        torch.manual_seed(cfg.seed)
+    # initialised on CPU and then moved, so a seed gives the same initial weights on any device
+    agent.to(device)
+    learner = Learner.build(agent, cfg)
+    env = make_env(cfg, cfg.episodes_per_update, seed=env_seed)
+    gen = torch.Generator().manual_seed(act_seed)
+    log = RowLog("metrics")
+    counters = Counters()
+    if data is not None:
+        counters = restore_checkpoint(data, learner, gen, env)
+        log.restore(
+            out / "metrics.parquet",
+            data,
+            legacy=lambda frame: frame[frame["update"] <= counters.update],
+        )
+    return agent, learner, env, gen, log, counters
+
+
 def train(
     cfg: TrainConfig,
     out_dir: str | Path,
@@ -276,26 +305,8 @@ def train(
         # until then the finished run stays as it was
         extending = True
     torch.set_num_threads(cfg.threads)
-    env_seed, act_seed, _ = stream_seeds(cfg.seed)
-    if cfg.seed_before_init:
-        torch.manual_seed(cfg.seed)
-    agent = build_agent(cfg)
-    if not cfg.seed_before_init:  # the reference quirk: init first, seed afterwards
-        torch.manual_seed(cfg.seed)
-    # initialised on CPU and then moved, so a seed gives the same initial weights on any device
-    agent.to(device)
-    learner = Learner.build(agent, cfg)
-    env = make_env(cfg, cfg.episodes_per_update, seed=env_seed)
-    gen = torch.Generator().manual_seed(act_seed)
-    log = RowLog("metrics")
-    counters = Counters()
+    agent, learner, env, gen, log, counters = start_run(cfg, device, out, data)
     if data is not None:
-        counters = restore_checkpoint(data, learner, gen, env)
-        log.restore(
-            out / "metrics.parquet",
-            data,
-            legacy=lambda frame: frame[frame["update"] <= counters.update],
-        )
         for hook in hooks:
             hook.restore(out, counters.update, data)
     else:
