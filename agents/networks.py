@@ -15,6 +15,22 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def gru_gate_derivatives(
+    gi: torch.Tensor, gh: torch.Tensor, h_prev: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(z, c_n, coef) of a GRU's backward from its gate pre-activations gi = W_ih x + b_ih and
+    gh = W_hh h_prev + b_hh (last dim 3H, any leading dims): h_t = n + z (h_prev - n), so coef
+    holds d h_t / d gh per gate (reset, update, new) and c_n = d h_t / d (n's pre-activation)."""
+    H = h_prev.shape[-1]
+    rz = torch.sigmoid(gi[..., : 2 * H] + gh[..., : 2 * H])
+    r, z = rz[..., :H], rz[..., H:]
+    h_n = gh[..., 2 * H :]
+    n = torch.tanh(gi[..., 2 * H :] + r * h_n)
+    c_n = (1 - n * n) * (1 - z)
+    coef = torch.cat([c_n * h_n * r * (1 - r), (h_prev - n) * z * (1 - z), c_n * r], dim=-1)
+    return z, c_n, coef
+
+
 class _GRUSequence(torch.autograd.Function):
     """h_1..h_T of a GRU from h_0 = 0, with backpropagation through time written out.
 
@@ -40,13 +56,7 @@ class _GRUSequence(torch.autograd.Function):
         h_prev = torch.cat([out.new_zeros(B, 1, H), out[:, :-1]], dim=1)
         gi = F.linear(x, w_ih, b_ih)
         gh = F.linear(h_prev, w_hh, b_hh)
-        rz = torch.sigmoid(gi[..., : 2 * H] + gh[..., : 2 * H])
-        r, z = rz[..., :H], rz[..., H:]
-        h_n = gh[..., 2 * H :]
-        n = torch.tanh(gi[..., 2 * H :] + r * h_n)
-        # h_t = n + z (h_prev - n): derivatives of the gate pre-activations w.r.t. h_t
-        c_n = (1 - n * n) * (1 - z)
-        coef = torch.cat([c_n * h_n * r * (1 - r), (h_prev - n) * z * (1 - z), c_n * r], dim=-1)
+        z, c_n, coef = gru_gate_derivatives(gi, gh, h_prev)
         d_gh = torch.empty_like(coef)  # d loss / d (W_hh h_prev + b_hh), all steps
         d_h = torch.empty_like(out)  # d loss / d h_t, all steps
         carry = x.new_zeros(B, H)

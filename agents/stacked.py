@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from agents.agent import Agent
-from agents.networks import GRU
+from agents.networks import GRU, gru_gate_derivatives
 from agents.rollout import PolicyStep
 
 
@@ -105,12 +105,7 @@ class _StackedGRUSequence(torch.autograd.Function):
         x_rows, h_rows = x.reshape(K, E * T, -1), h_prev.reshape(K, E * T, H)
         gi = torch.baddbmm(b_ih.unsqueeze(1), x_rows, w_ih.transpose(1, 2)).view(K, E, T, 3 * H)
         gh = torch.baddbmm(b_hh.unsqueeze(1), h_rows, w_hh.transpose(1, 2)).view(K, E, T, 3 * H)
-        rz = torch.sigmoid(gi[..., : 2 * H] + gh[..., : 2 * H])
-        r, z = rz[..., :H], rz[..., H:]
-        h_n = gh[..., 2 * H :]
-        n = torch.tanh(gi[..., 2 * H :] + r * h_n)
-        c_n = (1 - n * n) * (1 - z)
-        coef = torch.cat([c_n * h_n * r * (1 - r), (h_prev - n) * z * (1 - z), c_n * r], dim=-1)
+        z, c_n, coef = gru_gate_derivatives(gi, gh, h_prev)
         d_gh = torch.empty_like(coef)
         d_h = torch.empty_like(out)
         carry = x.new_zeros(K, E, H)
