@@ -41,6 +41,8 @@ __all__ = [
     "noise_scale",
     "paired_difference",
     "paired_ratio",
+    "positive_ratio",
+    "positive_ratio_interval",
     "ratio_of_means",
     "split_half_cosine",
     "t_half_width",
@@ -647,20 +649,35 @@ def paired_ratio(
 
     Same metrics and pairing as :func:`paired_difference`; the statistic is
     mean(a units) / mean(b units) on jointly resampled units (BCa handles the ratio's
-    skew). ``noise`` (``trace_cov`` only): estimates on the same draws whose per-pair tr Cov
-    values are subtracted from a's and b's first, the split-rollout pair form that removes the
-    oracle values' Monte-Carlo noise. Returns ``{"mean", "lo", "hi", "n"}``.
+    skew) when every plain resample keeps both means positive, else
+    :func:`positive_ratio_interval` of those resamples. ``noise`` (``trace_cov`` only):
+    estimates on the same draws whose per-pair tr Cov values are subtracted from a's and b's
+    first, the split-rollout pair form that removes the oracle values' Monte-Carlo noise.
+    Returns ``{"mean", "lo", "hi", "n"}``.
     """
     va, vb, est_a, est_b = _paired_values(a, b, metric)
     if noise is not None:
         va, vb, est_a, est_b = _noise_removed(va, vb, est_a, est_b, a, metric, noise)
         if not (est_a > 0.0 and est_b > 0.0):  # the noise swamps a variance: no ratio to give
             return {"mean": math.nan, "lo": math.nan, "hi": math.nan, "n": va.shape[0]}
-    interval = bootstrap_ci(
-        np.stack([va, vb]), ratio_of_means, confidence=confidence, seed=seed, n_resamples=n_boot
-    )
-    mean = est_a / est_b if est_b != 0.0 else math.nan
-    return {"mean": mean, "lo": interval.lo, "hi": interval.hi, "n": va.shape[0]}
+    mean = positive_ratio(est_a, est_b)
+    # the plain resamples' means: BCa only where no resample takes a side to <= 0, where the
+    # ratio of means is no longer a ratio of two positive quantities
+    rng = np.random.default_rng(seed)
+    units = rng.integers(0, va.shape[0], size=(n_boot, va.shape[0]))
+    num_b, den_b = va[units].mean(1), vb[units].mean(1)
+    if np.all(num_b > 0.0) and np.all(den_b > 0.0):
+        interval = bootstrap_ci(
+            np.stack([va, vb]),
+            ratio_of_means,
+            confidence=confidence,
+            seed=seed,
+            n_resamples=n_boot,
+        )
+        lo, hi = interval.lo, interval.hi
+    else:
+        lo, hi = positive_ratio_interval(num_b, den_b, confidence)
+    return {"mean": mean, "lo": lo, "hi": hi, "n": va.shape[0]}
 
 
 def squared_mean_norm(sink: StreamingEstimates) -> tuple[float, float]:
@@ -671,6 +688,40 @@ def squared_mean_norm(sink: StreamingEstimates) -> tuple[float, float]:
     if dots.shape[0] < 2:
         raise ValueError(f"||E g||^2 needs at least 2 pairs, got {dots.shape[0]}")
     return float(np.mean(dots)), float(np.std(dots, ddof=1) / math.sqrt(dots.shape[0]))
+
+
+def positive_ratio(num: float, den: float) -> float:
+    """num / den for estimates of two quantities that are >= 0; NaN where either estimate is
+    <= 0 (an unbiased estimate of a small variance or MSE can be, and then no ratio is
+    estimated)."""
+    return float(num / den) if num > 0.0 and den > 0.0 else math.nan
+
+
+def positive_ratio_interval(
+    num_b: np.ndarray, den_b: np.ndarray, confidence: float = 0.95
+) -> tuple[float, float]:
+    """Percentile interval of num / den from bootstrap resamples of both means, for two
+    quantities that are >= 0: a resample whose denominator is <= 0 counts as a ratio of
+    +inf, one whose numerator is <= 0 as 0, one with both <= 0 is left out. So the interval
+    lies in [0, inf]: ``hi`` is inf where the denominator cannot be told from 0 (the
+    resamples' ratio of means would otherwise jump between large negative and positive
+    values, and a percentile interval of them means nothing). NaN, NaN when no resample is
+    left."""
+    num_b, den_b = np.asarray(num_b, float), np.asarray(den_b, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = np.where(
+            den_b > 0.0,
+            np.where(num_b > 0.0, num_b / den_b, 0.0),
+            np.where(num_b > 0.0, np.inf, np.nan),
+        )
+    ratios = ratios[~np.isnan(ratios)]
+    if ratios.size == 0:
+        return math.nan, math.nan
+    alpha = (1.0 - confidence) / 2.0
+    # "lower"/"higher" pick resampled values, so an interval never interpolates into inf
+    lo = np.quantile(ratios, alpha, method="lower")
+    hi = np.quantile(ratios, 1.0 - alpha, method="higher")
+    return float(lo), float(hi)
 
 
 def hierarchical_ratio(
@@ -686,30 +737,23 @@ def hierarchical_ratio(
     interval resamples the fits with replacement and, independently, the units (the same
     units for every fit, so that what the episodes share stays paired): it covers the spread
     between fits as well as the episodes' noise. With K = 1 it is the percentile bootstrap
-    of the paired ratio. Returns ``{"mean", "lo", "hi", "n", "fits"}``.
+    of the paired ratio. Both sides are estimates of quantities that are >= 0 (variances,
+    MSEs), so the interval is :func:`positive_ratio_interval`'s and the point is NaN where a
+    side's estimate is <= 0. Returns ``{"mean", "lo", "hi", "n", "fits"}``.
     """
     num, den = np.atleast_2d(np.asarray(num, float)), np.atleast_2d(np.asarray(den, float))
     if num.shape != den.shape or num.shape[1] < 2:
         raise ValueError(f"need (K, n >= 2) arrays of one shape, got {num.shape}, {den.shape}")
     k, n = num.shape
-    total = den.mean()
-    mean = num.mean() / total if total != 0.0 else math.nan
+    mean = positive_ratio(num.mean(), den.mean())
     rng = np.random.default_rng(seed)
     fits = rng.integers(0, k, size=(n_boot, k))
     units = rng.integers(0, n, size=(n_boot, n))
     # per resample: the mean over its units for every fit (n_boot, K), then over its fits
     num_b, den_b = num[:, units].mean(2).T, den[:, units].mean(2).T
     rows = np.arange(n_boot)[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratios = num_b[rows, fits].mean(1) / den_b[rows, fits].mean(1)
-    alpha = (1.0 - confidence) / 2.0
-    lo, hi = (
-        np.nanquantile(ratios, [alpha, 1.0 - alpha])
-        if np.isfinite(ratios).any()
-        else (
-            math.nan,
-            math.nan,
-        )
+    lo, hi = positive_ratio_interval(
+        num_b[rows, fits].mean(1), den_b[rows, fits].mean(1), confidence
     )
     return {"mean": mean, "lo": float(lo), "hi": float(hi), "n": n, "fits": k}
 

@@ -28,7 +28,8 @@ from gradvar.measure.stats import (
 
 
 def _side(lo: float, hi: float, null: float) -> str:
-    if not (math.isfinite(lo) and math.isfinite(hi)):
+    # an infinite bound is a bound (a ratio whose denominator cannot be told from 0); NaN is not
+    if math.isnan(lo) or math.isnan(hi):
         return "undetermined"
     if hi < null:
         return "shpg"

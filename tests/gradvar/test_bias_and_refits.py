@@ -1,6 +1,7 @@
 """Critic uncertainty, bias and MSE: the squared bias from independent pairs, the ratio
 interval over critic refits, and the exact-critic counterpart of the learned estimators."""
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -8,7 +9,14 @@ import pytest
 import torch
 
 from gradvar.measure.estimators import WeightInputs, psi
-from gradvar.measure.stats import StreamingEstimates, hierarchical_ratio, squared_mean_norm
+from gradvar.measure.stats import (
+    StreamingEstimates,
+    hierarchical_ratio,
+    paired_ratio,
+    positive_ratio,
+    positive_ratio_interval,
+    squared_mean_norm,
+)
 
 
 def test_squared_mean_norm_is_unbiased_where_the_norm_of_the_mean_is_not():
@@ -105,3 +113,54 @@ def test_refit_names_read_their_own_critics():
     assert torch.equal(psi("hopg-critic-error", inputs), torch.zeros(3, 3))
     assert psi("hopg-critic-error@2", inputs).abs().max() > 0
     assert not torch.equal(psi("hopg@2", inputs), psi("hopg", inputs))
+
+
+def test_positive_ratio_interval_maps_a_side_at_or_below_zero():
+    """Exact: a resample whose denominator is <= 0 is a ratio of +inf, one whose numerator is
+    <= 0 a ratio of 0, one with both <= 0 is dropped; the bounds are resampled values."""
+
+    lo, hi = positive_ratio_interval([1.0, 1.0, 1.0, 1.0], [1.0, 0.5, -1.0, 0.0], 0.5)
+    assert (lo, hi) == (1.0, math.inf)
+    assert positive_ratio_interval([-1.0, 2.0, -3.0], [1.0, 1.0, -1.0], 0.5) == (0.0, 2.0)
+    assert all(math.isnan(x) for x in positive_ratio_interval([-1.0], [0.0]))
+    assert positive_ratio(2.0, 4.0) == 0.5
+    assert math.isnan(positive_ratio(-1.0, 4.0)) and math.isnan(positive_ratio(1.0, 0.0))
+
+
+def test_hierarchical_ratio_with_a_denominator_that_cannot_be_told_from_zero():
+    """Unbiased MSE estimates of a small quantity can be negative per unit: when the
+    denominator's resampled means cross 0 the interval is [lo >= 0, inf], never a negative
+    bound; a numerator whose estimate is <= 0 gives no point ratio and a lower bound of 0."""
+    rng = np.random.default_rng(3)
+    num = rng.exponential(1.0, size=(2, 60))
+    den = 0.1 + rng.normal(0.0, 1.0, size=(2, 60))
+    den -= den.mean() - 0.05  # a positive estimate whose resamples reach below 0
+    r = hierarchical_ratio(num, den, n_boot=2000, seed=0)
+    assert r["mean"] == pytest.approx(num.mean() / 0.05)
+    assert 0.0 <= r["lo"] < r["mean"] and r["hi"] == math.inf
+    neg = hierarchical_ratio(den - 0.1, num, n_boot=2000, seed=0)
+    assert math.isnan(neg["mean"]) and neg["lo"] == 0.0 and 0.0 < neg["hi"] < math.inf
+
+
+def test_paired_ratio_interval_stays_positive_when_the_noise_leaves_little():
+    """The pair form leaves a small denominator whose resamples cross 0: the interval is
+    [lo >= 0, inf] (the old percentile interval of raw ratios had a negative bound)."""
+
+    g_ref = torch.ones(4, dtype=torch.float64)
+
+    def sink(scale: float, gen: torch.Generator) -> StreamingEstimates:
+        s = StreamingEstimates(g_ref, 1)
+        s.add(scale * torch.randn(60, 4, generator=gen, dtype=torch.float64))
+        return s
+
+    for seed in range(50):  # the first seed whose denominator estimate is small but positive
+        gen = torch.Generator().manual_seed(seed)
+        a, b, na, nb = sink(3.0, gen), sink(1.0, gen), sink(1.0, gen), sink(1.0, gen)
+        den = (b.pair_trace_values - nb.pair_trace_values).mean()
+        if 0.0 < den < 0.2:
+            break
+    else:
+        pytest.fail("no seed gave a small positive denominator")
+    got = paired_ratio(a, b, noise=(na, nb), n_boot=1000, seed=0)
+    assert got["mean"] > 0.0
+    assert got["lo"] >= 0.0 and got["hi"] == math.inf
