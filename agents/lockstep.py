@@ -34,7 +34,7 @@ from agents.a2c import Learner, update_seeds
 from agents.agent import Agent
 from agents.config import TrainConfig
 from agents.device import resolve_device
-from agents.io import atomic_write_text, package_version, source_commit
+from agents.io import atomic_write_text
 from agents.rollout import sample_seed_blocks
 from agents.rowlog import RowLog
 from agents.solved import SolveWatch
@@ -59,6 +59,7 @@ from agents.train import (
     solve_watch,
     start_run,
     stored_config,
+    write_run_config,
 )
 
 #: A seed's checkpoint written in the first phase of a group checkpoint (see :func:`_commit`).
@@ -400,17 +401,7 @@ def _begin(seed: _Seed) -> None:
     """What ``agents.train`` writes before its first update: config.json and, for a fresh
     run, the milestone at 0 steps."""
     cfg, out, counters = seed.cfg, seed.out, seed.counters
-    atomic_write_text(
-        out / "config.json",
-        json.dumps(
-            {
-                **cfg.to_dict(),
-                "package_version": package_version(),
-                "source_commit": source_commit(),
-            },
-            indent=2,
-        ),
-    )
+    write_run_config(out, cfg)
     if not seed.resumed:
         _keep_milestones(seed, None, 0, final=False)
     else:  # a raised budget moves the milestones; those already behind the run are not kept

@@ -232,6 +232,22 @@ def check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: int
         )
 
 
+def write_run_config(out: Path, cfg: TrainConfig) -> None:
+    """Write a run's ``config.json``: the resolved config with the package version and the
+    source commit that trained it (atomically)."""
+    atomic_write_text(
+        out / "config.json",
+        json.dumps(
+            {
+                **cfg.to_dict(),
+                "package_version": package_version(),
+                "source_commit": source_commit(),
+            },
+            indent=2,
+        ),
+    )
+
+
 def start_run(
     cfg: TrainConfig, device: torch.device, out: Path, data: dict[str, Any] | None
 ) -> tuple[Agent, Learner, Any, torch.Generator, RowLog, Counters]:
@@ -315,21 +331,8 @@ def train(
             stale.unlink(missing_ok=True)
     watch = solve_watch(cfg, log.frame()) if cfg.stop_when_solved else None
 
-    def write_config() -> None:
-        atomic_write_text(
-            out / "config.json",
-            json.dumps(
-                {
-                    **cfg.to_dict(),
-                    "package_version": package_version(),
-                    "source_commit": source_commit(),
-                },
-                indent=2,
-            ),
-        )
-
     if not extending:
-        write_config()
+        write_run_config(out, cfg)
     writer = _tensorboard(out) if cfg.tensorboard else None
     milestone_steps = sorted({int(round(m * cfg.steps)) for m in cfg.milestones})
 
@@ -337,7 +340,7 @@ def train(
         nonlocal extending
         if extending:  # the run is no longer the finished one
             done.unlink()
-            write_config()
+            write_run_config(out, cfg)
             extending = False
         # rows first: a kill between the writes leaves metrics.parquet ahead of the checkpoint,
         # and a resume reads only the prefix the checkpoint names
