@@ -81,12 +81,24 @@ __all__ = [
 ACTOR_MODULES = ("actor_encoder", "policy")
 #: Default bound on one chunk's memory (yielded gradients plus the engine's buffers).
 DEFAULT_MEMORY_BYTES = 300 * 10**6
-#: glibc's M_MMAP_THRESHOLD option of mallopt, and the value set for it: 1 MiB.
-_M_MMAP_THRESHOLD, _MMAP_THRESHOLD = -3, 1 << 20
+#: glibc's M_MMAP_THRESHOLD option of mallopt; the value set while gradients stream (1 MiB) and
+#: the one restored after (32 MiB, the most glibc's own adaptive threshold reaches on 64 bits).
+_M_MMAP_THRESHOLD, _MAPPED_THRESHOLD, _HEAP_THRESHOLD = -3, 1 << 20, 32 << 20
 
 
-def keep_large_blocks_mapped() -> bool:
-    """Make glibc serve allocations of 1 MiB and more by mmap for the rest of the process.
+def _set_mmap_threshold(nbytes: int) -> bool:
+    """Set glibc's mmap threshold; whether it was set (False off glibc)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, nbytes))
+    except (OSError, AttributeError):
+        return False
+
+
+@contextmanager
+def large_blocks_mapped() -> Iterator[bool]:
+    """Inside the block, glibc serves allocations of 1 MiB and more by mmap; yields whether it
+    could be set (False off glibc).
 
     glibc raises its mmap threshold (up to 32 MiB) each time a large block is freed, so the
     streamed gradient chunks and their per-sink temporaries (megabytes each, freed every
@@ -94,13 +106,20 @@ def keep_large_blocks_mapped() -> bool:
     per-draw scalars) pin the freed space: a stream of 100 chunks of 24 MB into one
     ``StreamingEstimates`` grew the process by 1.8 GB, and a default Cleaner measurement, with
     both forms and three refits, by 22 GB. A fixed threshold returns every large block to the
-    system when it is freed. Returns whether it was set (False off glibc).
+    system when it is freed.
+
+    Only for the streaming stages: a mapped block is a fresh, zero-filled mapping, so code that
+    allocates and frees the same megabyte-sized temporaries every step (the oracle's 4096-copy
+    rollouts, the critic fits) pays page faults for each one; the oracle ran 1.8x slower under
+    it on Car-Flag. On leaving, the threshold is fixed at 32 MiB, where glibc's adaptive one
+    ends up once a large block has been freed.
     """
+    ok = _set_mmap_threshold(_MAPPED_THRESHOLD)
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD))
-    except (OSError, AttributeError):
-        return False
+        yield ok
+    finally:
+        if ok:
+            _set_mmap_threshold(_HEAP_THRESHOLD)
 
 
 # --- parameters ----------------------------------------------------------------------------

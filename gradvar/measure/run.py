@@ -56,7 +56,7 @@ from gradvar.measure.estimators import (
     with_fit,
 )
 from gradvar.measure.gradients import (
-    keep_large_blocks_mapped,
+    large_blocks_mapped,
     mean_gradient,
     minibatch_estimates,
     per_episode_gradients,
@@ -419,7 +419,6 @@ def measure_checkpoint(
     ``log`` gets the plan before the stages, progress lines while they run and a line as
     each ends (:class:`gradvar.measure.plan.Planner`)."""
     mc.validate()
-    keep_large_blocks_mapped()  # or the streamed chunks fragment the heap by gigabytes
     cfg = loaded.config
     names = measured_names(mc)
     # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
@@ -473,7 +472,8 @@ def measure_checkpoint(
                 groups = None if auxiliary else ref.groups
                 sinks[((f, e), m)] = StreamingEstimates(ref.g_ref, m, ref_groups=groups)
     units = plan.progress("gradients", bank.episodes.batch_size, mc.unit)
-    minibatch_estimates(_counted(stream, units), list(mc.batch_sizes), sinks, estimators=keys)
+    with large_blocks_mapped():  # or the streamed chunks fragment the heap by gigabytes
+        minibatch_estimates(_counted(stream, units), list(mc.batch_sizes), sinks, estimators=keys)
     clock.lap("gradients")
     by_form = {f: {(e, m): s for ((g, e), m), s in sinks.items() if g == f} for f in mc.forms}
     ref_noise = _ref_noise(mc, ref, by_form[mc.forms[0]].get((mc.ref_estimator, 1)))

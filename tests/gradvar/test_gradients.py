@@ -328,20 +328,44 @@ def test_engine_into_streaming_estimates(tabular, tabular_naive):
 def test_streamed_chunks_do_not_fragment_the_heap():
     """100 chunks of 24 MB streamed into a sink: with large blocks mapped the process stays
     within tens of MB of where it started; glibc's default grew it by about 1.8 GB."""
-    from gradvar.measure.gradients import keep_large_blocks_mapped
+    from gradvar.measure.gradients import large_blocks_mapped
     from gradvar.measure.stats import StreamingEstimates
-
-    if not keep_large_blocks_mapped():
-        pytest.skip("not glibc: no mallopt")
 
     def rss() -> float:
         with open("/proc/self/statm") as f:
             return int(f.read().split()[1]) * 4096 / 1e9
 
-    p = 1_000_000
-    sink = StreamingEstimates(torch.randn(p, dtype=torch.float64), 1)
-    start = rss()
-    for _ in range(100):
-        chunk = torch.randn(3, 2, p)  # (E, b, P): the sink gets a view of one row
-        sink.add(chunk[0])
-    assert rss() - start < 0.3, f"grew by {rss() - start:.2f} GB"
+    with large_blocks_mapped() as mapped:
+        if not mapped:
+            pytest.skip("not glibc: no mallopt")
+        p = 1_000_000
+        sink = StreamingEstimates(torch.randn(p, dtype=torch.float64), 1)
+        start = rss()
+        for _ in range(100):
+            chunk = torch.randn(3, 2, p)  # (E, b, P): the sink gets a view of one row
+            sink.add(chunk[0])
+        assert rss() - start < 0.3, f"grew by {rss() - start:.2f} GB"
+
+
+def test_large_blocks_are_mapped_only_inside_the_block():
+    """Megabyte temporaries allocated and freed in a loop (the oracle's and the critic fits'
+    pattern) page-fault on every allocation while large blocks are mapped, and reuse the heap
+    once the block is left: the threshold is set back, not left at 1 MiB for the process."""
+    import resource
+
+    from gradvar.measure.gradients import large_blocks_mapped
+
+    def faults_per_alloc() -> float:
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(50):
+            torch.ones(1 << 19)  # 2 MiB, written in full, freed at once
+        return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50
+
+    with large_blocks_mapped() as mapped:
+        if not mapped:
+            pytest.skip("not glibc: no mallopt")
+        inside = faults_per_alloc()
+    faults_per_alloc()  # the first allocation after the block may still grow the heap
+    outside = faults_per_alloc()
+    assert inside > 100  # 512 pages of 4 KiB, faulted in every time
+    assert outside < 10
