@@ -81,16 +81,18 @@ __all__ = [
 ACTOR_MODULES = ("actor_encoder", "policy")
 #: Default bound on one chunk's memory (yielded gradients plus the engine's buffers).
 DEFAULT_MEMORY_BYTES = 300 * 10**6
-#: glibc's M_MMAP_THRESHOLD option of mallopt; the value set while gradients stream (1 MiB) and
-#: the one restored after (32 MiB, the most glibc's own adaptive threshold reaches on 64 bits).
-_M_MMAP_THRESHOLD, _MAPPED_THRESHOLD, _HEAP_THRESHOLD = -3, 1 << 20, 32 << 20
+#: glibc's M_TRIM_THRESHOLD and M_MMAP_THRESHOLD options of mallopt; the mmap threshold set while
+#: gradients stream (1 MiB) and the one set after (32 MiB, the most glibc's own adaptive
+#: threshold reaches on 64 bits), with the trim threshold its adaptive rule pairs with it (2x).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MAPPED_THRESHOLD, _HEAP_THRESHOLD = 1 << 20, 32 << 20
 
 
-def _set_mmap_threshold(nbytes: int) -> bool:
-    """Set glibc's mmap threshold; whether it was set (False off glibc)."""
+def _mallopt(option: int, value: int) -> bool:
+    """Set one of glibc's malloc options; whether it was set (False off glibc)."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, nbytes))
+        return bool(libc.mallopt(option, value))
     except (OSError, AttributeError):
         return False
 
@@ -111,15 +113,16 @@ def large_blocks_mapped() -> Iterator[bool]:
     Only for the streaming stages: a mapped block is a fresh, zero-filled mapping, so code that
     allocates and frees the same megabyte-sized temporaries every step (the oracle's 4096-copy
     rollouts, the critic fits) pays page faults for each one; the oracle ran 1.8x slower under
-    it on Car-Flag. On leaving, the threshold is fixed at 32 MiB, where glibc's adaptive one
-    ends up once a large block has been freed.
+    it on Car-Flag. On leaving, the threshold is fixed at 32 MiB and the trim threshold at 64
+    MiB, where glibc's adaptive rule ends up once a large block has been freed.
     """
-    ok = _set_mmap_threshold(_MAPPED_THRESHOLD)
+    ok = _mallopt(_M_MMAP_THRESHOLD, _MAPPED_THRESHOLD)
     try:
         yield ok
     finally:
-        if ok:
-            _set_mmap_threshold(_HEAP_THRESHOLD)
+        if ok:  # a fixed threshold also fixes the trim threshold: freed heap tops stay mapped
+            _mallopt(_M_MMAP_THRESHOLD, _HEAP_THRESHOLD)
+            _mallopt(_M_TRIM_THRESHOLD, 2 * _HEAP_THRESHOLD)
 
 
 # --- parameters ----------------------------------------------------------------------------

@@ -347,25 +347,37 @@ def test_streamed_chunks_do_not_fragment_the_heap():
         assert rss() - start < 0.3, f"grew by {rss() - start:.2f} GB"
 
 
+_FAULTS_SCRIPT = """
+import resource, torch
+from gradvar.measure.gradients import large_blocks_mapped
+
+def faults_per_alloc():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(50):
+        torch.ones(1 << 19)  # 2 MiB, written in full, freed at once
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50
+
+with large_blocks_mapped() as mapped:
+    inside = faults_per_alloc()
+faults_per_alloc()  # the first allocations after the block grow the heap
+print(mapped, inside, faults_per_alloc())
+"""
+
+
 def test_large_blocks_are_mapped_only_inside_the_block():
     """Megabyte temporaries allocated and freed in a loop (the oracle's and the critic fits'
     pattern) page-fault on every allocation while large blocks are mapped, and reuse the heap
-    once the block is left: the threshold is set back, not left at 1 MiB for the process."""
-    import resource
+    once the block is left: both thresholds are set back, not left at 1 MiB and glibc's
+    128 KiB trim threshold. A fresh process, where glibc's adaptive thresholds have not
+    moved yet."""
+    import subprocess
+    import sys
 
-    from gradvar.measure.gradients import large_blocks_mapped
-
-    def faults_per_alloc() -> float:
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        for _ in range(50):
-            torch.ones(1 << 19)  # 2 MiB, written in full, freed at once
-        return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50
-
-    with large_blocks_mapped() as mapped:
-        if not mapped:
-            pytest.skip("not glibc: no mallopt")
-        inside = faults_per_alloc()
-    faults_per_alloc()  # the first allocation after the block may still grow the heap
-    outside = faults_per_alloc()
+    out = subprocess.run(
+        [sys.executable, "-c", _FAULTS_SCRIPT], capture_output=True, text=True, check=True
+    ).stdout.split()
+    if out[0] != "True":
+        pytest.skip("not glibc: no mallopt")
+    inside, outside = float(out[1]), float(out[2])
     assert inside > 100  # 512 pages of 4 KiB, faulted in every time
     assert outside < 10
