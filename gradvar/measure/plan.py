@@ -104,6 +104,8 @@ PROBE_ROLLOUT_STEPS = 16
 ORACLE_WIDTH = 4096
 #: Episodes of one chunk and groups of the streamed reference (``ReferenceBudget``'s defaults).
 REFERENCE_CHUNK, REFERENCE_GROUPS = 256, 8
+#: The most env steps of the repeated wider probe that times a pass at a reference chunk's width.
+WIDE_TIMING_STEPS = 64_000
 #: Weightings of the probe that times the gradient engine and the statistics of its draws.
 PROBE_WEIGHTINGS = 4
 #: Tags the probe's random streams apart from the measurement's.
@@ -412,7 +414,10 @@ class _Rates:
     train_step: float
     """One step of a forward and backward pass, whatever the width."""
     train_copy: float
-    """One more copy in a step of a forward and backward pass."""
+    """One more copy in a step of a forward and backward pass, up to ``PROBE_WIDE`` copies."""
+    train_copy_wide: float
+    """One more copy beyond ``PROBE_WIDE``: wider passes leave the caches, so a copy costs
+    more there (on Car-Flag 1.3x at a reference chunk's 256 copies)."""
     engine: float
     """One episode's gradient of one weighting in the gradient engine."""
     draw: float
@@ -484,7 +489,7 @@ class Planner:
             if oracle
             else (0.0, 0.0)
         )
-        train_step, train_copy = _time_training(loaded, probe, wide)
+        train_step, train_copy, train_copy_wide = _time_training(loaded, probe, wide)
         engine, draw = _time_gradients(loaded, probe)
         rates = _Rates(
             step=max(narrow_s / steps - PROBE_EPISODES * copy_step, 0.0),
@@ -493,6 +498,7 @@ class Planner:
             job=job,
             train_step=train_step,
             train_copy=train_copy,
+            train_copy_wide=train_copy_wide,
             engine=engine,
             draw=draw,
         )
@@ -567,17 +573,31 @@ def _timed_sample(
 
 def _time_training(
     loaded: LoadedAgent, probe: EpisodeBatch, wide: EpisodeBatch
-) -> tuple[float, float]:
-    """Seconds per step of a forward and backward pass through the actor, and per copy and
-    step, from the probe episodes and the wider probe's."""
+) -> tuple[float, float, float]:
+    """Seconds per step of a forward and backward pass through the actor, per copy and step up
+    to the wider probe's width, and per copy and step from there to a reference chunk's
+    (the wider probe repeated; where that would exceed ``WIDE_TIMING_STEPS``, the narrower
+    per-copy cost stands for both)."""
+    batches = [probe, wide]
+    repeats = REFERENCE_CHUNK // wide.batch_size
+    if repeats > 1 and repeats * wide.num_steps <= WIDE_TIMING_STEPS:
+        batches.append(EpisodeBatch.concat([wide] * repeats))
     timed = []
-    for batch in (probe, wide):
+    for batch in batches:
         started = time.perf_counter()
         summed_gradient(loaded.agent, batch, torch.ones(1, batch.batch_size, batch.horizon))
         timed.append(time.perf_counter() - started)
     steps = wide.horizon
     per_copy = max(timed[1] - timed[0], 0.0) / ((wide.batch_size - probe.batch_size) * steps)
-    return max(timed[0] / probe.horizon - probe.batch_size * per_copy, 0.0), per_copy
+    per_copy_wide = per_copy
+    if len(timed) == 3:
+        extra = batches[2].batch_size - wide.batch_size
+        per_copy_wide = max(timed[2] - timed[1], 0.0) / (extra * steps)
+    return (
+        max(timed[0] / probe.horizon - probe.batch_size * per_copy, 0.0),
+        per_copy,
+        per_copy_wide,
+    )
 
 
 def _time_gradients(loaded: LoadedAgent, probe: EpisodeBatch) -> tuple[float, float]:
@@ -637,7 +657,9 @@ def _stages(
         return steps * (rates.step + n * rates.copy_step)
 
     def train(n: float, passes: float = 1.0) -> float:  # forward and backward over n episodes
-        return passes * steps * (rates.train_step + n * rates.train_copy)
+        narrow = min(n, PROBE_WIDE)
+        per_step = rates.train_step + narrow * rates.train_copy
+        return passes * steps * (per_step + (n - narrow) * rates.train_copy_wide)
 
     def rollouts(n: float) -> float:
         return n * (oracle_steps * rates.rollout_step + oracle_jobs * rates.job)
