@@ -56,6 +56,7 @@ from agents.train import (
     entropy_weight,
     evaluate,
     learner_state,
+    skip_missed_milestones,
     solve_watch,
     start_run,
     stored_config,
@@ -404,19 +405,8 @@ def _begin(seed: _Seed) -> None:
     write_run_config(out, cfg)
     if not seed.resumed:
         _keep_milestones(seed, None, 0, final=False)
-    else:  # a raised budget moves the milestones; those already behind the run are not kept
-        missed = [
-            m
-            for m in seed.milestone_steps
-            if m <= counters.env_steps and m not in counters.milestones_done
-        ]
-        if missed:
-            print(
-                f"{out}: the milestones at {missed} env steps of the new budget are behind "
-                "the run; no checkpoint is kept for them",
-                file=sys.stderr,
-            )
-        counters.milestones_done += missed
+    else:
+        skip_missed_milestones(out, seed.milestone_steps, counters)
 
 
 def _state_of(seed: _Seed, learner: Learner | None, k: int) -> dict[str, Any]:

@@ -232,6 +232,21 @@ def check_resume(out: Path, stored: dict[str, Any], cfg: TrainConfig, taken: int
         )
 
 
+def skip_missed_milestones(out: Path, milestone_steps: list[int], counters: Counters) -> None:
+    """On a resume: a raised budget moves the milestones, and those already behind the run are
+    marked done without a checkpoint (saying so on stderr)."""
+    missed = [
+        m for m in milestone_steps if m <= counters.env_steps and m not in counters.milestones_done
+    ]
+    if missed:
+        print(
+            f"{out}: the milestones at {missed} env steps of the new budget are behind "
+            "the run; no checkpoint is kept for them",
+            file=sys.stderr,
+        )
+    counters.milestones_done += missed
+
+
 def write_run_config(out: Path, cfg: TrainConfig) -> None:
     """Write a run's ``config.json``: the resolved config with the package version and the
     source commit that trained it (atomically)."""
@@ -384,19 +399,8 @@ def train(
 
     if not resuming:
         keep_milestones(final=False)
-    else:  # a raised budget moves the milestones; those already behind the run are not kept
-        missed = [
-            m
-            for m in milestone_steps
-            if m <= counters.env_steps and m not in counters.milestones_done
-        ]
-        if missed:
-            print(
-                f"{out}: the milestones at {missed} env steps of the new budget are behind "
-                "the run; no checkpoint is kept for them",
-                file=sys.stderr,
-            )
-        counters.milestones_done += missed
+    else:
+        skip_missed_milestones(out, milestone_steps, counters)
     bar = tqdm(
         total=cfg.steps,
         initial=min(counters.env_steps, cfg.steps),

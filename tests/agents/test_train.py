@@ -187,14 +187,17 @@ def test_resume_reads_the_rows_up_to_its_checkpoint(tmp_path, monkeypatch, secon
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def test_resume_to_a_larger_budget_equals_the_longer_run(tmp_path):
+def test_resume_to_a_larger_budget_equals_the_longer_run(tmp_path, capsys):
     cfg = dict(eval_every=150)
     short = agents.train(tiny(steps=600, **cfg), tmp_path / "extended")
     before = metrics(short), (short / "DONE").read_text()
     assert agents.train(tiny(steps=600, **cfg), short, resume=True) == short  # finished: no-op
     pd.testing.assert_frame_equal(metrics(short), before[0])
     assert (short / "DONE").read_text() == before[1]
+    capsys.readouterr()
     extended = agents.train(tiny(steps=1200, **cfg), short, resume=True)
+    # the new budget's 10% milestone (120 steps) lies behind the run: said, and not kept
+    assert "milestones at [120] env steps of the new budget are behind" in capsys.readouterr().err
     longer = agents.train(tiny(steps=1200, **cfg), tmp_path / "longer")
     ext, full = metrics(extended), metrics(longer)
     # the one row a longer run lacks: the short run's final evaluation (its last row), kept
