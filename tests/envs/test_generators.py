@@ -2,28 +2,12 @@
 
 from __future__ import annotations
 
-from functools import cache
-from pathlib import Path
-
 import numpy as np
 import pytest
+from pomdp_references import reference
 
 from envs.generators import heavenhell, shopping
-from envs.pomdp_file import load_pomdp
 from envs.tabular import TabularModel
-
-REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "pomdps"
-
-
-@cache
-def reference(name: str) -> TabularModel:
-    path = REFERENCE / f"{name}.pomdp"
-    if not path.is_file():
-        pytest.skip(
-            f"reference model {path} is not available (the shared/ folder next to the "
-            f"repository holds it)"
-        )
-    return load_pomdp(path)
 
 
 @pytest.mark.parametrize(

@@ -4,11 +4,11 @@ the renormalising of probabilities rounded to six decimals."""
 from __future__ import annotations
 
 import warnings
-from functools import cache
 from pathlib import Path
 
 import numpy as np
 import pytest
+from pomdp_references import REFERENCE, reference
 
 import envs
 from envs import pomdp_file
@@ -20,19 +20,6 @@ from envs.pomdp_file import (
     parse_pomdp,
 )
 from envs.tabular import ROW_SUM_TOL, TabularModel
-
-REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "pomdps"
-
-
-@cache
-def reference(name: str) -> TabularModel:
-    path = REFERENCE / f"{name}.pomdp"
-    if not path.is_file():
-        pytest.skip(
-            f"reference model {path} is not available (the shared/ folder next to the "
-            f"repository holds it)"
-        )
-    return load_pomdp(path)
 
 
 def write(tmp_path: Path, text: str, name: str = "model.pomdp") -> Path:

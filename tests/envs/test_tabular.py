@@ -8,30 +8,15 @@ from __future__ import annotations
 
 import copy
 import itertools
-from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from pomdp_references import reference
 
 from envs.core import BatchedEnv, SingleEnv
 from envs.generators import heavenhell, shopping
-from envs.pomdp_file import load_pomdp
 from envs.tabular import RewardTable, TabularCore, TabularModel
-
-REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "pomdps"
-
-
-@cache
-def reference(name: str) -> TabularModel:
-    path = REFERENCE / f"{name}.pomdp"
-    if not path.is_file():
-        pytest.skip(
-            f"reference model {path} is not available (the shared/ folder next to the "
-            f"repository holds it)"
-        )
-    return load_pomdp(path)
 
 
 def random_model(seed: int, S: int = 3, A: int = 2, O: int = 3, zeros: bool = True) -> TabularModel:
