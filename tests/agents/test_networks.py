@@ -1,4 +1,4 @@
-"""The hand-written GRU equals nn.GRU, steps equal the sequence, and the init follows the spec."""
+"""The hand-written GRU equals nn.GRU, steps equal the sequence, and the init is as documented."""
 
 import math
 

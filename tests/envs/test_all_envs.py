@@ -588,7 +588,7 @@ def test_batched_seeding(name):
     assert any("_final" in step[4] for step in run_a)
     states_a = np.stack([resets[0][1]["state"]] + [step[4]["state"] for step in run_a])
     states_c = np.stack([resets[2][1]["state"]] + [step[4]["state"] for step in run_c])
-    if name == "cleaner":  # no randomness besides the actions (spec)
+    if name == "cleaner":  # no randomness besides the actions (docs/envs.md)
         assert_same(run_a, run_c)
     else:
         assert not np.array_equal(states_a, states_c), "different seeds gave the same states"

@@ -1,4 +1,4 @@
-"""Heaven-Hell-n and Shopping-n generators: equal to the reference files (spec check 2), any n."""
+"""Heaven-Hell-n and Shopping-n generators: equal to the reference files, any n."""
 
 from __future__ import annotations
 

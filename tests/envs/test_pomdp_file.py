@@ -1,4 +1,4 @@
-"""The ``.pomdp`` reader: the reference files (spec check 1), every grammar form, its errors, and
+"""The ``.pomdp`` reader: the reference files, every grammar form, its errors, and
 the renormalising of probabilities rounded to six decimals."""
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def write(tmp_path: Path, text: str, name: str = "model.pomdp") -> Path:
     return path
 
 
-# --- spec check 1: the four benchmark files -----------------------------------------------------
+# --- the four benchmark files -----------------------------------------------------
 
 BENCHMARKS = {
     # name: (S, A, O, start states, states whose every action resets, reward values)

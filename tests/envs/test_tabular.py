@@ -1,7 +1,7 @@
 """TabularModel, RewardTable and TabularCore, alone and through the gymnasium wrappers.
 
-Covers spec checks 3 (Heaven-Hell scripted play) and 4 (Shopping query and the query-first
-policy), the Bayes filter against brute-force enumeration, and the samplers' frequencies.
+Covers Heaven-Hell scripted play, the Shopping query and the query-first
+policy, the Bayes filter against brute-force enumeration, and the samplers' frequencies.
 """
 
 from __future__ import annotations
