@@ -833,11 +833,17 @@ def across_seeds_table(pooled: pd.DataFrame) -> pd.DataFrame:
 
 
 def _ratio_text(value: float, lo: float, hi: float) -> str:
-    if value is None or not math.isfinite(value):
-        return "–"
-    if not (math.isfinite(lo) and math.isfinite(hi)):  # one seed: no interval over seeds
-        return f"{value:.3g}"
-    return f"{value:.3g} [{lo:.3g}, {hi:.3g}]"
+    """A ratio with its interval: "–" for no point estimate (a side estimated <= 0), no
+    interval where a bound is NaN (one seed: none over seeds); a bound may be inf (a side
+    that cannot be told from 0), and is shown, not dropped."""
+
+    def missing(x: float | None) -> bool:
+        return x is None or math.isnan(x)
+
+    point = "–" if missing(value) else f"{value:.3g}"
+    if missing(lo) or missing(hi):
+        return point
+    return f"{point} [{lo:.3g}, {hi:.3g}]"
 
 
 def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:

@@ -203,6 +203,40 @@ def test_across_seeds_pools_by_stage_with_an_interval_over_seeds():
     assert table["stage (of budget)"].tolist() == ["50%", "100%"]
 
 
+def test_verdict_table_shows_infinite_bounds_and_intervals_without_a_point():
+    """A ratio whose denominator cannot be told from 0 has the interval [lo, inf]; one whose
+    side is estimated <= 0 has no point estimate but still an interval: both are shown."""
+    verdicts = pd.DataFrame(
+        [
+            {
+                "env": "car-flag",
+                "agent": "asym-ac",
+                "seed": 0,
+                "critics": "fitted",
+                "form": "advantage",
+                "checkpoint_steps": 200,
+                "learned_variance_ratio": 0.363,
+                "learned_variance_ratio_lo": 0.295,
+                "learned_variance_ratio_hi": 0.453,
+                "learned_lower_variance": "shpg",
+                "learned_mse_ratio": np.nan,
+                "learned_mse_ratio_lo": 0.0,
+                "learned_mse_ratio_hi": np.inf,
+                "oracle_variance_ratio": 12.4,
+                "oracle_variance_ratio_lo": 3.63,
+                "oracle_variance_ratio_hi": np.inf,
+                "oracle_lower_variance": "hopg",
+                "sec33_claim_holds": True,
+                "sec33_explanation_holds": False,
+            }
+        ]
+    )
+    row = gr.verdict_table(verdicts).iloc[0]
+    assert row["learned: Var[SHPG]/Var[HOPG]"] == "0.363 [0.295, 0.453]"
+    assert row["oracle: Var[SHPG]/Var[HOPG]"] == "12.4 [3.63, inf]"
+    assert row["learned: MSE[SHPG]/MSE[HOPG]"] == "– [0, inf]"
+
+
 def test_across_seeds_never_pools_two_measurement_settings():
     def row(seed, learned, setting, steps=1000, where="m"):
         return {
