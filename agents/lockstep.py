@@ -90,6 +90,7 @@ class _Seed:
     solved: dict[str, Any] | None = None
     """The evaluation that confirmed a solve (``stop_when_solved``)."""
     steps_at_start: int = 0
+    wall_at_start: float = 0.0
     resumed: bool = False
 
 
@@ -309,6 +310,7 @@ def train_lockstep(
             c.env_steps += steps[k]
             c.update += 1
             c.episodes += E
+            c.wall_seconds = s.wall_at_start + elapsed
             row = {
                 "kind": "train",
                 "env_steps": c.env_steps,
@@ -318,7 +320,7 @@ def train_lockstep(
                 "length_mean": float(lengths[blocks[k]].mean()),
                 "entropy_weight": weights[k],
                 **metrics[k],
-                "wall_time": elapsed,
+                "wall_time": c.wall_seconds,
                 "steps_per_second": (c.env_steps - s.steps_at_start) / max(elapsed, 1e-9),
             }
             s.log.append(row)
@@ -391,6 +393,7 @@ def _open_seed(cfg: TrainConfig, out: Path, resume: bool, device) -> _Seed | Non
         milestone_steps=sorted({int(round(m * cfg.steps)) for m in cfg.milestones}),
         state=learner_state(learner),
         steps_at_start=counters.env_steps,
+        wall_at_start=counters.wall_seconds,
         resumed=data is not None,
     )
     if data is not None and data.get(SUMMARY_KEY):

@@ -133,6 +133,9 @@ class Counters:
     last_target_sync: int | None = None
     evals_done: int = 0
     milestones_done: list[int] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    """Wall-clock seconds of training up to the last update, summed over the run's attempts
+    (a resume continues from its checkpoint's value; checkpoints before 0.5.2 lack it: 0)."""
 
 
 def learner_state(learner: Learner) -> dict[str, Any]:
@@ -409,7 +412,7 @@ def train(
         desc=f"{cfg.agent} {cfg.env}",
     )
     start = time.perf_counter()
-    steps_at_start = counters.env_steps
+    steps_at_start, wall_at_start = counters.env_steps, counters.wall_seconds
     solved: dict[str, Any] | None = None  # the evaluation that confirmed a solve
     while counters.env_steps < cfg.steps and solved is None:
         batch = sample_episodes(
@@ -432,6 +435,7 @@ def train(
         counters.update += 1
         counters.episodes += batch.batch_size
         elapsed = time.perf_counter() - start
+        counters.wall_seconds = wall_at_start + elapsed
         row = {
             "kind": "train",
             "env_steps": counters.env_steps,
@@ -441,7 +445,8 @@ def train(
             "length_mean": float(batch.lengths.float().mean()),
             "entropy_weight": weight,
             **metrics,
-            "wall_time": elapsed,
+            "wall_time": counters.wall_seconds,
+            # the rate of this attempt alone
             "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9),
         }
         log.append(row)

@@ -88,6 +88,17 @@ def compact_metrics(metrics: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.Dat
     return out[["kind", "env_steps", *[c for c in out if c not in ("kind", "env_steps")]]]
 
 
+def training_seconds(metrics: pd.DataFrame) -> float:
+    """Wall-clock seconds of a run's training rows: its last train row's ``wall_time``, which
+    sums every attempt since 0.5.2. Before, ``wall_time`` restarted from 0 at each resume, so
+    there each attempt's last value is added (the rows a resume kept end at its checkpoint)."""
+    wall = metrics.loc[metrics["kind"] == "train", "wall_time"].to_numpy(dtype=float)
+    if not len(wall):
+        return 0.0
+    ends = np.flatnonzero(np.diff(wall) < 0)  # the last rows of every attempt but the last
+    return float(wall[ends].sum() + wall[-1])
+
+
 def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int = BIN_STEPS):
     """Write the finished runs of the sweep in ``sweep_dir`` into ``out`` (see the module)."""
     sweep_dir, out = Path(sweep_dir), Path(out)
@@ -116,7 +127,7 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
                 **keys,
                 "budget": job.budget,
                 "env_steps": int(metrics["env_steps"].max()),
-                "wall_seconds": float(metrics["wall_time"].max()),
+                "wall_seconds": training_seconds(metrics),
                 "package_version": config.get("package_version"),
                 "source_commit": config.get("source_commit"),
                 "machine": machine(),

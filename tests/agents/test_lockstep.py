@@ -147,6 +147,9 @@ def test_resume_after_a_kill_equals_the_uninterrupted_run(tmp_path, n):
     killed = lockstep_runs(tmp_path, "killed", resume=True)
     for a, b in zip(full, killed):
         assert_same_runs(a, b)
+        # wall_time sums the attempts: it goes on from the checkpoint's value
+        wall = pd.read_parquet(b / "metrics.parquet").query("kind == 'train'")["wall_time"]
+        assert wall.is_monotonic_increasing
 
 
 @pytest.mark.parametrize("at", [1, 2, 3], ids=["first-rename", "second-rename", "last"])

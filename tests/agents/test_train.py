@@ -209,6 +209,9 @@ def test_resume_to_a_larger_budget_equals_the_longer_run(tmp_path, capsys):
     wb = agents.load(longer).agent.state_dict()
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert json.loads((extended / "config.json").read_text())["steps"] == 1200
+    # wall_time sums the attempts: it goes on from the checkpoint's value, never back to 0
+    wall = pd.read_parquet(extended / "metrics.parquet").query("kind == 'train'")["wall_time"]
+    assert wall.is_monotonic_increasing
     with pytest.raises(agents.RunExistsError, match="actor_lr.*only --steps may change"):
         agents.train(tiny(steps=2400, actor_lr=1e-2, **cfg), extended, resume=True)
     with pytest.raises(agents.RunExistsError, match="already taken"):

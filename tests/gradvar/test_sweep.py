@@ -413,6 +413,20 @@ def test_compact_metrics_bins_episodes_and_keeps_evaluations():
     assert out[out.kind == "eval"]["eval_return_sampled"].tolist() == [0.5]
 
 
+def test_training_seconds_sum_the_attempts_of_old_and_new_runs():
+    """Since 0.5.2 ``wall_time`` sums a run's attempts; before, it restarted from 0 at each
+    resume, and the export adds each attempt's last value."""
+    from gradvar.sweep.export import training_seconds
+
+    def frame(wall):
+        kinds = ["train"] * len(wall) + ["eval"]
+        return pd.DataFrame({"kind": kinds, "wall_time": [*wall, float("nan")]})
+
+    assert training_seconds(frame([1.0, 2.0, 3.0, 5.0])) == 5.0  # one attempt, or cumulative
+    assert training_seconds(frame([1.0, 2.0, 7.0, 0.5, 1.5, 4.0])) == 11.0  # 7 + 4
+    assert training_seconds(frame([])) == 0.0
+
+
 def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, capsys):
     dest = tmp_path / "kept"
     (dest).mkdir()
