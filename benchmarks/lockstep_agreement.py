@@ -1,0 +1,108 @@
+"""Do seeds trained in lockstep learn like the same seeds trained one process each?
+
+Run: python benchmarks/lockstep_agreement.py SINGLE LOCKSTEP [--out CSV]
+
+SINGLE and LOCKSTEP are two ``gradvar sweep export`` folders (``solves.csv``, ``runs.csv``) of
+one sweep spec, run once with one process per seed and once with ``--lockstep K``, e.g.
+
+    gradvar sweep sweeps/heavenhell3.toml --out runs/hh3-single
+    gradvar sweep sweeps/heavenhell3.toml --lockstep 5 --out runs/hh3-lockstep
+    gradvar sweep export runs/hh3-single --to reports/data/hh3-single
+    gradvar sweep export runs/hh3-lockstep --to reports/data/hh3-lockstep
+
+A stacked update equals each seed's own update to rounding only, and the rounding differences
+grow over a run, so the two runs of one seed are two realisations of the same random process,
+not one: they are compared as two samples. Per figure (the final windowed return, the env
+steps at which the windowed return first reaches 90% of the optimum, and the env steps of the
+confirmed solve; ``gradvar.report.solve``), it prints both medians, the difference of the
+means with a Welch 95% interval, and the exact two-sided Mann-Whitney U p-value; the two paths
+are indistinguishable on a figure when the interval holds 0 and p >= 0.05. A run that never
+reached a figure ranks after every run that did, sorts last in the medians (inf where half or
+more never reached it) and is left out of the means. (The throughput of the two paths is
+``benchmarks/sweep_throughput.py``'s.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+FIGURES = {
+    "final_window": "final windowed return",
+    "window_first": "env steps to the windowed 90%",
+    "steps": "env steps to a confirmed solve",
+}
+
+
+def _load(folder: Path) -> pd.DataFrame:
+    """One row per seed index: the solve figures of an export."""
+    if not (folder / "solves.csv").is_file():
+        raise SystemExit(f"{folder} has no solves.csv: give a `gradvar sweep export` folder")
+    return pd.read_csv(folder / "solves.csv").set_index("seed_index").sort_index()
+
+
+def compare(single: pd.Series, lockstep: pd.Series) -> dict[str, float]:
+    """Two samples of one figure (NaN: never reached, ranked after every reached value)."""
+    a, b = single.to_numpy(dtype=float), lockstep.to_numpy(dtype=float)
+    worst = np.nanmax(np.r_[a, b, 0.0]) + 1.0
+    u = stats.mannwhitneyu(
+        np.where(np.isnan(a), worst, a), np.where(np.isnan(b), worst, b), method="exact"
+    )
+    # medians over every run, one that never reached the figure sorting last (inf: half or
+    # more never reached it), as gradvar.report.solve.solve_summary does
+    medians = [float(np.median(np.where(np.isnan(x), np.inf, x))) for x in (a, b)]
+    a, b = a[~np.isnan(a)], b[~np.isnan(b)]
+    diff, lo, hi = math.nan, math.nan, math.nan
+    if len(a) >= 2 and len(b) >= 2:
+        welch = stats.ttest_ind(b, a, equal_var=False)
+        ci = welch.confidence_interval(0.95)
+        diff, lo, hi = float(b.mean() - a.mean()), float(ci.low), float(ci.high)
+    return {
+        "single_median": medians[0],
+        "lockstep_median": medians[1],
+        "single_reached": len(a),
+        "lockstep_reached": len(b),
+        "mean_diff": diff,
+        "mean_diff_lo": lo,
+        "mean_diff_hi": hi,
+        "mann_whitney_p": float(u.pvalue),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("single", type=Path, help="export of the one-process-per-seed sweep")
+    parser.add_argument("lockstep", type=Path, help="export of the --lockstep sweep")
+    parser.add_argument("--out", type=Path, help="write the comparison as CSV")
+    args = parser.parse_args()
+    single, lockstep = _load(args.single), _load(args.lockstep)
+    seeds = single.index.intersection(lockstep.index)
+    if len(seeds) < 2:
+        raise SystemExit(f"{len(seeds)} seed index(es) in both exports: need at least 2")
+    single, lockstep = single.loc[seeds], lockstep.loc[seeds]
+    per_seed = pd.concat(
+        {"single": single[list(FIGURES)], "lockstep": lockstep[list(FIGURES)]}, axis=1
+    )
+    print(f"{len(seeds)} seeds in both: per seed index\n{per_seed.to_string()}\n")
+    rows = [{"figure": label, **compare(single[f], lockstep[f])} for f, label in FIGURES.items()]
+    table = pd.DataFrame(rows)
+    with pd.option_context("display.width", 200, "display.max_columns", 20):
+        print(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+    same = [
+        r.mann_whitney_p >= 0.05
+        and (math.isnan(r.mean_diff) or r.mean_diff_lo <= 0 <= r.mean_diff_hi)
+        for r in table.itertuples()
+    ]
+    for figure, agrees in zip(table["figure"], same):
+        print(f"{figure}: {'indistinguishable' if agrees else 'DIFFERENT'}")
+    if args.out:
+        table.to_csv(args.out, index=False)
+
+
+if __name__ == "__main__":
+    main()
