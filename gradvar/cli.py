@@ -705,12 +705,22 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
         help="replace an existing report, and rerun studies executed with other parameters",
     )
     p.add_argument("--rerun", action="store_true", help="execute every study afresh")
+    p.add_argument(
+        "--tables",
+        action="store_true",
+        help="print the verdict and across-seeds tables as Markdown instead (no HTML, no studies)",
+    )
     _add_params(p)
 
 
 def _report(args: argparse.Namespace) -> int:
     from gradvar.report import build_report
 
+    if args.tables:
+        from gradvar.report.table import result_tables
+
+        print(result_tables(args.results), end="")
+        return 0
     out = build_report(
         args.results,
         args.out,

@@ -1,7 +1,9 @@
-"""The readable table `gradvar measure` prints at the end."""
+"""The readable tables: what `gradvar measure` prints at the end, and `gradvar report --tables`."""
 
 from __future__ import annotations
 
+import math
+import os
 from typing import Any
 
 import pandas as pd
@@ -76,3 +78,46 @@ def _spent(stage: str, seconds: float, plan: dict[str, Any] | None) -> str:
         return f"{stage} {seconds:.0f} s"
     bound = "at most " if plan["upper_bound"] else ""
     return f"{stage} {seconds:.0f} s (planned {bound}{format_seconds(plan['planned_seconds'])})"
+
+
+def markdown(frame: pd.DataFrame) -> str:
+    """``frame`` as a Markdown pipe table (without its index; floats to 4 significant digits,
+    NaN as an empty cell)."""
+
+    def cell(value: Any) -> str:
+        if isinstance(value, float):
+            text = "" if math.isnan(value) else f"{value:.4g}"
+        else:
+            text = "" if value is None else str(value)
+        return text.replace("|", "\\|")
+
+    head = "| " + " | ".join(cell(c) for c in frame.columns) + " |"
+    rule = "|" + "---|" * len(frame.columns)
+    rows = ["| " + " | ".join(cell(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    return "\n".join([head, rule, *rows])
+
+
+def result_tables(root: str | os.PathLike) -> str:
+    """The verdicts of every measurement under ``root`` and their pooling over seeds, as
+    Markdown (the tables at the head of ``gradvar report``'s HTML)."""
+    from gradvar.report.results import (
+        ResultsError,
+        across_seeds,
+        across_seeds_table,
+        discover,
+        verdict_table,
+    )
+
+    results = discover(root)
+    if not results.measurements:
+        raise ResultsError(
+            f"no measurements under {results.root} to tabulate; it holds {results.describe()}"
+        )
+    verdicts = results.verdicts()
+    return (
+        "## Verdict\n\n"
+        + markdown(verdict_table(verdicts))
+        + "\n\n## Across seeds\n\n"
+        + markdown(across_seeds_table(across_seeds(verdicts)))
+        + "\n"
+    )

@@ -76,6 +76,21 @@ def test_refusals_and_bad_input(report, results_dir, tmp_path, capsys):
     assert "no chosen study has parameter(s) bins; valid: agents, band" in capsys.readouterr().err
 
 
+def test_tables_print_the_verdicts_as_markdown(results_dir, tmp_path, capsys):
+    from gradvar.report.table import markdown
+
+    frame = pd.DataFrame({"a": [1.23456, float("nan")], "b|c": ["x", None]})
+    assert markdown(frame) == "| a | b\\|c |\n|---|---|\n| 1.235 | x |\n|  |  |"
+    assert main(["report", str(results_dir), "--tables"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("## Verdict\n\n| env | agent | seed |")
+    assert "\n## Across seeds\n\n| env |" in out and "| heavenhell-3 | asym-ac |" in out
+    assert not (Path.cwd() / "report.html").exists()  # no HTML written
+    (tmp_path / "empty").mkdir()
+    assert main(["report", str(tmp_path / "empty"), "--tables"]) == 2
+    assert "no measurements under" in capsys.readouterr().err
+
+
 def test_report_runs_missing_studies_and_reruns_changed_ones_only_with_force(
     results_dir, layout, tmp_path, capsys
 ):
