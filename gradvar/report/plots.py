@@ -288,18 +288,56 @@ def minibatch_scaling(summary: pd.DataFrame, title: str) -> Figure:
 
 
 def bias_and_noise(summary: pd.DataFrame, title: str) -> Figure:
-    """Per checkpoint: relative bias ||mean - g_ref|| / ||g_ref|| against its no-bias level
-    (bias_rel_se), and the gradient noise scale B_simple, at M = 1 (the most draws). One
-    weight form (:func:`one_form`)."""
+    """Per checkpoint, at M = 1 (the most draws), one weight form (:func:`one_form`):
+
+    - the squared bias ||E g - E g_exact||^2 of each learned-critic estimator against the
+      exact-critic estimator of its own form, with its 95% interval (+-1.96 SE), beside its
+      MSE = tr Cov + ||bias||^2 (both unbiased, so either can come out below 0); estimators
+      without a critic have no bias by construction and no bar;
+    - the relative bias ||mean - g_ref|| / ||g_ref|| against its no-bias level (bias_rel_se):
+      noise unless the reference resolved G, which the panel says;
+    - the gradient noise scale B_simple.
+    """
     summary = one_form(summary)
     rows = summary[summary["batch_size"] == summary["batch_size"].min()]
     steps = sorted(rows["checkpoint_steps"].unique())
-    fig, axes = plt.subplots(len(steps), 2, figsize=(12, 3.4 * len(steps)), squeeze=False)
-    for (ax_b, ax_n), step in zip(axes, steps):
+    fig, axes = plt.subplots(len(steps), 3, figsize=(16, 3.4 * len(steps)), squeeze=False)
+    for (ax_sq, ax_b, ax_n), step in zip(axes, steps):
         r = rows[rows["checkpoint_steps"] == step]
         r = r.set_index("estimator").reindex([e for e in ESTIMATOR_STYLE if e in set(r.estimator)])
         colours = [ESTIMATOR_STYLE[e][0] for e in r.index]
         x = np.arange(len(r))
+        if "bias_sq" in r:
+            biased = [e for e in r.index if e in ("hopg", "shpg") and pd.notna(r.at[e, "bias_sq"])]
+            xb = np.arange(len(biased))
+            b = r.loc[biased]
+            err = 1.96 * b["bias_sq_se"].to_numpy(float)
+            ax_sq.bar(
+                xb - 0.2,
+                b["bias_sq"],
+                width=0.4,
+                yerr=np.where(np.isfinite(err), err, 0.0),
+                color=[ESTIMATOR_STYLE[e][0] for e in biased],
+                edgecolor="black",
+                linewidth=0.6,
+                label="||bias||² (95% CI)",
+            )
+            ax_sq.bar(
+                xb + 0.2,
+                b["mse"],
+                width=0.4,
+                color=[ESTIMATOR_STYLE[e][0] for e in biased],
+                edgecolor="black",
+                linewidth=0.6,
+                hatch="//",
+                label="MSE = tr Cov + ||bias||²",
+            )
+            ax_sq.axhline(0.0, color="black", linewidth=0.8)
+            ax_sq.set_xticks(xb, biased)
+            ax_sq.legend(loc="best", fontsize=7)
+        ax_sq.set_ylabel("squared grad norm, per unit")
+        ax_sq.set_title(f"bias against the exact critic, MSE @ {step:,} steps")
+        ax_sq.set_xlabel("estimator")
         ax_b.bar(x, r["bias_rel"], color=colours, edgecolor="black", linewidth=0.6)
         ax_b.scatter(
             x,
@@ -311,7 +349,18 @@ def bias_and_noise(summary: pd.DataFrame, title: str) -> Figure:
             label="no-bias level (bias_rel_se)",
         )
         ax_b.set_ylabel("||E g − g_ref|| / ||g_ref||")
-        ax_b.set_title(f"relative bias @ {step:,} steps")
+        ax_b.set_title(f"relative bias to g_ref @ {step:,} steps", pad=12)
+        split = r["ref_split_half_cos"].iloc[0] if "ref_split_half_cos" in r else math.nan
+        if math.isfinite(split) and split < 0.99:
+            ax_b.text(
+                0.02,
+                1.01,
+                f"reference not resolved (split-half cos {split:.2f}): noise",
+                transform=ax_b.transAxes,
+                fontsize=7,
+                color=_RED,
+                va="bottom",
+            )
         ax_n.bar(x, r["noise_scale"], color=colours, edgecolor="black", linewidth=0.6)
         ax_n.set_ylabel("B_simple = tr Σ / |G|²  (episodes)")
         ax_n.set_title(f"gradient noise scale @ {step:,} steps")
@@ -322,7 +371,7 @@ def bias_and_noise(summary: pd.DataFrame, title: str) -> Figure:
         for ax in (ax_b, ax_n):
             ax.set_xticks(x, r.index, rotation=20)
             ax.set_xlabel("estimator")
-        ax_b.legend(loc="upper right", fontsize=8)
+        ax_b.legend(loc="best", fontsize=7)
     return _finish(fig, title, legend_rows=0)
 
 

@@ -102,7 +102,14 @@ def test_gradient_variance_tables_are_the_measurement(results_dir, executed):
     key = ["checkpoint_steps", "form", "estimator", "batch_size"]
     merged = truth.merge(summary, on=key, suffixes=("", "_csv"))
     assert len(merged) == len(truth) == len(summary)
-    for col in ("per_episode_variance", "trace_cov", "cos_ref_mean", "noise_scale"):
+    for col in (
+        "per_episode_variance",
+        "trace_cov",
+        "cos_ref_mean",
+        "noise_scale",
+        "bias_sq",
+        "mse",
+    ):
         np.testing.assert_allclose(merged[f"{col}_csv"], merged[col], rtol=1e-12)
     decomposition = pd.read_csv(out / "tables" / "decomposition.csv")
     truth = pd.read_parquet(measured / "decomposition.parquet")
