@@ -838,6 +838,9 @@ def measure(
     device = resolve_device(mc.device)
     out = Path(out)
     check_out(out, force)
+    # the version and commit of the code now running, read before the hours of measuring in
+    # which the checkout may move on (both are cached)
+    provenance = {"package_version": package_version(), "source_commit": source_commit()}
     loaded = [agents.load_file(p, device) for p in paths]
     results = [measure_checkpoint(run, mc, log) for run in loaded]
     out.mkdir(parents=True, exist_ok=True)
@@ -848,8 +851,7 @@ def measure(
                 "measure": asdict(mc),
                 "checkpoints": [str(p) for p in paths],
                 "runs": [run.config.to_dict() for run in loaded],
-                "package_version": package_version(),
-                "source_commit": source_commit(),
+                **provenance,
                 **(extra_config or {}),
             },
             indent=2,

@@ -152,6 +152,35 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
     assert "package_version" in config and "source_commit" in config
 
 
+def test_the_config_records_the_code_that_started_the_measurement(run, tmp_path, monkeypatch):
+    """A checkout that moves on while a measurement runs (hours on long episodes) does not
+    change the version and commit it records: they are read before the first checkpoint."""
+    import gradvar.measure.run as measure_run
+
+    done = {"measured": False}
+    real = measure_run.measure_checkpoint
+
+    def measured(*args, **kwargs):
+        result = real(*args, **kwargs)
+        done["measured"] = True
+        return result
+
+    monkeypatch.setattr(measure_run, "measure_checkpoint", measured)
+    monkeypatch.setattr(
+        measure_run, "package_version", lambda: "9.9" if done["measured"] else "1.0"
+    )
+    monkeypatch.setattr(
+        measure_run, "source_commit", lambda: "moved" if done["measured"] else "start"
+    )
+    out = tmp_path / "m"
+    assert (
+        main(["measure", "--run", str(run), "--checkpoints", "final", *TINY, "--out", str(out)])
+        == 0
+    )
+    config = json.loads((out / "config.json").read_text())
+    assert (config["package_version"], config["source_commit"]) == ("1.0", "start")
+
+
 def test_refuses_to_overwrite_and_rejects_bad_requests(run, tmp_path, capsys):
     out = tmp_path / "m"
     assert (
