@@ -100,6 +100,8 @@ def markdown(frame: pd.DataFrame) -> str:
 def result_tables(root: str | os.PathLike) -> str:
     """The verdicts of every measurement under ``root`` and their pooling over seeds, as
     Markdown (the tables at the head of ``gradvar report``'s HTML)."""
+    # imported here: `gradvar measure` prints with this module and need not load the results
+    # discovery (and the sweep package behind it)
     from gradvar.report.results import (
         ResultsError,
         across_seeds,
