@@ -3,10 +3,12 @@
 Run: python benchmarks/measure.py [--episodes 256] [--ref-episodes 2048] [--threads 1]
 
 For an untrained asym-ac policy at the default sizes on heavenhell-3 (cap 100) and cleaner, with a
-bank of N episodes, E = 10 weightings (6 estimators + 4 decomposition terms) and minibatch sizes
-1..16, times in one run:
+bank of N episodes, the weightings of the env's default measurement (every estimator, refit and
+decomposition term, in both forms) and minibatch sizes 1..16, times in one run:
   (m) the measurement: per-episode gradients streamed into minibatch draws and the streaming
-      statistics of every (estimator, M), as `gradvar measure` runs it;
+      statistics of every (estimator, M), as `gradvar measure` runs it (the estimators at
+      every M against a reference with 8 groups, the auxiliary weightings at M = 1 only, the
+      stream's buffers reused across chunks);
   (a) the limit: one forward pass over the bank plus one backward per weighting;
   (n) the naive loop: for every M, draw and weighting, one backward over the draw's episodes
       (timed on a few draws per M and extrapolated, marked ~).
@@ -35,19 +37,30 @@ from agents import LoadedAgent
 from agents.config import resolve
 from agents.rollout import sample_episodes
 from agents.train import build_agent, make_env
+from gradvar.measure.config import defaults_for
 from gradvar.measure.critic_fit import CriticFit, fit_critics
-from gradvar.measure.estimators import WeightInputs, weights
+from gradvar.measure.estimators import AUXILIARY, WeightInputs, fit_of, weights
 from gradvar.measure.gradients import (
+    large_blocks_mapped,
     mean_gradient,
     minibatch_estimates,
+    num_params,
     per_episode_gradients,
     summed_gradient,
 )
 from gradvar.measure.reference import ReferenceBudget, stream_reference
-from gradvar.measure.stats import StreamingEstimates
+from gradvar.measure.run import measured_names
+from gradvar.measure.stats import ReferenceGroups, StreamingEstimates
 
 SIZES = (1, 2, 4, 8, 16)
-E = 10
+GROUPS = 8
+
+
+def streamed_rows(env: str) -> list[tuple[str, bool]]:
+    """(weighting, auxiliary) for every row the env's default measurement streams."""
+    mc = defaults_for(env)[0]
+    names = measured_names(mc)
+    return [(f"{f}:{e}", fit_of(e)[0] in AUXILIARY) for f in mc.forms for e in names]
 
 
 def bank_and_agent(env: str, episodes: int):
@@ -60,7 +73,7 @@ def bank_and_agent(env: str, episodes: int):
         agent.initial_hidden(episodes),
         torch.Generator().manual_seed(0),
     )
-    w = torch.randn(E, batch.batch_size, batch.horizon) * batch.mask
+    w = torch.randn(len(streamed_rows(env)), batch.batch_size, batch.horizon) * batch.mask
     return agent, batch, w
 
 
@@ -70,16 +83,21 @@ def timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def measurement(agent, batch, w) -> None:
-    g_ref = torch.randn(
-        sum(
-            p.numel()
-            for n, p in agent.named_parameters()
-            if n.startswith(("actor_encoder.", "policy."))
+def measurement(agent, batch, w, rows: list[tuple[str, bool]]) -> None:
+    p = num_params(agent)
+    g_ref = torch.randn(p)
+    groups = ReferenceGroups.of(g_ref + torch.randn(GROUPS, p))
+    sinks = {
+        (name, m): StreamingEstimates(g_ref, m, ref_groups=None if auxiliary else groups)
+        for name, auxiliary in rows
+        for m in SIZES
+        if m == 1 or not auxiliary
+    }
+    stream = per_episode_gradients(agent, batch, w, reuse_buffer=True)
+    with large_blocks_mapped():
+        minibatch_estimates(
+            stream, SIZES, sinks, estimators=[n for n, _ in rows], reuse_buffers=True
         )
-    )
-    sinks = {(e, m): StreamingEstimates(g_ref, m) for e in range(E) for m in SIZES}
-    minibatch_estimates(per_episode_gradients(agent, batch, w, reuse_buffer=True), SIZES, sinks)
     for s in sinks.values():
         _ = s.trace_cov  # the statistics a summary reads, without the bootstrap
 
@@ -151,7 +169,7 @@ def main() -> None:
     )
     for env in ("heavenhell-3", "cleaner"):
         agent, batch, w = bank_and_agent(env, args.episodes)
-        t_m = timed(lambda: measurement(agent, batch, w))
+        t_m = timed(lambda: measurement(agent, batch, w, streamed_rows(env)))
         t_a = timed(lambda: mean_gradient(agent, batch, w))
         t_n = naive_loop(agent, batch, w)
         print(

@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import math
 from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import NamedTuple, Protocol
@@ -59,6 +58,7 @@ from torch import nn
 from agents.agent import Agent
 from agents.networks import BoxEncoder, DiscreteEncoder, HistoryEncoder
 from agents.rollout import EpisodeBatch
+from gradvar.measure.workspace import Workspace
 
 __all__ = [
     "ACTOR_MODULES",
@@ -233,26 +233,6 @@ def default_chunk(
 # --- the fused engine ------------------------------------------------------------------------
 
 
-class _Workspace:
-    """Named scratch buffers on one device, kept across chunks (fresh memory costs page faults
-    every chunk)."""
-
-    def __init__(self, device: torch.device) -> None:
-        self._buffers: dict[str, torch.Tensor] = {}
-        self._device = device
-
-    def get(
-        self, name: str, shape: tuple[int, ...], dtype: torch.dtype, zero: bool = False
-    ) -> torch.Tensor:
-        size = math.prod(shape)
-        buf = self._buffers.get(name)
-        if buf is None or buf.numel() < size or buf.dtype != dtype:
-            buf = torch.empty(size, dtype=dtype, device=self._device)
-            self._buffers[name] = buf
-        view = buf[:size].view(shape)
-        return view.zero_() if zero else view
-
-
 class _FusedActor:
     """The actor's forward and a hand-written backward, batched over estimators.
 
@@ -322,7 +302,7 @@ class _FusedActor:
             ):
                 raise NotImplementedError(f"fused engine: unsupported policy layer {m}")
         self.dtype = self.w_hh.dtype
-        self.workspace = _Workspace(self.w_hh.device)
+        self.workspace = Workspace(self.w_hh.device)
         self.reuse_output = reuse_output
 
     def _view(self, out: torch.Tensor, name: str, shape: tuple[int, ...]) -> torch.Tensor:
@@ -744,7 +724,7 @@ class MinibatchDraws(NamedTuple):
 
 
 def minibatch_means(
-    grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequence[int]
+    grad_chunks: Iterable[torch.Tensor], batch_sizes: Sequence[int], reuse_buffers: bool = False
 ) -> Iterator[MinibatchDraws]:
     """Stream per-episode gradient chunks (E, b, P), in bank order, into minibatch draws.
 
@@ -753,6 +733,11 @@ def minibatch_means(
     emitted by the chunk that completes it). Draws are in the gradients' dtype; for M = 1
     they are the gradients themselves (views, no copy). Episodes of a last incomplete block
     are dropped. Only one chunk and E x P floats of carry per M are held at any time.
+
+    ``reuse_buffers``: the means and carries of every M live in buffers kept across chunks, so
+    the draws yielded are overwritten by the next ones: the consumer must be done with them
+    before asking for more. That saves the page faults of fresh memory on every chunk
+    (megabytes per M, freed each chunk). Default False: every draw tensor is fresh.
     """
     sizes = [int(m) for m in batch_sizes]
     if any(m < 1 for m in sizes) or len(set(sizes)) != len(sizes):
@@ -760,6 +745,12 @@ def minibatch_means(
     carry: dict[int, torch.Tensor | None] = {m: None for m in sizes}
     filled = {m: 0 for m in sizes}
     next_draw = {m: 0 for m in sizes}
+    buffers = Workspace() if reuse_buffers else None
+
+    def out(name: str, m: int, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor | None:
+        """A kept buffer for ``torch.*(..., out=)``; None (a fresh result) without reuse."""
+        return None if buffers is None else buffers.like(f"{name}{m}", shape, like)
+
     for g in grad_chunks:
         if g.dim() != 3:
             raise ValueError(f"gradient chunks must be (E, b, P), got {tuple(g.shape)}")
@@ -768,22 +759,29 @@ def minibatch_means(
             pos = 0
             if filled[m]:
                 take = min(m - filled[m], b)
-                carry[m] += g[:, :take].sum(dim=1)
+                carry[m] += torch.sum(g[:, :take], dim=1, out=out("part", m, (E, P), g))
                 filled[m] += take
                 pos = take
                 if filled[m] == m:
-                    yield MinibatchDraws(m, next_draw[m], (carry[m] / m).to(g.dtype).unsqueeze(1))
+                    done = torch.div(carry[m], m, out=out("done", m, (E, P), g))
+                    yield MinibatchDraws(m, next_draw[m], done.to(g.dtype).unsqueeze(1))
                     next_draw[m] += 1
                     filled[m], carry[m] = 0, None
             full = (b - pos) // m
             if full:
                 block = g[:, pos : pos + full * m]
-                draws = block if m == 1 else block.reshape(E, full, m, P).mean(dim=2)
+                draws = (
+                    block
+                    if m == 1
+                    else torch.mean(
+                        block.reshape(E, full, m, P), dim=2, out=out("mean", m, (E, full, P), g)
+                    )
+                )
                 yield MinibatchDraws(m, next_draw[m], draws)
                 next_draw[m] += full
                 pos += full * m
             if pos < b:
-                carry[m] = g[:, pos:].sum(dim=1)
+                carry[m] = torch.sum(g[:, pos:], dim=1, out=out("carry", m, (E, P), g))
                 filled[m] = b - pos
 
 
@@ -809,6 +807,7 @@ def minibatch_estimates(
     batch_sizes: Sequence[int],
     sinks: Mapping[tuple[Hashable, int], SinkLike],
     estimators: Sequence[Hashable] | None = None,
+    reuse_buffers: bool = False,
 ) -> StreamResult:
     """Feed the minibatch draws of every (estimator, M) to its sink, chunk by chunk.
 
@@ -821,6 +820,9 @@ def minibatch_estimates(
             Keys may cover any subset of estimators x ``batch_sizes``; draws without a sink are
             not computed at all (an M with no sink costs nothing).
         estimators: names of the E rows (``estimators[e]`` is row e); default: 0 .. E - 1.
+        reuse_buffers: compute the draws in buffers kept across chunks (see
+            :func:`minibatch_means`); only for sinks that keep no reference to the draws they
+            are given (``StreamingEstimates`` keeps none).
 
     Draw k of size M is the mean of episodes [k M, (k + 1) M) (see :func:`minibatch_means`),
     so draws are independent and, across estimators, paired draw by draw. The draws are
@@ -859,7 +861,7 @@ def minibatch_estimates(
             yield g
 
     draws_per_m = {m: 0 for m in sizes}
-    for item in minibatch_means(checked(grad_chunks), used):
+    for item in minibatch_means(checked(grad_chunks), used, reuse_buffers):
         for e, name in enumerate(names):
             sink = sinks.get((name, item.batch_size))
             if sink is None:

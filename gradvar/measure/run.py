@@ -458,8 +458,10 @@ def measure_checkpoint(
     keys = [(f, e) for f in mc.forms for e in names]
     w = torch.cat([weights(names, inputs, f) for f in mc.forms])
     bare = _strip_states(bank.episodes)
+    # the stream's chunks and draws live in buffers kept across chunks (the sinks keep none of
+    # them): fresh ones page-fault in full every chunk, which cost more than the arithmetic
     stream = (
-        per_episode_gradients(loaded.agent, bare, w)
+        per_episode_gradients(loaded.agent, bare, w, reuse_buffer=True)
         if mc.unit == "episodes"
         else _transition_stream(loaded.agent, bare, w, bank.steps_drawn)
     )
@@ -473,7 +475,13 @@ def measure_checkpoint(
                 sinks[((f, e), m)] = StreamingEstimates(ref.g_ref, m, ref_groups=groups)
     units = plan.progress("gradients", bank.episodes.batch_size, mc.unit)
     with large_blocks_mapped():  # or the streamed chunks fragment the heap by gigabytes
-        minibatch_estimates(_counted(stream, units), list(mc.batch_sizes), sinks, estimators=keys)
+        minibatch_estimates(
+            _counted(stream, units),
+            list(mc.batch_sizes),
+            sinks,
+            estimators=keys,
+            reuse_buffers=True,
+        )
     clock.lap("gradients")
     by_form = {f: {(e, m): s for ((g, e), m), s in sinks.items() if g == f} for f in mc.forms}
     ref_noise = _ref_noise(mc, ref, by_form[mc.forms[0]].get((mc.ref_estimator, 1)))

@@ -32,6 +32,8 @@ import scipy.stats
 import torch
 from numpy.typing import ArrayLike
 
+from gradvar.measure.workspace import Workspace
+
 __all__ = [
     "Interval",
     "StreamingEstimates",
@@ -308,6 +310,11 @@ def noise_corrected_alignment(
     return Interval(float(np.clip(estimate, -1.0, 1.0)), float(lo), float(hi))
 
 
+#: The k x P temporaries of :meth:`StreamingEstimates.add`, shared by every instance (one chunk
+#: of draws at a time: megabytes).
+_SCRATCH = Workspace()
+
+
 class StreamingEstimates:
     """Streamed statistics of K independent minibatch gradient estimates against g_ref.
 
@@ -407,36 +414,47 @@ class StreamingEstimates:
         # NaN/inf anywhere in a draw reaches its squared norm, so this replaces a separate pass
         if not bool(torch.isfinite(sq).all()):
             raise ValueError("draws contain non-finite entries")
-        self._sum += x.sum(dim=0).double()
         self._draw_sq.append(_to_numpy(sq))
+        # Every k x P temporary goes to one reused buffer: a fresh one per call is fresh memory
+        # (page faults on every call while the gradient stream maps large blocks), which cost
+        # 4x the arithmetic at P ~ 3e5.
+        scratch = _SCRATCH.like("draws", tuple(x.shape), x)
+        chunk_sum = torch.sum(x, dim=0, out=scratch[0])
+        if chunk_sum.dtype != self._sum.dtype:  # widened in a buffer too: no fresh float64 P-vector
+            chunk_sum = _SCRATCH.like("sum", tuple(chunk_sum.shape), self._sum).copy_(chunk_sum)
+        self._sum += chunk_sum
         self._draw_ref_dot.append(_to_numpy((x @ g_ref).double()))
         # Computed directly, not as ||g||^2 - 2<g,g_ref> + ||g_ref||^2, which cancels
         # catastrophically when g is close to g_ref (large M).
-        err_sq = torch.linalg.vector_norm(x - g_ref, dim=1).square().double()
-        self._draw_err_sq.append(_to_numpy(err_sq))
+        torch.sub(x, g_ref, out=scratch)
+        self._draw_err_sq.append(
+            _to_numpy(torch.linalg.vector_norm(scratch, dim=1).square().double())
+        )
         if self.ref_groups is not None:
             # <g_k / ||g_k||, m_j> for every reference group j: the noise-corrected alignment
             groups = self.ref_groups.means.to(x.dtype)
-            unit = x / sq.sqrt().clamp(min=1e-300).to(x.dtype)[:, None]
-            self._draw_group_dots.append(_to_numpy((unit @ groups.T).double()))
+            norms = sq.sqrt().clamp(min=1e-300).to(x.dtype)[:, None]
+            self._draw_group_dots.append(_to_numpy((x @ groups.T / norms).double()))
         self._n += x.shape[0]
 
         rest = x
         if self._carry is not None:
-            self._add_pairs(self._carry.to(x.dtype).unsqueeze(0), x[:1])
+            self._add_pairs(self._carry.to(x.dtype).unsqueeze(0), x[:1], scratch)
             self._carry = None
             rest = x[1:]
         n_pairs = rest.shape[0] // 2
         if n_pairs:
-            self._add_pairs(rest[0 : 2 * n_pairs : 2], rest[1 : 2 * n_pairs : 2])
+            self._add_pairs(rest[0 : 2 * n_pairs : 2], rest[1 : 2 * n_pairs : 2], scratch)
         if rest.shape[0] % 2:
             self._carry = rest[-1].clone()
 
-    def _add_pairs(self, a: torch.Tensor, b: torch.Tensor) -> None:
-        self._pair_dot.append(_to_numpy((a * b).sum(dim=1).double()))
+    def _add_pairs(self, a: torch.Tensor, b: torch.Tensor, scratch: torch.Tensor) -> None:
+        """Pairs (a_j, b_j), each (j, P); ``scratch`` holds at least j rows of P."""
+        out = scratch[: a.shape[0]]
+        self._pair_dot.append(_to_numpy(torch.mul(a, b, out=out).sum(dim=1).double()))
         # Direct difference for the same cancellation reason as ||g - g_ref||^2.
         self._pair_diff_sq.append(
-            _to_numpy(torch.linalg.vector_norm(a - b, dim=1).square().double())
+            _to_numpy(torch.linalg.vector_norm(torch.sub(a, b, out=out), dim=1).square().double())
         )
 
     # --- per-draw / per-pair scalars (i.i.d. samples that the bootstrap resamples) ---

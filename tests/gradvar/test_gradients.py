@@ -260,20 +260,32 @@ def _fake_chunks(E=2, N=23, P=5, chunk=4, seed=0):
     return g, [g[:, i : i + chunk] for i in range(0, N, chunk)]
 
 
+@pytest.mark.parametrize("reuse", [False, True])
 @pytest.mark.parametrize("chunk", [1, 4, 23])
-def test_minibatch_means_equal_explicit_means(chunk):
+def test_minibatch_means_equal_explicit_means(chunk, reuse):
     g, chunks = _fake_chunks(chunk=chunk)
     sizes = [1, 2, 3, 5, 8, 23]
     got = {m: [] for m in sizes}
-    for item in minibatch_means(chunks, sizes):
+    for item in minibatch_means(chunks, sizes, reuse_buffers=reuse):
         assert item.start == sum(d.shape[1] for d in got[item.batch_size])
-        got[item.batch_size].append(item.draws)
+        # with reused buffers a draw is overwritten by the next: the consumer copies it
+        got[item.batch_size].append(item.draws.clone() if reuse else item.draws)
     for m in sizes:
         k = g.shape[1] // m
         draws = torch.cat(got[m], dim=1)
         explicit = torch.stack([g[:, j * m : (j + 1) * m].mean(dim=1) for j in range(k)], dim=1)
         assert draws.shape == explicit.shape == (2, k, 5)
         assert torch.allclose(draws, explicit, atol=1e-6)
+
+
+def test_minibatch_means_reuse_their_buffers():
+    """With ``reuse_buffers`` the means of one M are written into the same memory chunk after
+    chunk (no fresh memory per chunk); without, every chunk's are new."""
+    _, chunks = _fake_chunks(N=24, chunk=4)
+    for reuse in (False, True):
+        ptrs = {item.draws.data_ptr() for item in minibatch_means(chunks, [2], reuse_buffers=reuse)}
+        # fresh results may land on freed memory again, but not all on one block
+        assert len(ptrs) == 1 if reuse else len(ptrs) > 1
 
 
 def test_minibatch_estimates_feeds_sinks():
