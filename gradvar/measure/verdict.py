@@ -124,11 +124,14 @@ def _compare(sinks, hopg: str, shpg: str, mc) -> dict[str, Any] | None:
     }
 
 
-def _fmt(c: dict[str, Any]) -> str:
-    return (
-        f"Var[SHPG]/Var[HOPG] = {c['variance_ratio_shpg_over_hopg']:.3g} "
-        f"(95% CI {c['variance_ratio_lo']:.3g}-{c['variance_ratio_hi']:.3g})"
+def _fmt(c: dict[str, Any], key: str = "variance_ratio", name: str = "Var") -> str:
+    """``name[SHPG]/name[HOPG] = r (95% CI lo-hi)``; without a point estimate (a side's
+    noise-corrected estimate is <= 0) or an interval, says so instead of printing NaN."""
+    ratio, lo, hi = (c[k] for k in (f"{key}_shpg_over_hopg", f"{key}_lo", f"{key}_hi"))
+    text = f"{name}[SHPG]/{name}[HOPG] = " + (
+        f"{ratio:.3g}" if math.isfinite(ratio) else "no point estimate"
     )
+    return text + (f" (95% CI {lo:.3g}-{hi:.3g})" if not (math.isnan(lo) or math.isnan(hi)) else "")
 
 
 def _refit_note(c: dict[str, Any]) -> str:
@@ -151,8 +154,7 @@ def _mse_sentence(c: dict[str, Any]) -> str:
     }[c["lower_mse"]]
     return (
         f"Counting bias too (MSE = tr Cov + ||bias||^2 per unit, bias against the exact "
-        f"critic), {word}: MSE[SHPG]/MSE[HOPG] = {c['mse_ratio_shpg_over_hopg']:.3g} "
-        f"(95% CI {c['mse_ratio_lo']:.3g}-{c['mse_ratio_hi']:.3g})."
+        f"critic), {word}: {_fmt(c, 'mse_ratio', 'MSE')}."
     )
 
 

@@ -75,5 +75,7 @@ def test_an_oracle_ratio_swamped_by_its_noise_says_what_resolves_it():
     }
     text = conclusions(None, oracle, {}, "episodes")["statement"]
     assert "undetermined" in text and "--oracle-rollouts" in text
+    # no "= nan (95% CI nan-nan)": the missing estimate is said in words
+    assert "nan" not in text and "no point estimate" in text
     raw = conclusions(None, {**oracle, "noise_corrected": False}, {}, "episodes")["statement"]
     assert "--oracle-rollouts" not in raw
