@@ -22,19 +22,25 @@ class Workspace:
         self.device = torch.device(device)
 
     def get(
-        self, name: str, shape: tuple[int, ...], dtype: torch.dtype, zero: bool = False
+        self,
+        name: str,
+        shape: tuple[int, ...],
+        dtype: torch.dtype,
+        zero: bool = False,
+        device: torch.device | None = None,
     ) -> torch.Tensor:
-        """A ``shape`` view of buffer ``name`` (zeroed if ``zero``); a later call with the same
-        name returns the same memory, so the caller must be done with the earlier view."""
+        """A ``shape`` view of buffer ``name`` (zeroed if ``zero``) on ``device`` (default: the
+        workspace's); a later call with the same name returns the same memory, so the caller
+        must be done with the earlier view."""
+        device = self.device if device is None else device
         size = math.prod(shape)
         buf = self._buffers.get(name)
-        if buf is None or buf.numel() < size or buf.dtype != dtype or buf.device != self.device:
-            buf = torch.empty(size, dtype=dtype, device=self.device)
+        if buf is None or buf.numel() < size or buf.dtype != dtype or buf.device != device:
+            buf = torch.empty(size, dtype=dtype, device=device)
             self._buffers[name] = buf
         view = buf[:size].view(shape)
         return view.zero_() if zero else view
 
     def like(self, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
-        """:meth:`get` with ``like``'s dtype, on ``like``'s device."""
-        self.device = like.device
-        return self.get(name, shape, like.dtype)
+        """:meth:`get` with ``like``'s dtype and device."""
+        return self.get(name, shape, like.dtype, device=like.device)
