@@ -48,7 +48,9 @@ RESERVED = ("env", "agent", "seed")
 
 
 #: Measurement settings a spec may change (the seed derives from the root seed).
-MEASURE_KEYS = ("checkpoints",) + tuple(f.name for f in fields(MeasureConfig) if f.name != "seed")
+MEASURE_KEYS = ("checkpoints", "agents") + tuple(
+    f.name for f in fields(MeasureConfig) if f.name != "seed"
+)
 
 
 class SweepError(ValueError, GradvarError):
@@ -93,6 +95,8 @@ class MeasureSpec:
     """start, early, mid, final or env steps (see ``gradvar.measure.checkpoint_paths``)."""
     settings: dict[str, Any] = field(default_factory=dict)
     """MeasureConfig fields to change from the env's defaults; ``fit`` is a table of CriticFit."""
+    agents: tuple[str, ...] | None = None
+    """The agents whose runs are measured; None: every agent of the sweep."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MeasureSpec:
@@ -113,15 +117,29 @@ class MeasureSpec:
                 f"measure checkpoints must be {', '.join(CHECKPOINT_WORDS)} or env "
                 f"steps, got {list(checkpoints)}"
             )
-        settings = {k: v for k, v in data.items() if k != "checkpoints"}
+        agents = data.get("agents")
+        if agents is not None:
+            agents = split_list(agents)
+            bad = sorted(set(agents) - set(AGENTS))
+            if not agents or bad:
+                raise SweepError(
+                    f"measure agents must be a list of {', '.join(AGENTS)}, got {list(agents)}"
+                )
+            agents = tuple(dict.fromkeys(agents))
+        settings = {k: v for k, v in data.items() if k not in ("checkpoints", "agents")}
         fit = settings.get("fit", {})
         valid_fit = [f.name for f in fields(CriticFit)]
         if not isinstance(fit, dict) or set(fit) - set(valid_fit):
             raise SweepError(f"measure.fit must be a table of {', '.join(valid_fit)}, got {fit!r}")
-        return cls(tuple(dict.fromkeys(checkpoints)), settings)
+        return cls(tuple(dict.fromkeys(checkpoints)), settings, agents)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"checkpoints": list(self.checkpoints), **self.settings}
+        agents = {} if self.agents is None else {"agents": list(self.agents)}
+        return {"checkpoints": list(self.checkpoints), **agents, **self.settings}
+
+    def measures(self, agent: str) -> bool:
+        """Whether the runs of ``agent`` are measured."""
+        return self.agents is None or agent in self.agents
 
     def config(self, env: str, seed: int) -> MeasureConfig:
         """The validated MeasureConfig of one job: the env's defaults, these settings, ``seed``."""
@@ -388,7 +406,8 @@ def expand(spec: SweepSpec) -> list[Job]:
                     **spec.env_overrides.get(env, {}),
                     **spec.agent_overrides.get(agent, {}),
                 }
-                measure = spec.measure.to_dict() if spec.measure else None
+                measured = spec.measure is not None and spec.measure.measures(agent)
+                measure = spec.measure.to_dict() if measured else None
                 key = {
                     "env": env,
                     "agent": agent,

@@ -336,6 +336,23 @@ def test_ids_and_seeds_are_deterministic_distinct_and_stable_as_the_grid_grows(t
     assert out == Path("runs/paper") and executor == {"kind": "local"}
 
 
+def test_measure_agents_selects_the_runs_that_are_measured():
+    base = {"envs": ["cleaner"], "agents": ["sym-ac", "asym-ac"], "seeds": 2}
+    every, _, _ = load_spec(changes={**base, "measure": {"checkpoints": ["final"]}})
+    some, _, _ = load_spec(
+        changes={**base, "measure": {"checkpoints": ["final"], "agents": ["asym-ac"]}}
+    )
+    measured = {j.agent: j.measure for j in expand(some)}
+    assert measured["sym-ac"] is None
+    assert measured["asym-ac"] == {"checkpoints": ["final"], "agents": ["asym-ac"]}
+    assert all(j.measure == {"checkpoints": ["final"]} for j in expand(every))
+    # the spec survives its own round trip (sweep folders store it)
+    again, _, _ = load_spec(changes=some.to_dict())
+    assert expand(again) == expand(some)
+    with pytest.raises(SweepError, match=r"measure agents must be a list of sym-ac.*got \['ac'\]"):
+        load_spec(changes={**base, "measure": {"agents": ["ac"]}})
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "sweeps").glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_sweep_spec_expands_without_errors(path):
     spec, out, _ = load_spec(path)
