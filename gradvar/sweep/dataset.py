@@ -44,7 +44,9 @@ def _part_frame(frame: pd.DataFrame, job: Job) -> pd.DataFrame:
     return frame
 
 
-def write_parts(out: Path, job: Job, run: Path, measured: dict[str, Path]) -> None:
+def write_parts(out: Path, job: Job, run: Path, measured: dict[str, tuple[str, Path]]) -> None:
+    """The job's dataset parts: its metrics and, from ``measured`` (folder name -> (checkpoint
+    token, measurement folder)), the summaries of its measurements (each row names its unit)."""
     name = f"part-{job.id}.parquet"
     for kind in DATASET_KINDS:  # temporary files of an attempt killed while writing
         for stale in _partition(out, kind, job).glob(f".{name}.*.tmp"):
@@ -55,7 +57,7 @@ def write_parts(out: Path, job: Job, run: Path, measured: dict[str, Path]) -> No
         summary = pd.concat(
             [
                 pd.read_parquet(d / "summary.parquet").assign(checkpoint=token)
-                for token, d in measured.items()
+                for token, d in measured.values()
             ],
             ignore_index=True,
         )

@@ -343,11 +343,10 @@ def _measure_and_write(out: Path, job: Job, run: Path, device: str | None) -> No
     measured = {}
     if job.measure is not None:
         spec = MeasureSpec.from_dict(job.measure)
-        mc = spec.config(job.env, job.measure_seed)
-        if device is not None:
-            mc = replace(mc, device=device)
-        for token in spec.checkpoints:
-            mdir = jdir / "measure" / token
+        for token, name, mc in spec.measurements(job.env, job.measure_seed):
+            if device is not None:
+                mc = replace(mc, device=device)
+            mdir = jdir / "measure" / name
             # verdict.json is written last: present means this checkpoint's results are whole
             if not (mdir / "verdict.json").exists():
                 measure(
@@ -357,5 +356,5 @@ def _measure_and_write(out: Path, job: Job, run: Path, device: str | None) -> No
                     force=True,
                     extra_config={"sweep_job": job.id},
                 )
-            measured[token] = mdir
+            measured[name] = (token, mdir)
     write_parts(out, job, run, measured)

@@ -48,7 +48,7 @@ RESERVED = ("env", "agent", "seed")
 
 
 #: Measurement settings a spec may change (the seed derives from the root seed).
-MEASURE_KEYS = ("checkpoints", "agents") + tuple(
+MEASURE_KEYS = ("checkpoints", "agents", "transitions") + tuple(
     f.name for f in fields(MeasureConfig) if f.name != "seed"
 )
 
@@ -87,6 +87,17 @@ def _check_config_keys(where: str, table: Any) -> dict[str, Any]:
     return dict(table)
 
 
+def _checkpoint_list(key: str, value: Any) -> tuple[str, ...]:
+    """A ``[measure]`` list of checkpoint tokens, without repeats; a bad one is refused."""
+    tokens = split_list(value)
+    bad = [t for t in tokens if not is_checkpoint_token(t)]
+    if not tokens or bad:
+        raise SweepError(
+            f"measure {key} must be {', '.join(CHECKPOINT_WORDS)} or env steps, got {list(tokens)}"
+        )
+    return tuple(dict.fromkeys(tokens))
+
+
 @dataclass(frozen=True)
 class MeasureSpec:
     """Which checkpoints of each job to measure, and the measurement settings to change."""
@@ -97,6 +108,9 @@ class MeasureSpec:
     """MeasureConfig fields to change from the env's defaults; ``fit`` is a table of CriticFit."""
     agents: tuple[str, ...] | None = None
     """The agents whose runs are measured; None: every agent of the sweep."""
+    transitions: tuple[str, ...] = ()
+    """Checkpoints measured a second time with minibatches of transitions (the paper's own
+    formula samples transitions), into ``measure/<checkpoint>-transitions``."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MeasureSpec:
@@ -109,14 +123,9 @@ class MeasureSpec:
                 f"unknown measure key(s) {unknown}; valid: {', '.join(MEASURE_KEYS)}"
                 " (measurement seeds derive from root_seed)"
             )
-        checkpoints = data.get("checkpoints", ["final"])
-        checkpoints = split_list(checkpoints)
-        bad = [t for t in checkpoints if not is_checkpoint_token(t)]
-        if not checkpoints or bad:
-            raise SweepError(
-                f"measure checkpoints must be {', '.join(CHECKPOINT_WORDS)} or env "
-                f"steps, got {list(checkpoints)}"
-            )
+        checkpoints = _checkpoint_list("checkpoints", data.get("checkpoints", ["final"]))
+        transitions = data.get("transitions", [])
+        transitions = _checkpoint_list("transitions", transitions) if transitions else ()
         agents = data.get("agents")
         if agents is not None:
             agents = split_list(agents)
@@ -126,16 +135,29 @@ class MeasureSpec:
                     f"measure agents must be a list of {', '.join(AGENTS)}, got {list(agents)}"
                 )
             agents = tuple(dict.fromkeys(agents))
-        settings = {k: v for k, v in data.items() if k not in ("checkpoints", "agents")}
+        settings = {
+            k: v for k, v in data.items() if k not in ("checkpoints", "agents", "transitions")
+        }
+        if transitions and settings.get("unit", "episodes") != "episodes":
+            raise SweepError('measure transitions needs unit = "episodes" for the checkpoints')
         fit = settings.get("fit", {})
         valid_fit = [f.name for f in fields(CriticFit)]
         if not isinstance(fit, dict) or set(fit) - set(valid_fit):
             raise SweepError(f"measure.fit must be a table of {', '.join(valid_fit)}, got {fit!r}")
-        return cls(tuple(dict.fromkeys(checkpoints)), settings, agents)
+        return cls(checkpoints, settings, agents, transitions)
 
     def to_dict(self) -> dict[str, Any]:
         agents = {} if self.agents is None else {"agents": list(self.agents)}
-        return {"checkpoints": list(self.checkpoints), **agents, **self.settings}
+        transitions = {"transitions": list(self.transitions)} if self.transitions else {}
+        return {"checkpoints": list(self.checkpoints), **agents, **transitions, **self.settings}
+
+    def measurements(self, env: str, seed: int) -> list[tuple[str, str, MeasureConfig]]:
+        """Every measurement of one job: (checkpoint token, folder name, its config)."""
+        mc = self.config(env, seed)
+        per_transition = replace(mc, unit="transitions")
+        return [(t, t, mc) for t in self.checkpoints] + [
+            (t, f"{t}-transitions", per_transition) for t in self.transitions
+        ]
 
     def measures(self, agent: str) -> bool:
         """Whether the runs of ``agent`` are measured."""

@@ -353,6 +353,57 @@ def test_measure_agents_selects_the_runs_that_are_measured():
         load_spec(changes={**base, "measure": {"agents": ["ac"]}})
 
 
+@pytest.mark.timeout(300)
+def test_measure_transitions_measures_those_checkpoints_per_transition_too(tmp_path):
+    spec = tmp_path / "spec.toml"
+    out = tmp_path / "sweep"
+    spec.write_text(
+        f"""
+envs = ["cleaner"]
+agents = ["asym-ac"]
+steps = 200
+out = "{out}"
+
+[overrides]
+episodes_per_update = 2
+hidden_size = 16
+embed_size = 8
+head_sizes = [32]
+max_episode_steps = 20
+eval_episodes = 2
+
+[measure]
+checkpoints = ["final"]
+transitions = ["final"]
+batch_sizes = [1, 2]
+draws = 8
+ref_episodes = 40
+ref_max_seconds = 1.0
+oracle_rollouts = 2
+fit = {{ updates = 3 }}
+"""
+    )
+    assert main(["sweep", str(spec)]) == 0
+    (job,) = sweep_status(out)
+    folders = sorted(p.name for p in (job_dir(out, job.job.id) / "measure").iterdir())
+    assert folders == ["final", "final-transitions"]
+    rows = load_dataset(out, "measure")
+    assert set(rows.checkpoint) == {"final"}
+    assert set(rows.unit) == {"episodes", "transitions"}
+    config = json.loads(
+        (job_dir(out, job.job.id) / "measure" / "final-transitions" / "config.json").read_text()
+    )
+    assert config["measure"]["unit"] == "transitions"
+    with pytest.raises(SweepError, match=r"measure transitions must be start, early"):
+        load_spec(
+            changes={
+                "envs": ["cleaner"],
+                "agents": ["asym-ac"],
+                "measure": {"transitions": ["last"]},
+            }
+        )
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "sweeps").glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_sweep_spec_expands_without_errors(path):
     spec, out, _ = load_spec(path)
