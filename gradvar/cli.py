@@ -339,8 +339,8 @@ folder, on this machine (local), a Ray cluster (ray) or SLURM (slurm, through su
   gradvar sweep run SPEC.toml [flags]       flags override the spec's fields
   gradvar sweep run --envs a,b --agents x,y --seeds N --steps S --out DIR
   gradvar sweep status SPEC.toml|DIR        done / running / failed / pending, per job
-  gradvar sweep export SPEC.toml|DIR --to OUT   finished runs' binned curves, solves and
-                                            provenance, small enough to commit
+  gradvar sweep export SPEC.toml|DIR --to OUT   finished runs' binned curves, solves,
+                                            provenance and measurements, small enough to commit
 
 `gradvar sweep SPEC.toml ...` and `gradvar sweep --envs ...` are short for `gradvar sweep run`.
 A rerun skips finished jobs, resumes interrupted ones from their checkpoints and retries failed
@@ -483,8 +483,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         "export",
         help="write finished runs' binned curves, solves and provenance to a folder",
         description="Write the finished runs of a sweep as small files to keep "
-        "(curves.parquet, solves.csv, runs.csv), replacing those jobs' rows in --to and "
-        "keeping the rest.",
+        "(curves.parquet, solves.csv, runs.csv, measure/<job>/<checkpoint>/), replacing those "
+        "jobs' rows in --to and keeping the rest.",
     )
     e.add_argument("target", type=Path, help="the sweep folder, or its TOML spec")
     e.add_argument("--to", required=True, type=Path, help="destination folder")
@@ -506,7 +506,10 @@ def _sweep_export(args: argparse.Namespace) -> int:
     if args.bin_steps < 1:
         raise sweep.SweepError(f"--bin-steps must be >= 1, got {args.bin_steps}")
     done = export(sweep.resolve_sweep_dir(args.target), args.to, args.bin_steps)
-    print(f"exported {done.runs} finished run(s) to {done.out} ({done.kept} other run(s) kept)")
+    print(
+        f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to "
+        f"{done.out} ({done.kept} other run(s) kept)"
+    )
     return 0
 
 

@@ -11,7 +11,10 @@ smaller:
 - ``solves.csv``: each run's :func:`gradvar.report.solve.solve` figures, computed from the full
   rows before binning;
 - ``runs.csv``: each run's job id, env, agent, seeds, budget, env steps done, wall-clock
-  seconds, package version, source commit and the machine it ran on.
+  seconds, package version, source commit and the machine it ran on;
+- ``measure/<job id>/<checkpoint>/``: each finished measurement of the job (its config,
+  summary, decomposition and verdict, tens of kilobytes; not the per-draw estimates), which
+  the studies read as they read ``gradvar measure``'s own output.
 
 The rows of jobs already in the destination are replaced and those of other jobs kept, so one
 destination gathers a sweep run on several machines, a batch of jobs at a time.
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,12 +32,15 @@ import numpy as np
 import pandas as pd
 
 import envs
-from agents.io import atomic_write_parquet, atomic_write_text, machine
+from agents.io import atomic_write, atomic_write_parquet, atomic_write_text, machine
 from gradvar.report.solve import solve
 from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_RUNS, EXPORT_SOLVES
 from gradvar.sweep.jobs import job_dir, manifest_jobs
 from gradvar.sweep.spec import Job, SweepError
 
+#: A measurement's files that are kept (``estimates.parquet``, every draw's numbers, is not);
+#: verdict.json last, as the measurement writes it: present means the folder is whole.
+MEASURE_FILES = ("config.json", "summary.parquet", "decomposition.parquet", "verdict.json")
 #: Env steps per bin of the exported training curves.
 BIN_STEPS = 10_000
 #: Columns averaged over a bin's episodes (where the run logged them).
@@ -51,6 +58,8 @@ class Export:
     kept: int
     """Runs of other jobs that the destination already held and still holds."""
     out: Path
+    measurements: int = 0
+    """Finished measurements of the exported runs copied into ``out/measure``."""
 
 
 def compact_metrics(metrics: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.DataFrame:
@@ -137,7 +146,20 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
     kept = _merge(out / EXPORT_RUNS, pd.DataFrame(runs), new_ids)
     _merge(out / EXPORT_SOLVES, pd.DataFrame(solves), new_ids)
     _merge(out / EXPORT_CURVES, pd.concat(curves, ignore_index=True), new_ids)
-    return Export(runs=len(finished), kept=kept, out=out)
+    measured = sum(_copy_measurements(sweep_dir, job, out) for job in finished)
+    return Export(runs=len(finished), kept=kept, out=out, measurements=measured)
+
+
+def _copy_measurements(sweep_dir: Path, job: Job, out: Path) -> int:
+    """Copy the job's finished measurements into ``out/measure/<job id>/``; returns how many."""
+    copied = 0
+    for mdir in sorted((job_dir(sweep_dir, job.id) / "measure").glob("*/verdict.json")):
+        src, dest = mdir.parent, out / "measure" / job.id / mdir.parent.name
+        for name in MEASURE_FILES:
+            if (src / name).exists():
+                atomic_write(dest / name, lambda tmp, f=src / name: shutil.copyfile(f, tmp))
+        copied += 1
+    return copied
 
 
 def _run_dir(sweep_dir: Path, job: Job) -> Path:

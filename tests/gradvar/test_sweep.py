@@ -394,6 +394,15 @@ fit = {{ updates = 3 }}
         (job_dir(out, job.job.id) / "measure" / "final-transitions" / "config.json").read_text()
     )
     assert config["measure"]["unit"] == "transitions"
+    # the export keeps both measurements' small files, which the studies read as measurements
+    dest = tmp_path / "export"
+    assert main(["sweep", "export", str(out), "--to", str(dest)]) == 0
+    kept = sorted(p.name for p in (dest / "measure" / job.job.id / "final-transitions").iterdir())
+    assert kept == ["config.json", "decomposition.parquet", "summary.parquet", "verdict.json"]
+    from gradvar.report.results import discover
+
+    verdicts = discover(dest).verdicts()
+    assert sorted(verdicts.setting.str.split(",").str[0].unique()) == ["episodes", "transitions"]
     with pytest.raises(SweepError, match=r"measure transitions must be start, early"):
         load_spec(
             changes={
@@ -503,7 +512,7 @@ def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, ca
         {"job_id": ["elsewhere"], "env": ["x"], "agent": ["y"], "seed_index": [0], "seed": [1]}
     ).to_csv(dest / "runs.csv", index=False)
     assert main(["sweep", "export", str(reference), "--to", str(dest)]) == 0
-    assert "exported 8 finished run(s)" in capsys.readouterr().out
+    assert "exported 8 finished run(s) and 0 measurement(s)" in capsys.readouterr().out
     runs = pd.read_csv(dest / "runs.csv")
     assert len(runs) == 9 and "elsewhere" in set(runs.job_id)
     assert {"package_version", "source_commit", "machine", "wall_seconds"} <= set(runs.columns)
