@@ -25,12 +25,11 @@ more never reached it) and is left out of the means. (The throughput of the two 
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
-from scipy import stats
+
+from gradvar.report.compare import compare_samples
 
 FIGURES = {
     "final_window": "final windowed return",
@@ -44,34 +43,6 @@ def _load(folder: Path) -> pd.DataFrame:
     if not (folder / "solves.csv").is_file():
         raise SystemExit(f"{folder} has no solves.csv: give a `gradvar sweep export` folder")
     return pd.read_csv(folder / "solves.csv").set_index("seed_index").sort_index()
-
-
-def compare(single: pd.Series, lockstep: pd.Series) -> dict[str, float]:
-    """Two samples of one figure (NaN: never reached, ranked after every reached value)."""
-    a, b = single.to_numpy(dtype=float), lockstep.to_numpy(dtype=float)
-    worst = np.nanmax(np.r_[a, b, 0.0]) + 1.0
-    u = stats.mannwhitneyu(
-        np.where(np.isnan(a), worst, a), np.where(np.isnan(b), worst, b), method="exact"
-    )
-    # medians over every run, one that never reached the figure sorting last (inf: half or
-    # more never reached it), as gradvar.report.solve.solve_summary does
-    medians = [float(np.median(np.where(np.isnan(x), np.inf, x))) for x in (a, b)]
-    a, b = a[~np.isnan(a)], b[~np.isnan(b)]
-    diff, lo, hi = math.nan, math.nan, math.nan
-    if len(a) >= 2 and len(b) >= 2:
-        welch = stats.ttest_ind(b, a, equal_var=False)
-        ci = welch.confidence_interval(0.95)
-        diff, lo, hi = float(b.mean() - a.mean()), float(ci.low), float(ci.high)
-    return {
-        "single_median": medians[0],
-        "lockstep_median": medians[1],
-        "single_reached": len(a),
-        "lockstep_reached": len(b),
-        "mean_diff": diff,
-        "mean_diff_lo": lo,
-        "mean_diff_hi": hi,
-        "mann_whitney_p": float(u.pvalue),
-    }
 
 
 def main() -> None:
@@ -89,17 +60,27 @@ def main() -> None:
         {"single": single[list(FIGURES)], "lockstep": lockstep[list(FIGURES)]}, axis=1
     )
     print(f"{len(seeds)} seeds in both: per seed index\n{per_seed.to_string()}\n")
-    rows = [{"figure": label, **compare(single[f], lockstep[f])} for f, label in FIGURES.items()]
-    table = pd.DataFrame(rows)
+    found = {label: compare_samples(single[f], lockstep[f]) for f, label in FIGURES.items()}
+    table = pd.DataFrame(
+        [
+            {
+                "figure": label,
+                "single_median": c.median_a,
+                "lockstep_median": c.median_b,
+                "single_reached": c.reached_a,
+                "lockstep_reached": c.reached_b,
+                "mean_diff": c.mean_diff,
+                "mean_diff_lo": c.mean_diff_lo,
+                "mean_diff_hi": c.mean_diff_hi,
+                "mann_whitney_p": c.mann_whitney_p,
+            }
+            for label, c in found.items()
+        ]
+    )
     with pd.option_context("display.width", 200, "display.max_columns", 20):
         print(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
-    same = [
-        r.mann_whitney_p >= 0.05
-        and (math.isnan(r.mean_diff) or r.mean_diff_lo <= 0 <= r.mean_diff_hi)
-        for r in table.itertuples()
-    ]
-    for figure, agrees in zip(table["figure"], same):
-        print(f"{figure}: {'indistinguishable' if agrees else 'DIFFERENT'}")
+    for label, c in found.items():
+        print(f"{label}: {'DIFFERENT' if c.differ else 'indistinguishable'}")
     if args.out:
         table.to_csv(args.out, index=False)
 

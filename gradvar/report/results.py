@@ -33,13 +33,15 @@ import numpy as np
 import pandas as pd
 
 # notebook parameters give lists as comma-separated strings; "" means no filter
+from envs import optimal_return
 from envs.errors import GradvarError
 from gradvar.choices import split_list
 from gradvar.measure.stats import log_t_interval, t_half_width
 from gradvar.measure.training_log import FILE_NAME as GRADIENTS_FILE
 from gradvar.measure.verdict import conclusions
+from gradvar.report.solve import solve
 from gradvar.sweep import env_label, load_dataset
-from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_RUNS
+from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_RUNS, EXPORT_SOLVES
 
 #: Config fields that do not change what a run learns: never part of a variant label.
 _NOT_VARIANT = {
@@ -118,6 +120,8 @@ class Results:
     """Metrics rows of sweep jobs that have no run dir (with env, agent, seed, job_id)."""
     dataset_measure: pd.DataFrame | None = None
     """Measure summary rows of sweep jobs that have no measure dir."""
+    exports: list[Path] = field(default_factory=list)
+    """Sweep export folders (``gradvar sweep export``) found under the root."""
 
     # --- what is there --------------------------------------------------------------------------
 
@@ -226,6 +230,42 @@ class Results:
                 f"{self.root}; it holds {self.describe()}"
             )
         return pd.concat(frames, ignore_index=True)
+
+    def solves(self) -> pd.DataFrame:
+        """One row per run with its solve figures (:func:`gradvar.report.solve.solve`): computed
+        from the full metrics of every run dir, read from an export's ``solves.csv`` for the
+        runs that only an export holds (their curves are binned). Columns as ``solves.csv``'s:
+        env, agent, seed, threshold, steps, window_first, largest_drop, final_window, budget.
+        Envs without a positive optimum, and sweep jobs seen only in a dataset, have no row."""
+        rows, covered = [], set()
+        for run in self.runs:
+            optimum = optimal_return(run.env) if run.job_id is None else None
+            if not optimum:
+                continue
+            metrics = pd.read_parquet(run.path / "metrics.parquet")
+            found = solve(metrics, optimum, int(run.config.get("eval_episodes", 0)))
+            rows.append(
+                {
+                    "env": run.env,
+                    "agent": run.agent,
+                    "seed": run.seed,
+                    **found.__dict__,
+                    "budget": int(run.config.get("steps", 0)),
+                }
+            )
+            covered.add(run.key)
+        frames = [pd.DataFrame(rows)] if rows else []
+        for folder in self.exports:
+            if not (folder / EXPORT_SOLVES).exists():
+                continue
+            table = pd.read_csv(folder / EXPORT_SOLVES)
+            keys = zip(table["env"], table["agent"], table["seed"])
+            frames.append(table[[k not in covered for k in keys]])
+        if not frames:
+            return pd.DataFrame()
+        frame = pd.concat(frames, ignore_index=True)
+        frame = frame.drop_duplicates(["env", "agent", "seed"], keep="first")
+        return frame.sort_values(["env", "agent", "seed"], kind="stable").reset_index(drop=True)
 
     def gradients(self) -> pd.DataFrame:
         """The ``gradients.parquet`` rows of every run that logged gradients (may be empty)."""
@@ -539,7 +579,7 @@ def discover(root: str | os.PathLike) -> Results:
                     str(job),
                 )
             )
-    return Results(root, runs, measurements, metrics, measure)
+    return Results(root, runs, measurements, metrics, measure, exports)
 
 
 # --- derived tables (pure functions of the loaded rows) -----------------------------------------

@@ -126,8 +126,10 @@ def solve_table(
 def solve_summary(table: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
     """Per env and agent, over the seeds of a :func:`solve_table`: how many solved, the median
     and range of their steps to solve (unsolved runs count as "more than their budget", so the
-    median is over all seeds and is None when half or more did not solve), the mean final
-    windowed return with its Student-t interval, and the median largest drop."""
+    median is over all seeds and is None when half or more did not solve), the mean steps to
+    solve with its Student-t interval over seeds (only when every seed solved: an unsolved run
+    has no steps to average), the mean final windowed return with its Student-t interval, and
+    the median largest drop."""
     rows = []
     for (env, agent), g in table.groupby(["env", "agent"], sort=True):
         steps = g["steps_to_solve"]
@@ -135,6 +137,9 @@ def solve_summary(table: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
         # unsolved runs sort last: the median exists while fewer than half are unsolved
         ordered = np.sort(np.r_[solved, np.full(len(g) - len(solved), np.inf)])
         median = float(np.median(ordered)) if len(ordered) else math.nan
+        every = len(solved) == len(g) and len(g) > 0
+        steps_half = float(t_half_width(solved, confidence=confidence)) if every else math.nan
+        steps_mean = float(solved.mean()) if every else math.nan
         final = g["final_window"].to_numpy(dtype=float)
         half = float(t_half_width(final, confidence=confidence)) if len(final) else math.nan
         rows.append(
@@ -146,6 +151,9 @@ def solve_summary(table: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
                 "steps_median": median if math.isfinite(median) else None,
                 "steps_min": float(solved.min()) if len(solved) else None,
                 "steps_max": float(solved.max()) if len(solved) else None,
+                "steps_mean": steps_mean,
+                "steps_lo": steps_mean - steps_half,
+                "steps_hi": steps_mean + steps_half,
                 "final_mean": float(final.mean()) if len(final) else math.nan,
                 "final_lo": float(final.mean() - half),
                 "final_hi": float(final.mean() + half),

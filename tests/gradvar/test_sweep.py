@@ -537,6 +537,13 @@ def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, ca
     together = discover(both).metrics()
     assert not together["run"].str.startswith("dataset:").any()  # the run dirs' full rows
     assert len(together) == len(discover(reference).metrics())
+    # the solve figures: an export's solves.csv, or computed from the run dirs' full rows
+    exported = discover(dest).solves()
+    assert len(exported) == 8 and set(exported.job_id) == set(solves.job_id)
+    computed = discover(both).solves()
+    assert "job_id" not in computed or computed["job_id"].isna().all()
+    columns = ["env", "agent", "seed", "threshold", "final_window", "budget"]
+    pd.testing.assert_frame_equal(computed[columns], exported[columns], check_dtype=False)
 
 
 def test_the_device_is_where_jobs_run_not_what_they_are(tmp_path, monkeypatch, capsys):

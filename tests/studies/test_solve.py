@@ -98,8 +98,17 @@ def test_solve_summary_counts_unsolved_runs_as_beyond_their_budget():
     assert row.final_mean == pytest.approx(final.mean())
     assert (row.final_lo, row.final_hi) == pytest.approx((final.mean() - half, final.mean() + half))
     assert row.largest_drop_median == pytest.approx(0.1)
+    assert np.isnan(row.steps_mean) and np.isnan(row.steps_lo)  # one seed never solved
     mostly_unsolved = table.assign(steps_to_solve=pd.array([100, None, None, None], dtype="Int64"))
     assert solve_summary(mostly_unsolved).iloc[0].steps_median is None
+    # every seed solved: the mean steps with its t-interval over seeds
+    every = solve_summary(table.assign(steps_to_solve=pd.array([100, 300, 400, 200], "Int64")))
+    steps = np.array([100.0, 300.0, 400.0, 200.0])
+    half = 3.182446305284263 * steps.std(ddof=1) / 2
+    assert every.iloc[0].steps_mean == pytest.approx(250.0)
+    assert (every.iloc[0].steps_lo, every.iloc[0].steps_hi) == pytest.approx(
+        (250 - half, 250 + half)
+    )
 
 
 def test_the_online_watch_applies_the_same_rule_as_solve():

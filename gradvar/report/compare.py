@@ -1,0 +1,143 @@
+"""Two groups of runs compared over seeds: is one agent's figure higher than another's?
+
+The seed is the unit: each run gives one value of a figure (steps to a confirmed solve, the
+largest drop after first reaching the threshold, the final windowed return; see
+:mod:`gradvar.report.solve`), and two agents' values are two independent samples. A figure is
+compared by the difference of the means with a Welch interval and by the exact two-sided
+Mann-Whitney U test; the two agents differ on it when the interval excludes 0 or p < 0.05.
+
+A run that never reached a figure (NaN, e.g. it never solved) ranks after every run that did in
+the rank test and in the medians (inf where half or more never reached it), and is left out of
+the means: an unsolved run has no steps to solve, only "more than its budget".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pandas as pd
+from numpy.typing import ArrayLike
+from scipy import stats
+
+from gradvar.measure.stats import Interval
+
+#: Solve figures compared, with what they are (the ``solves.csv`` columns).
+FIGURES = {
+    "steps": "env steps to a confirmed solve",
+    "window_first": "env steps to the windowed 90%",
+    "largest_drop": "largest drop after first reaching 90%",
+    "final_window": "final windowed return",
+}
+
+
+def welch_interval(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> Interval:
+    """mean(b) - mean(a) with its Welch (unequal variances) t-interval; NaN bounds when either
+    sample has fewer than two values, or both have no spread."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if len(a) < 1 or len(b) < 1:
+        return Interval(math.nan, math.nan, math.nan)
+    diff = float(b.mean() - a.mean())
+    if len(a) < 2 or len(b) < 2:
+        return Interval(diff, math.nan, math.nan)
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    se2 = va + vb
+    if se2 == 0:
+        return Interval(diff, math.nan, math.nan)
+    # Welch-Satterthwaite degrees of freedom
+    df = se2**2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    half = float(stats.t.ppf(0.5 + confidence / 2, df) * math.sqrt(se2))
+    return Interval(diff, diff - half, diff + half)
+
+
+@dataclass(frozen=True)
+class TwoSamples:
+    """One figure of two groups of runs (``a`` the baseline, ``b`` the other)."""
+
+    runs_a: int
+    runs_b: int
+    reached_a: int
+    """Runs of ``a`` with a value (e.g. that solved)."""
+    reached_b: int
+    median_a: float
+    """Median over every run, a run without a value sorting last (inf: half or more)."""
+    median_b: float
+    mean_diff: float
+    """mean(b) - mean(a) over the runs with a value."""
+    mean_diff_lo: float
+    mean_diff_hi: float
+    mann_whitney_p: float
+    """Exact two-sided Mann-Whitney U p-value, runs without a value ranked last."""
+
+    @property
+    def differ(self) -> bool:
+        """Whether the interval excludes 0 or the rank test rejects at 5%."""
+        excluded = self.mean_diff_lo > 0 or self.mean_diff_hi < 0
+        return bool(excluded or self.mann_whitney_p < 0.05)
+
+    @property
+    def higher(self) -> str | None:
+        """ "a" or "b", whichever is higher where they differ; None where they do not."""
+        if not self.differ:
+            return None
+        if self.mean_diff_lo > 0 or self.mean_diff_hi < 0:
+            return "b" if self.mean_diff > 0 else "a"
+        return "b" if self.median_b > self.median_a else "a"
+
+
+def compare_samples(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> TwoSamples:
+    """Two samples of one figure, NaN meaning "never reached" (see the module)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if not len(a) or not len(b):
+        raise ValueError(f"two non-empty samples are needed, got {len(a)} and {len(b)} values")
+    worst = np.nanmax(np.r_[a, b, 0.0]) + 1.0
+    u = stats.mannwhitneyu(
+        np.where(np.isnan(a), worst, a), np.where(np.isnan(b), worst, b), method="exact"
+    )
+    medians = [float(np.median(np.where(np.isnan(x), np.inf, x))) for x in (a, b)]
+    reached_a, reached_b = a[~np.isnan(a)], b[~np.isnan(b)]
+    diff = welch_interval(reached_a, reached_b, confidence)
+    return TwoSamples(
+        len(a),
+        len(b),
+        len(reached_a),
+        len(reached_b),
+        medians[0],
+        medians[1],
+        diff.estimate,
+        diff.lo,
+        diff.hi,
+        float(u.pvalue),
+    )
+
+
+def compare_agents(
+    solves: pd.DataFrame,
+    baseline: str,
+    other: str,
+    figures: dict[str, str] = FIGURES,
+    confidence: float = 0.95,
+) -> pd.DataFrame:
+    """Per env that has runs of both agents and per figure: ``other`` against ``baseline``
+    over seeds (a :class:`TwoSamples` per row, ``higher`` naming the agent or None)."""
+    rows = []
+    for env, runs in solves.groupby("env", sort=True):
+        a = runs[runs["agent"] == baseline]
+        b = runs[runs["agent"] == other]
+        if a.empty or b.empty:
+            continue
+        for column, label in figures.items():
+            found = compare_samples(a[column], b[column], confidence)
+            side = found.higher
+            rows.append(
+                {
+                    "env": env,
+                    "figure": label,
+                    "baseline": baseline,
+                    "other": other,
+                    **asdict(found),
+                    "higher": {"a": baseline, "b": other}.get(side) if side else None,
+                }
+            )
+    return pd.DataFrame(rows)

@@ -1,0 +1,68 @@
+"""Two groups of runs compared over seeds (gradvar.report.compare), against closed forms."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from gradvar.report.compare import compare_agents, compare_samples, welch_interval
+
+
+def test_welch_interval_matches_the_closed_form():
+    a, b = [1.0, 2.0, 3.0], [2.0, 4.0, 6.0, 8.0]
+    # means 2 and 5; variances of the means 1/3 and (20/3)/4 = 5/3; se^2 = 2
+    # Welch-Satterthwaite: 4 / ((1/3)^2 / 2 + (5/3)^2 / 3) = 4 / (1/18 + 25/27) = 216/53
+    df = 216 / 53
+    half = stats.t.ppf(0.975, df) * math.sqrt(2.0)
+    found = welch_interval(a, b)
+    assert found.estimate == pytest.approx(3.0)
+    assert (found.lo, found.hi) == pytest.approx((3.0 - half, 3.0 + half))
+    # a 90% interval is narrower, the direction is b - a
+    assert welch_interval(b, a, 0.9).estimate == pytest.approx(-3.0)
+    assert welch_interval(a, b, 0.9).hi < found.hi
+    # too few values or no spread: the estimate without bounds
+    for a_, b_ in (([1.0], [2.0, 3.0]), ([1.0, 1.0], [2.0, 2.0])):
+        one = welch_interval(a_, b_)
+        assert math.isfinite(one.estimate) and math.isnan(one.lo) and math.isnan(one.hi)
+
+
+def test_unreached_runs_rank_last_and_stay_out_of_the_means():
+    nan = float("nan")
+    a = [100.0, 200.0, 300.0, 400.0, 500.0]
+    b = [600.0, 700.0, 800.0, nan, nan]  # two never solved
+    found = compare_samples(a, b)
+    assert (found.reached_a, found.reached_b) == (5, 3)
+    assert found.median_a == 300.0 and found.median_b == 800.0
+    assert found.mean_diff == pytest.approx(700.0 - 300.0)
+    # every b ranks above every a: the exact two-sided p of complete separation, 2 / C(10, 5)
+    assert found.mann_whitney_p == pytest.approx(2 / math.comb(10, 5))
+    assert found.differ and found.higher == "b"
+    # half or more never reached it: the median is inf
+    assert compare_samples(a, [1.0, nan, nan, nan, nan]).median_b == math.inf
+
+
+def test_samples_of_one_distribution_do_not_differ_and_the_test_can_fail():
+    a, b = np.arange(1.0, 16.0, 2.0), np.arange(2.0, 17.0, 2.0)  # interleaved
+    same = compare_samples(a, b)
+    assert not same.differ and same.higher is None
+    shifted = compare_samples(a, b - 20.0)
+    assert shifted.differ and shifted.higher == "a" and shifted.mean_diff_hi < 0
+
+
+def test_compare_agents_per_env_and_figure():
+    solves = pd.DataFrame(
+        {
+            "env": ["e"] * 6 + ["f"] * 2,
+            "agent": ["sym-ac"] * 3 + ["asym-ac"] * 3 + ["sym-ac"] * 2,
+            "steps": [10.0, 12.0, 11.0, 30.0, 31.0, 33.0, 1.0, 2.0],
+            "final_window": [1.0, 0.9, 0.95, 1.0, 0.9, 0.95, 1.0, 1.0],
+        }
+    )
+    table = compare_agents(solves, "sym-ac", "asym-ac", {"steps": "steps", "final_window": "final"})
+    # env f has no asym-ac runs: left out
+    assert list(table["env"]) == ["e", "e"] and list(table["figure"]) == ["steps", "final"]
+    steps, final = table.iloc[0], table.iloc[1]
+    assert steps["higher"] == "asym-ac" and steps["mean_diff"] == pytest.approx(61 / 3)
+    assert pd.isna(final["higher"]) and final["mean_diff"] == pytest.approx(0.0)
