@@ -30,6 +30,13 @@ FIGURES = {
     "largest_drop": "largest drop after first reaching 90%",
     "final_window": "final windowed return",
 }
+#: How a figure reads when the other agent's is higher, and when it is lower.
+_READS = {
+    "env steps to a confirmed solve": ("solves later", "solves sooner"),
+    "env steps to the windowed 90%": ("reaches 90% later", "reaches 90% sooner"),
+    "largest drop after first reaching 90%": ("drops further", "drops less"),
+    "final windowed return": ("ends higher", "ends lower"),
+}
 
 
 def welch_interval(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> Interval:
@@ -119,8 +126,9 @@ def compare_agents(
     figures: dict[str, str] = FIGURES,
     confidence: float = 0.95,
 ) -> pd.DataFrame:
-    """Per env that has runs of both agents and per figure: ``other`` against ``baseline``
-    over seeds (a :class:`TwoSamples` per row, ``higher`` naming the agent or None)."""
+    """Per env that has runs of both agents and per figure (those of ``figures`` that
+    ``solves`` has): ``other`` against ``baseline`` over seeds (a :class:`TwoSamples` per row,
+    ``higher`` naming the agent or None)."""
     rows = []
     for env, runs in solves.groupby("env", sort=True):
         a = runs[runs["agent"] == baseline]
@@ -128,6 +136,8 @@ def compare_agents(
         if a.empty or b.empty:
             continue
         for column, label in figures.items():
+            if column not in runs:
+                continue
             found = compare_samples(a[column], b[column], confidence)
             side = found.higher
             rows.append(
@@ -141,3 +151,26 @@ def compare_agents(
                 }
             )
     return pd.DataFrame(rows)
+
+
+def statements(table: pd.DataFrame) -> list[str]:
+    """One plain-language line per row of :func:`compare_agents`."""
+    lines = []
+    for r in table.itertuples():
+        higher, lower = _READS.get(r.figure, ("is higher", "is lower"))
+        if not isinstance(r.higher, str):
+            said = f"no difference resolved in {r.figure}"
+        else:
+            said = f"{r.other} {higher if r.higher == r.other else lower} than {r.baseline}"
+        interval = (
+            f"mean difference {r.mean_diff:.3g} (95% CI {r.mean_diff_lo:.3g} to "
+            f"{r.mean_diff_hi:.3g})"
+            if math.isfinite(r.mean_diff_lo)
+            else "no interval"
+        )
+        lines.append(
+            f"{r.env}, {r.figure}: {said}; {interval}, Mann-Whitney p = {r.mann_whitney_p:.2g}, "
+            f"reached by {r.reached_b} of {r.runs_b} {r.other} and {r.reached_a} of "
+            f"{r.runs_a} {r.baseline} runs"
+        )
+    return lines

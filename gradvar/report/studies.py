@@ -165,6 +165,15 @@ def _need_runs(found: gr.Results) -> None:
         )
 
 
+def _need_solves(found: gr.Results) -> None:
+    if found.solves().empty:
+        raise gr.ResultsError(
+            f"no solve figures under {found.root}: it needs training runs of envs with a known "
+            f"optimum (config.json + metrics.parquet) or a sweep export's solves.csv; it holds "
+            f"{found.describe()}"
+        )
+
+
 def _need_measurements_or_gradients(found: gr.Results) -> None:
     logged = [r for r in found.runs if (r.path / gr.GRADIENTS_FILE).exists()]
     if not found.measurements and not logged:
@@ -188,6 +197,7 @@ def _need_critic_errors(found: gr.Results) -> None:
 #: first, then their gradients, then the critics behind them.
 _NEEDS: dict[str, Callable[[gr.Results], None]] = {
     "learning_curves": _need_runs,
+    "agent_comparison": _need_solves,
     "gradient_variance": _need_measurements_or_gradients,
     "critic_learning": _need_critic_errors,
 }

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from gradvar.report.compare import compare_agents, compare_samples, welch_interval
+from gradvar.report.compare import compare_agents, compare_samples, statements, welch_interval
 
 
 def test_welch_interval_matches_the_closed_form():
@@ -66,3 +66,18 @@ def test_compare_agents_per_env_and_figure():
     steps, final = table.iloc[0], table.iloc[1]
     assert steps["higher"] == "asym-ac" and steps["mean_diff"] == pytest.approx(61 / 3)
     assert pd.isna(final["higher"]) and final["mean_diff"] == pytest.approx(0.0)
+
+
+def test_statements_say_which_way_in_the_figure_s_own_words():
+    solves = pd.DataFrame(
+        {
+            "env": ["e"] * 6,
+            "agent": ["asym-ac"] * 3 + ["asym-ac-ais"] * 3,
+            "steps": [10.0, 12.0, 11.0, 30.0, 31.0, 33.0],
+            "final_window": [1.0, 0.9, 0.95, 1.0, 0.9, 0.95],
+        }
+    )
+    lines = statements(compare_agents(solves, "asym-ac", "asym-ac-ais"))
+    assert lines[0].startswith("e, env steps to a confirmed solve: asym-ac-ais solves later than")
+    assert "reached by 3 of 3 asym-ac-ais and 3 of 3 asym-ac runs" in lines[0]
+    assert lines[-1].startswith("e, final windowed return: no difference resolved")

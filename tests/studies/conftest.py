@@ -21,7 +21,7 @@ torch.set_num_threads(1)
 ENV = "heavenhell-3"
 AGENTS = ("asym-ac", "sym-ac")
 SEEDS = (0, 1)
-STUDIES = ("learning_curves", "gradient_variance", "critic_learning")
+STUDIES = ("learning_curves", "agent_comparison", "gradient_variance", "critic_learning")
 TRAIN = {
     "episodes_per_update": 4,
     "hidden_size": 16,

@@ -72,6 +72,67 @@ def test_learning_curves_table_is_the_runs_final_returns(results_dir, executed, 
         assert row["final_sampled_sd"] == pytest.approx(np.std(sampled, ddof=1), nan_ok=True)
 
 
+def test_agent_comparison_tables_are_the_export_s_solve_figures(tmp_path, executed):
+    assert_ran_cleanly(executed["agent_comparison"], "agent_comparison", 0)
+    # an export of 3 seeds of two agents, with known solve figures
+    folder = tmp_path / "export"
+    folder.mkdir()
+    steps = {"asym-ac": [100.0, 200.0, 300.0], "sym-ac": [400.0, 500.0, None]}
+    final = {"asym-ac": [1.0, 0.9, 0.8], "sym-ac": [0.7, 0.6, 0.2]}
+    rows, curves = [], []
+    for agent in steps:
+        for i in range(3):
+            keys = {
+                "job_id": f"{agent}{i}",
+                "env": "heavenhell-3",
+                "agent": agent,
+                "seed_index": i,
+                "seed": 10 * i,
+            }
+            rows.append(
+                {
+                    **keys,
+                    "threshold": 0.9,
+                    "steps": steps[agent][i],
+                    "window_first": steps[agent][i],
+                    "largest_drop": 0.1 * i,
+                    "final_window": final[agent][i],
+                    "budget": 1000,
+                }
+            )
+            curves.append(
+                {
+                    **keys,
+                    "kind": "train",
+                    "env_steps": 1000,
+                    "episodes": 100,
+                    "bin_episodes": 100,
+                    "return_mean": final[agent][i],
+                }
+            )
+    pd.DataFrame(rows).to_csv(folder / "solves.csv", index=False)
+    pd.DataFrame(rows).iloc[:, :5].to_csv(folder / "runs.csv", index=False)
+    pd.DataFrame(curves).to_parquet(folder / "curves.parquet", index=False)
+    assert main(["study", "run", "agent_comparison", "--results", str(folder)]) == 0
+    tables = folder / "studies" / "agent_comparison" / "tables"
+    summary = pd.read_csv(tables / "solve_summary.csv").set_index("agent")
+    assert summary.loc["asym-ac", "solved"] == 3 and summary.loc["sym-ac", "solved"] == 2
+    half = 4.302652729911275 * 100.0 / np.sqrt(3)  # t(0.975, 2) s / sqrt(3), s = 100
+    assert summary.loc["asym-ac", "steps_mean"] == pytest.approx(200.0)
+    assert summary.loc["asym-ac", "steps_hi"] == pytest.approx(200.0 + half)
+    assert np.isnan(summary.loc["sym-ac", "steps_mean"])  # one seed never solved
+    assert summary.loc["sym-ac", "steps_median"] == 500.0  # of 400, 500, inf
+    table = pd.read_csv(tables / "comparison.csv").set_index("figure")
+    assert set(table["other"]) == {"sym-ac"}
+    returns = table.loc["final windowed return"]
+    assert returns["mean_diff"] == pytest.approx(0.5 - 0.9)
+    solved = table.loc["env steps to a confirmed solve"]
+    assert solved["mean_diff"] == pytest.approx(450.0 - 200.0)
+    assert (solved["reached_a"], solved["reached_b"]) == (3, 2)
+    # every sym-ac run ranks after every asym-ac run: p = 2 / C(6, 3) = 0.1, not resolved alone
+    assert solved["mann_whitney_p"] == pytest.approx(0.1)
+
+
 def test_gradient_variance_tables_are_the_measurement(results_dir, executed):
     out = executed["gradient_variance"]
     # minibatch scaling, bias/noise, decomposition, and HOPG vs SHPG over training
@@ -149,7 +210,10 @@ def test_bad_input_gives_one_clear_line(results_dir, executed, layout, tmp_path,
     )
     assert "no measured checkpoint(s) at env steps 7; measured: 0," in msg
     msg = err("study", "run", "figure2", "--results", str(results_dir))
-    assert "unknown study 'figure2'; valid: learning_curves, gradient_variance" in msg
+    assert (
+        "unknown study 'figure2'; valid: learning_curves, agent_comparison, gradient_variance"
+        in msg
+    )
     msg = err(
         "study", "run", "learning_curves", "--results", str(results_dir), "-p", "colour", "red"
     )
