@@ -154,7 +154,7 @@ class MeasureSpec:
     def measurements(self, env: str, seed: int) -> list[tuple[str, str, MeasureConfig]]:
         """Every measurement of one job: (checkpoint token, folder name, its config)."""
         mc = self.config(env, seed)
-        per_transition = replace(mc, unit="transitions")
+        per_transition = replace(mc, unit="transitions").validate()
         return [(t, t, mc) for t in self.checkpoints] + [
             (t, f"{t}-transitions", per_transition) for t in self.transitions
         ]
