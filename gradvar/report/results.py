@@ -255,12 +255,14 @@ class Results:
             )
             covered.add(run.key)
         frames = [pd.DataFrame(rows)] if rows else []
+        # an export's runs are among self.runs (as dataset runs) unless select() left them out
+        wanted = {r.key for r in self.runs if r.job_id is not None}
         for folder in self.exports:
             if not (folder / EXPORT_SOLVES).exists():
                 continue
             table = pd.read_csv(folder / EXPORT_SOLVES)
             keys = zip(table["env"], table["agent"], table["seed"])
-            frames.append(table[[k not in covered for k in keys]])
+            frames.append(table[[k in wanted and k not in covered for k in keys]])
         if not frames:
             return pd.DataFrame()
         frame = pd.concat(frames, ignore_index=True)

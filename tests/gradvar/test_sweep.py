@@ -540,6 +540,7 @@ def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, ca
     # the solve figures: an export's solves.csv, or computed from the run dirs' full rows
     exported = discover(dest).solves()
     assert len(exported) == 8 and set(exported.job_id) == set(solves.job_id)
+    assert set(discover(dest).select(envs="cleaner").solves()["env"]) == {"cleaner"}
     computed = discover(both).solves()
     assert "job_id" not in computed or computed["job_id"].isna().all()
     columns = ["env", "agent", "seed", "threshold", "final_window", "budget"]
