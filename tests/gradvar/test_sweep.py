@@ -239,12 +239,8 @@ def test_submitit_local_executor(reference, tmp_path):
     pd.testing.assert_frame_equal(rows(out), rows(reference))
 
 
-SPEC = """
-envs = ["heavenhell-3", "cleaner"]
-agents = ["asym-ac", "sym-ac"]
-steps = 200
-out = "{out}"
-
+#: Small networks and short episodes: a sweep job of 200 env steps takes seconds.
+TINY_OVERRIDES = """
 [overrides]
 episodes_per_update = 2
 hidden_size = 16
@@ -252,7 +248,26 @@ embed_size = 8
 head_sizes = [32]
 max_episode_steps = 20
 eval_episodes = 2
+"""
+#: A measurement of seconds (its settings, after a [measure] table's checkpoints).
+TINY_MEASURE = """
+batch_sizes = [1, 2]
+draws = 8
+ref_episodes = 40
+ref_max_seconds = 1.0
+oracle_rollouts = 2
+fit = {{ updates = 3 }}
+"""
 
+SPEC = (
+    """
+envs = ["heavenhell-3", "cleaner"]
+agents = ["asym-ac", "sym-ac"]
+steps = 200
+out = "{out}"
+"""
+    + TINY_OVERRIDES
+    + """
 [env_overrides.heavenhell-3]
 time_in_state = true           # Cleaner's option: heavenhell-3's runs fail when they start
 
@@ -261,13 +276,9 @@ td_lambda = 2.0                # not a valid config: sym-ac's jobs fail before t
 
 [measure]
 checkpoints = ["mid", "final"]
-batch_sizes = [1, 2]
-draws = 8
-ref_episodes = 40
-ref_max_seconds = 1.0
-oracle_rollouts = 2
-fit = {{ updates = 3 }}
 """
+    + TINY_MEASURE
+)
 
 
 @pytest.mark.timeout(300)
@@ -358,30 +369,21 @@ def test_measure_transitions_measures_those_checkpoints_per_transition_too(tmp_p
     spec = tmp_path / "spec.toml"
     out = tmp_path / "sweep"
     spec.write_text(
-        f"""
+        (
+            """
 envs = ["cleaner"]
 agents = ["asym-ac"]
 steps = 200
 out = "{out}"
-
-[overrides]
-episodes_per_update = 2
-hidden_size = 16
-embed_size = 8
-head_sizes = [32]
-max_episode_steps = 20
-eval_episodes = 2
-
+"""
+            + TINY_OVERRIDES
+            + """
 [measure]
 checkpoints = ["final"]
 transitions = ["final"]
-batch_sizes = [1, 2]
-draws = 8
-ref_episodes = 40
-ref_max_seconds = 1.0
-oracle_rollouts = 2
-fit = {{ updates = 3 }}
 """
+            + TINY_MEASURE
+        ).format(out=out)
     )
     assert main(["sweep", str(spec)]) == 0
     (job,) = sweep_status(out)
