@@ -43,8 +43,8 @@ class MeasureConfig:
     ref_target: float | None = 0.99
     """Grow the reference by streaming until its split-half cosine reaches this (in (0, 1)),
     within ``ref_max_episodes`` and ``ref_max_seconds``, never below ``ref_episodes``; None:
-    a reference of exactly ``ref_episodes`` episodes. The transition unit and oracle
-    reference estimators always use the fixed bank (they need beliefs or whole banks)."""
+    a reference of exactly ``ref_episodes`` episodes. Oracle reference estimators always use
+    the fixed bank (they need beliefs)."""
     ref_max_episodes: int = 20_000
     """Budget of the streaming reference in episodes (what bounds a default measurement, so
     that a seed fixes its result)."""
@@ -142,11 +142,7 @@ class MeasureConfig:
     @property
     def streams_reference(self) -> bool:
         """Whether the reference is streamed to ``ref_target`` (else a fixed bank)."""
-        return (
-            self.ref_target is not None
-            and self.unit == "episodes"
-            and "oracle" not in self.ref_estimator
-        )
+        return self.ref_target is not None and "oracle" not in self.ref_estimator
 
     @property
     def forms(self) -> tuple[Form, ...]:

@@ -74,6 +74,8 @@ class StreamedReference:
     """(groups, P) sums of the chunks folded into each group."""
     group_episodes: np.ndarray
     """(groups,) episodes per group."""
+    group_steps: np.ndarray
+    """(groups,) env steps of each group's episodes (the transition unit's group sizes)."""
     episodes: int
     seconds: float
     split_half_cos: float
@@ -83,6 +85,8 @@ class StreamedReference:
     """Env steps of all its episodes."""
     returns_sum: float
     """Sum of its episodes' undiscounted returns."""
+    longest: int
+    """The longest of its episodes, in steps."""
 
     @property
     def halves(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,7 +137,8 @@ def stream_reference(
     seeds = np.random.SeedSequence(seed)
     sums: torch.Tensor | None = None
     counts = np.zeros(budget.groups, dtype=np.int64)
-    steps, returns_sum, n = 0, 0.0, 0
+    group_steps = np.zeros(budget.groups, dtype=np.int64)
+    steps, returns_sum, n, longest = 0, 0.0, 0, 0
     start = time.perf_counter()
     split = -1.0
     while True:
@@ -149,6 +154,8 @@ def stream_reference(
             )
             sums[g] += total
             counts[g] += chunk.batch_size
+            group_steps[g] += chunk.num_steps
+            longest = max(longest, int(chunk.lengths.max()))
             steps += chunk.num_steps
             returns_sum += float(chunk.returns().sum())
             n += chunk.batch_size
@@ -167,10 +174,12 @@ def stream_reference(
         mean=(sums.sum(0) / n),
         group_sums=sums,
         group_episodes=counts,
+        group_steps=group_steps,
         episodes=n,
         seconds=seconds,
         split_half_cos=float(split),
         resolved=bool(split >= budget.target),
         steps=steps,
         returns_sum=returns_sum,
+        longest=longest,
     )

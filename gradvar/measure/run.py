@@ -195,10 +195,18 @@ class Reference:
     split_half_cos: float
     resolved: bool
     episodes_to_resolve: int | None
-    bank: EpisodeBatch | None
-    """The fixed-size reference's bank (None when streamed)."""
-    half_gap_sq: float | None
-    """||half1 - half2||^2 of the fixed-size reference (its noise, transition unit)."""
+    streamed: bool
+    """Whether it was streamed to its target (else a fixed bank)."""
+    steps: int
+    """Env steps of its episodes."""
+    longest: int
+    """Its longest episode, in steps (the transition bank's pool is sized by it)."""
+    return_mean: float
+    """Mean undiscounted return of its episodes: the policy's, from i.i.d. episodes."""
+    half_sizes: tuple[int, int]
+    """Episodes in each of its split halves."""
+    half_gap_sq: float
+    """||half1 - half2||^2 of its per-episode split-half means (its noise, transition unit)."""
     groups: ReferenceGroups
     """Its independent group means (the halves of a fixed bank), for the noise-corrected
     alignment."""
@@ -217,7 +225,7 @@ class Reference:
             "split_half_cos": self.split_half_cos,
             "resolved": bool(self.resolved),
             "episodes_to_resolve": self.episodes_to_resolve,
-            "streamed": self.bank is None,
+            "streamed": self.streamed,
             "stopped_by": self.stopped_by,
         }
 
@@ -284,18 +292,25 @@ def _reference(
         planned = plan.stages["reference"].episodes
         progress = plan.progress("reference", planned, "episodes", upto=True)
         streamed = stream_reference(loaded, weigh, budget, streams.reference, progress=progress)
+        half1, half2 = streamed.halves
+        n1 = int(streamed.group_episodes[: len(streamed.group_episodes) // 2].sum())
+        # per transition: each group's gradient sum over its own steps, g_ref over all steps
+        per = streamed.group_steps if mc.unit == "transitions" else streamed.group_episodes
+        units = streamed.steps if mc.unit == "transitions" else streamed.episodes
         return Reference(
-            g_ref=streamed.mean,
+            g_ref=streamed.group_sums.sum(0) / units,
             episodes=streamed.episodes,
             seconds=time.perf_counter() - started,
             split_half_cos=streamed.split_half_cos,
             resolved=streamed.resolved,
             episodes_to_resolve=streamed.episodes_to_resolve(mc.ref_target),
-            bank=None,
-            half_gap_sq=None,
-            groups=ReferenceGroups.of(
-                streamed.group_sums / torch.from_numpy(streamed.group_episodes)[:, None]
-            ),
+            streamed=True,
+            steps=streamed.steps,
+            longest=streamed.longest,
+            return_mean=streamed.returns_sum / streamed.episodes,
+            half_sizes=(n1, streamed.episodes - n1),
+            half_gap_sq=float((half1 - half2) @ (half1 - half2)),
+            groups=ReferenceGroups.of(streamed.group_sums / torch.from_numpy(per)[:, None]),
             stopped_by="target"
             if streamed.resolved
             else "episodes"
@@ -334,7 +349,11 @@ def _reference(
         split_half_cos=split_half,
         resolved=split_half >= 0.99,
         episodes_to_resolve=None,
-        bank=ref_bank,
+        streamed=False,
+        steps=ref_bank.num_steps,
+        longest=int(ref_bank.lengths.max()),
+        return_mean=float(ref_bank.returns().mean()),
+        half_sizes=(ref_n // 2, ref_n - ref_n // 2),
         half_gap_sq=float(d @ d),
         groups=ReferenceGroups.of(halves),
         stopped_by="fixed",
@@ -374,9 +393,7 @@ def _bank(
     if mc.unit == "episodes":
         episodes = loaded.sample(bank_n, seed=streams.bank, belief=belief)
     else:  # a pool big enough that about 1.2 bank_n episodes are kept (see transition_bank)
-        rb = ref.bank
-        longest = int(rb.lengths.max())
-        pool = int(math.ceil(1.2 * bank_n * longest * ref.episodes / max(rb.num_steps, 1))) + 8
+        pool = int(math.ceil(1.2 * bank_n * ref.longest * ref.episodes / max(ref.steps, 1))) + 8
         episodes, steps_drawn = transition_bank(loaded, bank_n, pool, streams.bank, belief)
     oracle = (
         _oracle(loaded, mc, episodes, streams.rollouts, plan, "bank and oracle") if belief else None
@@ -393,9 +410,9 @@ def _ref_noise(mc: MeasureConfig, ref: Reference, sink: StreamingEstimates | Non
     # ref_n tr Sigma_episode / steps^2; per-transition variances would miss the correlation
     # within episodes. tr Sigma_episode from the half means: E||h1 - h2||^2 = tr Sigma
     # (1/n1 + 1/n2)
-    n1 = ref.episodes // 2
-    tr_sigma = ref.half_gap_sq / (1 / n1 + 1 / (ref.episodes - n1))
-    return ref.episodes * tr_sigma / ref.bank.num_steps**2
+    n1, n2 = ref.half_sizes
+    tr_sigma = ref.half_gap_sq / (1 / n1 + 1 / n2)
+    return ref.episodes * tr_sigma / ref.steps**2
 
 
 def _counted(
@@ -547,9 +564,13 @@ FORM_LABEL = {"q": "Q form (the paper's formula)", "advantage": "Advantage form 
 def _meta(loaded: LoadedAgent, mc: MeasureConfig, ref: Reference, bank: Bank) -> dict[str, Any]:
     """What a checkpoint's measurement records beside its verdict."""
     bank_n = mc.draws * mc.max_batch
-    # the transition bank keeps long episodes more often: these are the policy's, from
-    # i.i.d. episodes
-    iid, iid_n = (bank.episodes, bank_n) if mc.unit == "episodes" else (ref.bank, ref.episodes)
+    # the transition bank keeps long episodes more often: the policy's return and length are
+    # then the reference's, from i.i.d. episodes
+    if mc.unit == "episodes":
+        length = bank.episodes.num_steps / bank_n
+        policy_return = float(bank.episodes.returns().mean())
+    else:
+        length, policy_return = ref.steps / ref.episodes, ref.return_mean
     return {
         "checkpoint_steps": loaded.env_steps,
         "checkpoint": str(loaded.path),
@@ -560,8 +581,8 @@ def _meta(loaded: LoadedAgent, mc: MeasureConfig, ref: Reference, bank: Bank) ->
         "ref_bank_too_small": not ref.resolved,
         "reference": ref.record(),
         "refits": mc.refits if mc.critics == "fitted" else 1,
-        "mean_episode_length": iid.num_steps / iid_n,
-        "bank_return_mean": float(iid.returns().mean()),
+        "mean_episode_length": length,
+        "bank_return_mean": policy_return,
         "oracle_rollout_steps": bank.oracle.rollout_steps if bank.oracle is not None else 0,
     }
 

@@ -311,6 +311,30 @@ def test_transition_unit_reports_the_policys_return_and_length(noisy):
     )
 
 
+@pytest.mark.parametrize("streamed", [True, False])
+def test_the_transition_unit_reference_is_the_per_transition_mean(noisy, streamed):
+    """g_ref is the gradient per transition, streamed or a fixed bank: the unbiased ``mc``
+    estimator's per-transition mean agrees with it within its noise (on the per-episode
+    scale, about 1 / the mean episode length of it, the relative bias would be near 1)."""
+    from gradvar.measure import MeasureConfig, measure_checkpoint
+
+    loaded, _, _ = noisy
+    mc = MeasureConfig(
+        batch_sizes=(1,),
+        draws=2000,
+        ref_episodes=4000,
+        ref_target=0.99 if streamed else None,
+        ref_max_episodes=4000,
+        estimators=("mc",),
+        unit="transitions",
+        n_boot=20,
+    )
+    result = measure_checkpoint(loaded, mc)
+    assert result["meta"]["reference"]["streamed"] is streamed
+    row = result["summary"].query("estimator == 'mc' and batch_size == 1").iloc[0]
+    assert row["bias_rel"] < 4 * row["bias_rel_se"] < 0.5
+
+
 def test_transition_units_remove_the_oracle_noise_from_the_state_sampling_term(noisy):
     """Per transition the term is linear in Var_{s|h}, so the noise term is removed from it
     draw by draw (tests/gradvar/test_oracle.py: that difference is unbiased); per episode it
@@ -517,8 +541,9 @@ def test_measurement_with_a_streaming_reference_records_it(noisy):
     assert ref["seconds"] > 0 and -1 <= ref["split_half_cos"] <= 1
     assert "below resolution at 256 episodes" in result["verdict"]["statement"]
     assert ref["streamed"] and mc.streams_reference
-    # the transition unit needs a fixed bank: the default target leaves it one
-    assert not MeasureConfig(unit="transitions").streams_reference
+    # the transition unit streams too; an oracle reference estimator needs a fixed bank
+    assert MeasureConfig(unit="transitions").streams_reference
+    assert not MeasureConfig(ref_estimator="hopg-oracle").streams_reference
     for bad, match in (
         (dict(ref_target=1.0), r"target must be in \(0, 1\)"),
         (dict(ref_target=0.9, ref_max_episodes=0), "budget must be positive"),
