@@ -208,10 +208,14 @@ def conclusions(
     if meta.get("ref_bank_too_small"):
         ref = meta.get("reference") or {}
         more = ref.get("episodes_to_resolve")
+        # a streamed reference stops at its budget, a fixed one at its size
+        knob = (
+            "--ref-max-episodes or --ref-max-seconds" if ref.get("streamed") else "--ref-episodes"
+        )
         lines.append(
             f"WARNING: the reference bank is too small (split-half cosine "
             f"{meta['ref_split_half_cos']:.3f} < 0.99); cosines to g_ref are "
-            "unreliable: raise --ref-episodes."
+            f"unreliable: raise {knob}."
             + (
                 f" G is below resolution at {ref['episodes']:,} episodes; about {more:,} "
                 "would resolve it (--ref-target)."

@@ -79,3 +79,19 @@ def test_an_oracle_ratio_swamped_by_its_noise_says_what_resolves_it():
     assert "nan" not in text and "no point estimate" in text
     raw = conclusions(None, {**oracle, "noise_corrected": False}, {}, "episodes")["statement"]
     assert "--oracle-rollouts" not in raw
+
+
+def test_an_unresolved_reference_names_the_setting_that_grows_it():
+    from gradvar.measure.verdict import conclusions
+
+    def warning(streamed: bool) -> str:
+        meta = {
+            "ref_bank_too_small": True,
+            "ref_split_half_cos": 0.5,
+            "reference": {"streamed": streamed, "episodes": 512, "episodes_to_resolve": 9900},
+        }
+        return conclusions(None, None, meta, "episodes")["statement"]
+
+    assert "raise --ref-max-episodes or --ref-max-seconds" in warning(True)
+    assert "raise --ref-episodes" in warning(False)
+    assert "about 9,900 would resolve it" in warning(True)
