@@ -64,10 +64,15 @@ def atomic_write_parquet(path: str | os.PathLike, frame: pd.DataFrame) -> None:
     atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
 
 
+@functools.cache
 def package_version() -> str:
     """The gradvar version of the code that runs: that of the source tree's ``pyproject.toml``
     when it runs from a checkout (another checkout than the installed one may be first on
-    ``sys.path``), else the installed metadata's; ``0+unknown`` when neither is there."""
+    ``sys.path``), else the installed metadata's; ``0+unknown`` when neither is there.
+
+    Read once per process, like :func:`source_commit`: a long-lived process (a sweep's pool
+    worker runs job after job) keeps the code it imported, so it records that code's version
+    and commit even when the tree changes under it."""
     declared = _source_version(Path(__file__).resolve().parent.parent / "pyproject.toml")
     if declared is not None:
         return declared

@@ -389,6 +389,14 @@ def test_package_version_is_the_running_source_trees(tmp_path, monkeypatch):
     (tree / "agents").mkdir(parents=True)
     (tree / "pyproject.toml").write_text('[project]\nname = "gradvar"\nversion = "9.8.7"\n')
     monkeypatch.setattr(io, "__file__", str(tree / "agents" / "io.py"))
-    assert io.package_version() == "9.8.7"
-    (tree / "pyproject.toml").write_text('[project]\nname = "other"\nversion = "1.0"\n')
-    assert io.package_version() == importlib.metadata.version("gradvar")
+    io.package_version.cache_clear()
+    try:
+        assert io.package_version() == "9.8.7"
+        # read once per process: a tree changed under a running process is not what it runs
+        (tree / "pyproject.toml").write_text('[project]\nname = "gradvar"\nversion = "9.9.9"\n')
+        assert io.package_version() == "9.8.7"
+        io.package_version.cache_clear()
+        (tree / "pyproject.toml").write_text('[project]\nname = "other"\nversion = "1.0"\n')
+        assert io.package_version() == importlib.metadata.version("gradvar")
+    finally:
+        io.package_version.cache_clear()
