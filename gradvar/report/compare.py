@@ -40,22 +40,19 @@ _READS = {
 
 
 def welch_interval(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> Interval:
-    """mean(b) - mean(a) with its Welch (unequal variances) t-interval; NaN bounds when either
-    sample has fewer than two values, or both have no spread."""
+    """mean(b) - mean(a) with its Welch (unequal variances, Welch-Satterthwaite degrees of
+    freedom) t-interval, scipy's; NaN bounds when either sample has fewer than two values, or
+    both have no spread."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if len(a) < 1 or len(b) < 1:
         return Interval(math.nan, math.nan, math.nan)
     diff = float(b.mean() - a.mean())
     if len(a) < 2 or len(b) < 2:
         return Interval(diff, math.nan, math.nan)
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    se2 = va + vb
-    if se2 == 0:
+    if a.var() == 0 and b.var() == 0:
         return Interval(diff, math.nan, math.nan)
-    # Welch-Satterthwaite degrees of freedom
-    df = se2**2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    half = float(stats.t.ppf(0.5 + confidence / 2, df) * math.sqrt(se2))
-    return Interval(diff, diff - half, diff + half)
+    ci = stats.ttest_ind(b, a, equal_var=False).confidence_interval(confidence)
+    return Interval(diff, float(ci.low), float(ci.high))
 
 
 @dataclass(frozen=True)
