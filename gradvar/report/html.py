@@ -161,9 +161,8 @@ def _verdict_html(found: gr.Results) -> str:
         )
         empty = pd.DataFrame({"verdict": ["no measurements"]})
         return note + _table(empty, "gv-verdict", "verdict-table")
-    table = gr.verdict_table(verdicts)
-    out = _table(
-        table,
+    per_seed = _table(
+        gr.verdict_table(verdicts),
         "gv-verdict",
         "verdict-table",
         {"learned: lower variance": _winner, "oracle: lower variance": _winner},
@@ -173,20 +172,26 @@ def _verdict_html(found: gr.Results) -> str:
         f"</b>: {html.escape(r.statement)}</li>"
         for r in verdicts.itertuples()
     )
-    out += (
+    per_seed += (
         "<p>Var[SHPG]/Var[HOPG] per unit with its 95% paired-bootstrap CI; below 1 "
         "favours SHPG.</p><ul class='gv-statements'>" + items + "</ul>"
     )
     pooled = gr.across_seeds(verdicts)
-    if (pooled["seeds"] > 1).any():
-        out += (
-            "<h3 id='across-seeds'>Across seeds</h3>"
-            + _table(gr.across_seeds_table(pooled), "gv-verdict", "across-seeds-table")
-            + "<p>Per training stage (checkpoint over the run's budget): the geometric mean "
-            "over seeds with a 95% t-interval over seeds, and how many seeds' own CI "
-            "favours each side.</p>"
-        )
-    return out
+    if not (pooled["seeds"] > 1).any():
+        return per_seed
+    # with several seeds the pooled table is the answer (the seed is the unit) and comes
+    # first; the per-seed rows, one per measured checkpoint, unit and form, fold away
+    return (
+        "<h3 id='across-seeds'>Across seeds</h3>"
+        + _table(gr.across_seeds_table(pooled), "gv-verdict", "across-seeds-table")
+        + "<p>Per training stage (checkpoint over the run's budget): the geometric mean "
+        "over seeds with a 95% t-interval over seeds, and how many seeds' own CI "
+        "favours each side.</p>"
+        + f"<details><summary>Per seed: {len(verdicts)} measured checkpoint(s) and "
+        "form(s)</summary>"
+        + per_seed
+        + "</details>"
+    )
 
 
 def _header(

@@ -363,6 +363,7 @@ class Results:
                     "seed": m.seed,
                     "measurement": self.relative(m.path),
                     "critics": settings.get("critics"),
+                    "unit": settings.get("unit", "episodes"),
                     "form": form,
                     "setting": setting_label({**settings, "form": form}, run_config),
                     "checkpoint_steps": c["checkpoint_steps"],
@@ -890,7 +891,7 @@ def _ratio_text(value: float, lo: float, hi: float) -> str:
 
 def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
     """The verdicts of :meth:`Results.verdicts` as a readable table: one row per measured
-    checkpoint and weight form, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and
+    checkpoint, unit (minibatches of episodes or of transitions) and weight form, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and
     the lower-variance side, with learned and with oracle critics, the learned critics' MSE
     ratio, and whether Sec. 3.3's claim and its explanation
     hold (:func:`gradvar.measure.verdict.sec33`; "–": open)."""
@@ -900,6 +901,7 @@ def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
         "seed",
         "checkpoint (env steps)",
         "critics",
+        "unit",
         "form",
         "learned: Var[SHPG]/Var[HOPG]",
         "learned: lower variance",
@@ -918,6 +920,7 @@ def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
             "seed": verdicts["seed"],
             "checkpoint (env steps)": verdicts["checkpoint_steps"],
             "critics": verdicts["critics"],
+            "unit": verdicts["unit"] if "unit" in verdicts else "episodes",
             "form": verdicts["form"] if "form" in verdicts else "q",
         }
     )

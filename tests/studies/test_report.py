@@ -58,6 +58,28 @@ def test_the_report_holds_everything_and_fetches_nothing(report, results_dir, ex
     assert "open_study(" not in page and "plots.setup()" not in page  # code hidden
 
 
+def test_with_several_seeds_the_pooled_verdict_comes_first(results_dir, layout, tmp_path):
+    import json
+
+    fresh = tmp_path / "two-seeds"
+    shutil.copytree(results_dir / layout.env, fresh / layout.env)
+    shutil.copytree(results_dir / "measure", fresh / "measure")
+    # the measurement again, as if of another seed: the pooled table has two seeds
+    copy = fresh / "measure" / "asym-ac-seed0-again"
+    shutil.copytree(results_dir / "measure" / "asym-ac-seed0", copy)
+    config = json.loads((copy / "config.json").read_text())
+    config["runs"][0]["seed"] += 1
+    (copy / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "r.html"
+    assert main(["report", str(fresh), "-o", str(out), "--study", "learning_curves"]) == 0
+    page = out.read_text()
+    pooled, per_seed = page.index('id="across-seeds-table"'), page.index('id="verdict-table"')
+    assert pooled < per_seed < page.index('id="Learning-curves"')
+    folded = page.rindex("<details><summary>Per seed:", 0, per_seed)
+    assert "</details>" not in page[folded:per_seed]  # the per-seed rows are folded away
+    assert "<th>unit</th>" in page[per_seed:] and "<td>episodes</td>" in page[per_seed:]
+
+
 def test_refusals_and_bad_input(report, results_dir, tmp_path, capsys):
     assert main(["report", str(results_dir), "-o", str(report)]) == 2
     assert "already exists; choose another -o or pass --force" in capsys.readouterr().err
@@ -84,6 +106,7 @@ def test_tables_print_the_verdicts_as_markdown(results_dir, tmp_path, capsys):
     assert main(["report", str(results_dir), "--tables"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("## Verdict\n\n| env | agent | seed |")
+    assert "| critics | unit | form |" in out
     assert "\n## Across seeds\n\n| env |" in out and "| heavenhell-3 | asym-ac |" in out
     assert not (Path.cwd() / "report.html").exists()  # no HTML written
     (tmp_path / "empty").mkdir()
