@@ -8,13 +8,19 @@ Mann-Whitney U test; the two agents differ on it when the interval excludes 0 or
 
 A run that never reached a figure (NaN, e.g. it never solved) ranks after every run that did in
 the rank test and in the medians (inf where half or more never reached it), and is left out of
-the means: an unsolved run has no steps to solve, only "more than its budget".
+the means: an unsolved run has no steps to solve, only "more than its budget". The largest drop
+after first reaching 90% is different: a run that never reached 90% has no such drop (it is not
+the least stable run, it is one that never got there), so it is left out of that comparison.
+
+:func:`findings` reads the comparisons as the two claims they test: the seed paper's Figure 2
+finding (asym-ac-ais learns slightly more slowly than asym-ac and converges no higher) and the
+learning consequence it draws from Sec. 3.3 (asym-ac learns faster and more stably than sym-ac).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -30,6 +36,8 @@ FIGURES = {
     "largest_drop": "largest drop after first reaching 90%",
     "final_window": "final windowed return",
 }
+#: Figures whose NaN means "not defined" (left out), not "never reached" (ranked last).
+UNDEFINED_WHEN_MISSING = frozenset({"largest_drop"})
 #: How a figure reads when the other agent's is higher, and when it is lower.
 _READS = {
     "env steps to a confirmed solve": ("solves later", "solves sooner"),
@@ -90,11 +98,24 @@ class TwoSamples:
         return "b" if self.median_b > self.median_a else "a"
 
 
-def compare_samples(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> TwoSamples:
-    """Two samples of one figure, NaN meaning "never reached" (see the module)."""
+def compare_samples(
+    a: ArrayLike, b: ArrayLike, confidence: float = 0.95, missing: str = "last"
+) -> TwoSamples:
+    """Two samples of one figure, NaN meaning "never reached" (``missing="last"``: ranked
+    after every value, see the module) or "not defined" (``missing="drop"``: left out; where
+    either side is then empty, nothing is compared and the p-value is NaN)."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if not len(a) or not len(b):
         raise ValueError(f"two non-empty samples are needed, got {len(a)} and {len(b)} values")
+    if missing not in ("last", "drop"):
+        raise ValueError(f"missing must be 'last' or 'drop', got {missing!r}")
+    if missing == "drop":
+        runs = len(a), len(b)
+        a, b = a[~np.isnan(a)], b[~np.isnan(b)]
+        if not len(a) or not len(b):
+            nan = math.nan
+            return TwoSamples(*runs, len(a), len(b), nan, nan, nan, nan, nan, nan)
+        return replace(compare_samples(a, b, confidence), runs_a=runs[0], runs_b=runs[1])
     worst = np.nanmax(np.r_[a, b, 0.0]) + 1.0
     u = stats.mannwhitneyu(
         np.where(np.isnan(a), worst, a), np.where(np.isnan(b), worst, b), method="exact"
@@ -135,7 +156,8 @@ def compare_agents(
         for column, label in figures.items():
             if column not in runs:
                 continue
-            found = compare_samples(a[column], b[column], confidence)
+            missing = "drop" if column in UNDEFINED_WHEN_MISSING else "last"
+            found = compare_samples(a[column], b[column], confidence, missing)
             side = found.higher
             rows.append(
                 {
@@ -165,9 +187,78 @@ def statements(table: pd.DataFrame) -> list[str]:
             if math.isfinite(r.mean_diff_lo)
             else "no interval"
         )
+        test = (
+            f"Mann-Whitney p = {r.mann_whitney_p:.2g}"
+            if math.isfinite(r.mann_whitney_p)
+            else "nothing to rank"
+        )
         lines.append(
-            f"{r.env}, {r.figure}: {said}; {interval}, Mann-Whitney p = {r.mann_whitney_p:.2g}, "
+            f"{r.env}, {r.figure}: {said}; {interval}, {test}, "
             f"reached by {r.reached_b} of {r.runs_b} {r.other} and {r.reached_a} of "
             f"{r.runs_a} {r.baseline} runs"
         )
     return lines
+
+
+#: The claims :func:`findings` reads: per claim, the baseline, the other agent and its parts,
+#: each (figure, directional, reading). A directional part expects the other agent's figure
+#: resolved higher; a part that is not expects it not resolved higher. Steps to a confirmed
+#: solve measure speed, the largest drop after first reaching 90% stability.
+CLAIMS = {
+    "Figure 2: asym-ac-ais slightly slower, no better at convergence": (
+        "asym-ac",
+        "asym-ac-ais",
+        [
+            ("env steps to a confirmed solve", True, "asym-ac-ais solves later"),
+            ("final windowed return", False, "asym-ac-ais ends no higher"),
+        ],
+    ),
+    "Sec. 3.3: asym-ac learns faster and more stably than sym-ac": (
+        "asym-ac",
+        "sym-ac",
+        [
+            ("env steps to a confirmed solve", True, "sym-ac solves later"),
+            ("largest drop after first reaching 90%", True, "sym-ac drops further"),
+        ],
+    ),
+}
+
+
+def findings(table: pd.DataFrame) -> pd.DataFrame:
+    """Per env and claim of :data:`CLAIMS`, from :func:`compare_agents` rows: ``holds`` is
+    "no" where any part goes against the claim, "yes" where every part goes its way, "partly"
+    where a directional part is resolved its way and another is not resolved, else "not
+    resolved"; ``parts`` gives each part's reading."""
+    cols = ["env", "claim", "holds", "parts"]
+    rows = []
+    for claim, (baseline, other, parts) in CLAIMS.items():
+        if table.empty:
+            break
+        mine = table[(table["baseline"] == baseline) & (table["other"] == other)]
+        for env, g in mine.groupby("env", sort=True):
+            by_figure = {r.figure: r for r in g.itertuples()}
+            said, ways, resolved_its_way = [], [], False
+            for figure, directional, reads in parts:
+                r = by_figure.get(figure)
+                if r is None:
+                    continue
+                other_higher = r.higher == other
+                if not directional:
+                    way = "against" if other_higher else "its way"
+                elif not isinstance(r.higher, str):
+                    way = "not resolved"
+                else:
+                    way = "its way" if other_higher else "against"
+                    resolved_its_way |= other_higher
+                ways.append(way)
+                said.append(f"{reads}: {way}")
+            if not ways:
+                continue
+            if "against" in ways:
+                holds = "no"
+            elif "not resolved" not in ways:
+                holds = "yes"
+            else:
+                holds = "partly" if resolved_its_way else "not resolved"
+            rows.append({"env": env, "claim": claim, "holds": holds, "parts": "; ".join(said)})
+    return pd.DataFrame(rows, columns=cols)

@@ -7,7 +7,13 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from gradvar.report.compare import compare_agents, compare_samples, statements, welch_interval
+from gradvar.report.compare import (
+    compare_agents,
+    compare_samples,
+    findings,
+    statements,
+    welch_interval,
+)
 
 
 def test_welch_interval_matches_the_closed_form():
@@ -81,3 +87,76 @@ def test_statements_say_which_way_in_the_figure_s_own_words():
     assert lines[0].startswith("e, env steps to a confirmed solve: asym-ac-ais solves later than")
     assert "reached by 3 of 3 asym-ac-ais and 3 of 3 asym-ac runs" in lines[0]
     assert lines[-1].startswith("e, final windowed return: no difference resolved")
+
+
+def test_a_drop_is_compared_only_among_runs_that_reached_90_percent():
+    nan = float("nan")
+    solves = pd.DataFrame(
+        {
+            "env": ["e"] * 6,
+            "agent": ["asym-ac"] * 3 + ["sym-ac"] * 3,
+            "largest_drop": [1.0, 2.0, 3.0, nan, nan, 0.5],
+        }
+    )
+    row = compare_agents(solves, "asym-ac", "sym-ac").iloc[0]
+    # the two sym-ac runs that never reached 90% have no drop: they are not ranked last
+    assert (row["runs_b"], row["reached_b"]) == (3, 1)
+    assert row["median_b"] == 0.5 and row["mean_diff"] == pytest.approx(0.5 - 2.0)
+    assert row["mann_whitney_p"] == pytest.approx(stats.mannwhitneyu([1, 2, 3], [0.5]).pvalue)
+    # ranked last, as "never reached", the drops would read as sym-ac dropping further
+    last = compare_samples([1.0, 2.0, 3.0], [nan, nan, 0.5])
+    assert last.median_b == math.inf
+    # no run of one side reached 90%: nothing is compared
+    none = compare_samples([1.0, 2.0], [nan, nan], missing="drop")
+    assert math.isnan(none.mann_whitney_p) and none.higher is None and none.runs_b == 2
+    never = solves.assign(largest_drop=[1.0, 2.0, 3.0] + [nan] * 3)
+    lines = statements(compare_agents(never, "asym-ac", "sym-ac"))
+    assert "no difference resolved" in lines[0] and "nothing to rank" in lines[0]
+    with pytest.raises(ValueError, match="missing must be"):
+        compare_samples([1.0], [2.0], missing="zero")
+
+
+def test_findings_read_the_two_claims_env_by_env():
+    nan = float("nan")
+    fast, slow = [10.0, 11.0, 12.0, 13.0, 14.0], [30.0, 31.0, 32.0, 33.0, 34.0]
+    high, low = [5.0, 5.1, 5.2, 5.3, 5.4], [1.0, 1.1, 1.2, 1.3, 1.4]
+    mixed = [1.0, 3.0, 5.0, 7.0, 9.0]
+    rows = []
+
+    def runs(env, agent, steps, final, drop):
+        for x, y, z in zip(steps, final, drop):
+            row = {"env": env, "agent": agent, "steps": x, "final_window": y}
+            rows.append({**row, "largest_drop": z})
+
+    # e: asym-ac-ais solves later, ends alike (Figure 2's finding); sym-ac solves later, its
+    # drops are not resolved apart (Sec. 3.3 partly)
+    runs("e", "asym-ac", fast, high, mixed)
+    runs("e", "asym-ac-ais", slow, high, mixed)
+    runs("e", "sym-ac", slow, high, [x + 1.0 for x in mixed])
+    # f: asym-ac-ais ends higher (against Figure 2); sym-ac never solves, so it has neither
+    # steps nor drops: it solves later, the drop is not resolved
+    runs("f", "asym-ac", mixed, low, mixed)
+    runs("f", "asym-ac-ais", mixed, high, mixed)
+    runs("f", "sym-ac", [nan] * 5, low, [nan] * 5)
+    # g: asym-ac-ais faster (against); sym-ac: nothing resolved
+    runs("g", "asym-ac", slow, high, mixed)
+    runs("g", "asym-ac-ais", fast, high, mixed)
+    runs("g", "sym-ac", [x - 0.5 for x in slow], high, mixed)
+    solves = pd.DataFrame(rows)
+    table = pd.concat(
+        [compare_agents(solves, "asym-ac", other) for other in ("asym-ac-ais", "sym-ac")],
+        ignore_index=True,
+    )
+    found = findings(table).set_index(["env", "claim"])["holds"]
+    fig2 = "Figure 2: asym-ac-ais slightly slower, no better at convergence"
+    sec33 = "Sec. 3.3: asym-ac learns faster and more stably than sym-ac"
+    assert found[("e", fig2)] == "yes" and found[("e", sec33)] == "partly"
+    assert found[("f", fig2)] == "no" and found[("f", sec33)] == "partly"
+    assert found[("g", fig2)] == "no" and found[("g", sec33)] == "not resolved"
+    parts = findings(table).set_index(["env", "claim"])["parts"]
+    assert parts[("f", fig2)] == (
+        "asym-ac-ais solves later: not resolved; asym-ac-ais ends no higher: against"
+    )
+    # a claim needs both agents: without sym-ac runs only Figure 2 is read
+    assert set(findings(compare_agents(solves, "asym-ac", "asym-ac-ais"))["claim"]) == {fig2}
+    assert findings(pd.DataFrame()).empty
