@@ -188,9 +188,7 @@ def _verdict_html(found: gr.Results) -> str:
         "over seeds with a 95% t-interval over seeds, and how many seeds' own CI "
         "favours each side.</p>"
         + f"<details><summary>Per seed: {len(verdicts)} measured checkpoint(s) and "
-        "form(s)</summary>"
-        + per_seed
-        + "</details>"
+        "form(s)</summary>" + per_seed + "</details>"
     )
 
 

@@ -891,10 +891,10 @@ def _ratio_text(value: float, lo: float, hi: float) -> str:
 
 def verdict_table(verdicts: pd.DataFrame) -> pd.DataFrame:
     """The verdicts of :meth:`Results.verdicts` as a readable table: one row per measured
-    checkpoint, unit (minibatches of episodes or of transitions) and weight form, the variance ratio Var[SHPG] / Var[HOPG] with its 95% CI and
-    the lower-variance side, with learned and with oracle critics, the learned critics' MSE
-    ratio, and whether Sec. 3.3's claim and its explanation
-    hold (:func:`gradvar.measure.verdict.sec33`; "–": open)."""
+    checkpoint, unit (minibatches of episodes or of transitions) and weight form, the variance
+    ratio Var[SHPG] / Var[HOPG] with its 95% CI and the lower-variance side, with learned and
+    with oracle critics, the learned critics' MSE ratio, and whether Sec. 3.3's claim and its
+    explanation hold (:func:`gradvar.measure.verdict.sec33`; "–": open)."""
     cols = [
         "env",
         "agent",

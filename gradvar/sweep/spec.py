@@ -349,10 +349,25 @@ def load_spec(
     if not isinstance(executor, dict):
         raise SweepError(f"executor must be a table, got {executor!r}")
     return (
-        SweepSpec.from_dict(_merge(data, changes or {})),
+        SweepSpec.from_dict(_select(data, changes or {})),
         Path(out) if out is not None else None,
         executor,
     )
+
+
+def _select(data: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    """The file's ``data`` with the command line's ``changes``. A narrower ``--envs`` or
+    ``--agents`` selects from the file: its per-env or per-agent tables of names left out
+    are checked against the file's own list (a misspelt name is still an error), then
+    dropped, so that a spec with tables for several envs runs one env at a time."""
+    data = dict(data)
+    for key, names in (("env_overrides", "envs"), ("agent_overrides", "agents")):
+        if names not in changes or names not in data or not isinstance(data.get(key), dict):
+            continue
+        _per_key(key, data[key], _names(names, data[names]), names)
+        chosen = set(_names(names, changes[names]))
+        data[key] = {k: v for k, v in data[key].items() if k in chosen}
+    return _merge(data, changes)
 
 
 def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:

@@ -423,6 +423,26 @@ def test_every_shipped_sweep_spec_expands_without_errors(path):
     assert out == Path("runs") / path.stem
 
 
+def test_a_narrower_envs_flag_runs_one_env_of_a_spec_with_per_env_tables(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(
+        'envs = ["heavenhell-3", "cleaner"]\nagents = ["sym-ac", "asym-ac"]\n'
+        "[env_overrides.cleaner]\nsteps = 7\n[agent_overrides.sym-ac]\nsteps = 9\n"
+    )
+    whole = expand(load_spec(path)[0])
+    spec = load_spec(path, changes={"envs": ["heavenhell-3"], "agents": "asym-ac"})[0]
+    jobs = expand(spec)
+    assert [(j.env, j.agent) for j in jobs] == [("heavenhell-3", "asym-ac")]
+    # the selected job is the very job of the whole grid (same id, same config)
+    assert jobs[0].id in {j.id for j in whole}
+    on_cleaner = load_spec(path, changes={"envs": "cleaner"})[0]
+    assert {j.config["steps"] for j in expand(on_cleaner) if j.agent == "asym-ac"} == {7}
+    # a misspelt name in the file is still refused, whatever the selection
+    path.write_text(path.read_text().replace("[env_overrides.cleaner]", "[env_overrides.claener]"))
+    with pytest.raises(SweepError, match=r"names \['claener'\], which are not in the sweep's envs"):
+        load_spec(path, changes={"envs": "heavenhell-3"})
+
+
 def test_bad_specs_get_clear_errors(tmp_path, capsys):
     base = {"envs": ["heavenhell-3"], "agents": ["asym-ac"]}
     with pytest.raises(UnknownEnvError, match="unknown env 'heaven'.*cleaner"):
