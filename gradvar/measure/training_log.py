@@ -77,9 +77,11 @@ from gradvar.measure.gradients import actor_requires_grad, mean_gradient, unique
 from gradvar.measure.stats import cosine
 
 __all__ = [
+    "BIN_STEPS",
     "COLUMNS",
     "FILE_NAME",
     "GradientLogger",
+    "binned",
     "reference_gradient",
     "reference_seed",
     "update_gradients",
@@ -271,3 +273,58 @@ def training_hooks(cfg: TrainConfig) -> tuple[GradientLogger, ...]:
     """The hooks a config asks ``agents.train`` for: the gradient logger when ``log_gradients``
     (the CLI flag, ``--set`` or a config file), none otherwise."""
     return (GradientLogger(cfg),) if cfg.log_gradients else ()
+
+
+#: Env steps per bin of :func:`binned` (the sweep export's and the figures').
+BIN_STEPS = 10_000
+#: The columns of the reference rows that :func:`binned` keeps whole.
+REFERENCE_COLUMNS = (
+    "cos_hopg_ref",
+    "cos_shpg_ref",
+    "ref_norm",
+    "ref_split_half_cos",
+    "ref_episodes",
+)
+
+
+def binned(rows: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.DataFrame:
+    """One run's ``gradients.parquet`` rows, compact enough to keep (a run logs one row per
+    update: up to hundreds of thousands).
+
+    ``kind`` "train": one row per bin of ``bin_steps`` env steps (by the updates' env steps
+    before their batch; bins (k·bin_steps, (k+1)·bin_steps], the first also holding 0):
+    ``env_steps`` the bin's last update's, ``updates`` how many it holds, ``hopg_sq`` and
+    ``shpg_sq`` the mean over its updates of ||g_HOPG||² and ||g_SHPG||², ``cos_hopg_shpg``
+    the mean cosine. Mean squared norms, not mean norms: E||g||² = ||E g||² + tr Cov, so
+    their ratio is the variance ratio of the updates' estimates wherever the noise dominates
+    ||E g||² (a cosine to the reference well below 1 says it does). ``kind`` "ref": the rows
+    with a reference, whole (``update``, ``env_steps`` and :data:`REFERENCE_COLUMNS`). Every
+    row has ``agent_critic``.
+    """
+    if bin_steps < 1:
+        raise ValueError(f"bin_steps must be >= 1, got {bin_steps}")
+    steps = rows["env_steps"].to_numpy()
+    frame = pd.DataFrame(
+        {
+            "bin": np.maximum(steps - 1, 0) // bin_steps,
+            "env_steps": steps,
+            "hopg_sq": rows["hopg_norm"].to_numpy(float) ** 2,
+            "shpg_sq": rows["shpg_norm"].to_numpy(float) ** 2,
+            "cos_hopg_shpg": rows["cos_hopg_shpg"].to_numpy(float),
+            "agent_critic": rows["agent_critic"].to_numpy(),
+        }
+    )
+    grouped = frame.groupby("bin", sort=True)
+    train = grouped.agg(
+        env_steps=("env_steps", "max"),
+        updates=("env_steps", "size"),
+        hopg_sq=("hopg_sq", "mean"),
+        shpg_sq=("shpg_sq", "mean"),
+        cos_hopg_shpg=("cos_hopg_shpg", "mean"),
+        agent_critic=("agent_critic", "first"),
+    )
+    train = train.reset_index(drop=True).assign(kind="train")
+    refs = rows[rows["cos_hopg_ref"].notna()]
+    refs = refs[["update", "env_steps", "agent_critic", *REFERENCE_COLUMNS]].assign(kind="ref")
+    out = pd.concat([train, refs], ignore_index=True)
+    return out[["kind", "env_steps", *[c for c in out if c not in ("kind", "env_steps")]]]

@@ -21,6 +21,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, LogFormatter, NullFormatter, ScalarFormatter
 
 from gradvar.choices import FORMS
+from gradvar.measure import training_log
 
 # seaborn's "colorblind" palette
 _BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _GREY = (
@@ -426,34 +427,98 @@ def decomposition(decomp: pd.DataFrame, title: str) -> Figure:
     return _finish(fig, title, legend_rows=0)
 
 
-def training_gradients(gradients: pd.DataFrame) -> Figure:
-    """HOPG against SHPG during training (``gradvar train --log-gradients``), per env and agent:
-    the cosine of each update's estimate to the Monte-Carlo reference, the cosine between the two
-    estimates, and the norm ratio ||g_SHPG|| / ||g_HOPG||; mean ± 1 sd over seeds."""
+def training_gradients(gradients: pd.DataFrame, curves: pd.DataFrame | None = None) -> Figure:
+    """HOPG against SHPG during training (``gradvar train --log-gradients``), per env and
+    variant, from the binned log (:meth:`gradvar.report.results.Results.gradients`), on one
+    env-steps axis with the return it drives (``curves``: :func:`gradvar.report.results.
+    learning_curves` rows; mean ± 1 sd over seeds), so variance and learning speed read side by
+    side:
+
+    - E||g_SHPG||² / E||g_HOPG||² per bin of updates: the variance ratio of the two estimates of
+      an update wherever noise dominates (E||g||² = ||E g||² + tr Cov); geometric mean over
+      seeds, the band one sd of the log ratio;
+    - the cosine of each estimate to the Monte-Carlo reference (where it was taken);
+    - the cosine between the two estimates;
+
+    mean ± 1 sd over seeds unless said.
+    """
     groups = sorted(gradients.groupby(["env", "variant"]).groups)
-    fig, axes = plt.subplots(len(groups), 3, figsize=(14, 3.4 * len(groups)), squeeze=False)
-    for row, (env, variant) in zip(axes, groups):
+    with_return = curves is not None and len(curves) > 0
+    ncols = 4 if with_return else 3
+    fig, axes = plt.subplots(
+        len(groups), ncols, figsize=(4.4 * ncols, 3.4 * len(groups)), squeeze=False, sharex="row"
+    )
+    for axes_row, (env, variant) in zip(axes, groups):
+        row = axes_row
         g = gradients[(gradients["env"] == env) & (gradients["variant"] == variant)]
-        ref = g[g["cos_hopg_ref"].notna()]
+        if with_return:
+            c = curves[(curves["env"] == env) & (curves["variant"] == variant)]
+            ax = row[0]
+            n = int(c["n"].max()) if "n" in c and len(c) else 0
+            ax.plot(
+                c["env_steps"],
+                c["mean"],
+                color=AGENT_COLOURS.get(_agent_of(variant), "k"),
+                label=f"{n} seed{'s' if n != 1 else ''}",
+            )
+            ax.fill_between(
+                c["env_steps"],
+                c["mean"] - c["sd"],
+                c["mean"] + c["sd"],
+                color=AGENT_COLOURS.get(_agent_of(variant), "k"),
+                alpha=0.2,
+                linewidth=0,
+            )
+            ax.set_ylabel("return (training episodes)")
+            ax.set_title(f"{env} {variant}: return")
+            row = row[1:]
+        bins = g[g["kind"] == "train"]
+        bins = bins.assign(
+            bin=(bins["env_steps"] - 1).clip(lower=0) // training_log.BIN_STEPS,
+            log_ratio=np.log(bins["shpg_sq"] / bins["hopg_sq"]),
+        )
+        _over_runs(row[0], bins, "log_ratio", _PURPLE, "E||g_SHPG||² / E||g_HOPG||²", log=True)
+        row[0].axhline(1.0, color="black", linestyle="--", linewidth=1)
+        _log(row[0])
+        row[0].set_ylabel("mean-square ratio")
+        row[0].set_title(f"{env} {variant}: SHPG over HOPG" if not with_return else "SHPG / HOPG")
+        ref = g[g["kind"] == "ref"]
         for col, colour, label in (
             ("cos_hopg_ref", _BLUE, "HOPG"),
             ("cos_shpg_ref", _ORANGE, "SHPG"),
         ):
-            _mean_sd(row[0], ref, col, colour, label)
-        _mean_sd(row[1], g, "cos_hopg_shpg", _GREEN, "cos(g_HOPG, g_SHPG)")
-        ratio = g.assign(norm_ratio=g["shpg_norm"] / g["hopg_norm"])
-        _mean_sd(row[2], ratio, "norm_ratio", _PURPLE, "||g_SHPG|| / ||g_HOPG||")
-        row[2].axhline(1.0, color="black", linestyle="--", linewidth=1)
-        row[0].set_ylabel("cos(g, g_ref)")
-        row[0].set_title(f"{env} {variant}: cosine to the MC reference")
-        row[1].set_ylabel("cosine")
-        row[1].set_title("HOPG vs SHPG direction")
-        row[2].set_ylabel("norm ratio")
-        row[2].set_title("||g_SHPG|| / ||g_HOPG||")
-        for ax in row:
+            _mean_sd(row[1], ref, col, colour, label)
+        row[1].set_ylabel("cos(g, g_ref)")
+        row[1].set_title("cosine to the MC reference")
+        _over_runs(row[2], bins, "cos_hopg_shpg", _GREEN, "cos(g_HOPG, g_SHPG)")
+        row[2].set_ylabel("cosine")
+        row[2].set_title("HOPG vs SHPG direction")
+        for ax in axes_row:
             ax.set_xlabel("env steps")
-            ax.legend(loc="best", fontsize=8)
-    return _finish(fig, "HOPG vs SHPG over training (mean ± 1 sd over seeds)", legend_rows=0)
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc="best", fontsize=8)
+    return _finish(
+        fig, "HOPG vs SHPG over training (mean ± 1 sd over seeds; ratios geometric)", legend_rows=0
+    )
+
+
+def _over_runs(ax, bins: pd.DataFrame, col: str, colour: str, label: str, log: bool = False):
+    """Mean ± sd over runs of ``col`` per bin (runs of one spec share the bins); ``log``: ``col``
+    is a log, drawn as exp(mean) with the band exp(mean ± sd)."""
+    if bins.empty:
+        return
+    stats = (
+        bins.groupby("bin")
+        .agg(x=("env_steps", "mean"), m=(col, "mean"), s=(col, "std"))
+        .sort_values("x")
+    )
+    lo, hi = stats["m"] - stats["s"].fillna(0), stats["m"] + stats["s"].fillna(0)
+    m = stats["m"]
+    if log:
+        m, lo, hi = np.exp(m), np.exp(lo), np.exp(hi)
+    ax.plot(stats["x"], m, color=colour, label=label)
+    ax.fill_between(stats["x"], lo, hi, color=colour, alpha=0.2, linewidth=0)
 
 
 def _mean_sd(ax, frame: pd.DataFrame, col: str, colour: str, label: str) -> None:
@@ -539,3 +604,214 @@ def critic_losses(curves: pd.DataFrame) -> Figure:
             log_y=bool((g["mean"] > 0).all()),
         )
     return _finish(fig, "Critic training losses (TD targets, not oracle errors)", legend_rows=0)
+
+
+# --- the measurements pooled: one figure for a whole grid -----------------------------------------
+
+#: the y range of the pooled ratio figures whose ratio should be near 0-1 (values beyond it
+#: are drawn at its edge, hollow): a noisy ratio of two small estimates can be anything
+RATIO_AXIS = (-1.0, 3.0)
+#: the same for a share that should lie in [0, 1]
+SHARE_AXIS = (-0.5, 1.5)
+#: weight form -> colour of its lines in the pooled figures
+FORM_COLOURS = {"q": _PURPLE, "advantage": _GREEN}
+
+
+def _stage_axis(ax, stages) -> None:
+    """x axis of training stages (checkpoint over budget), a tick at each, labelled in %."""
+    ticks = sorted({float(s) for s in stages if math.isfinite(s)})
+    ax.set_xticks(ticks, [f"{s:.0%}" for s in ticks])
+    ax.set_xlim(-0.05, 1.1)
+    ax.set_xlabel("training stage (checkpoint / budget)")
+
+
+def _seed_points(ax, x, y, colour: str, marker: str, k: int, n: int) -> None:
+    """One small point per seed, shifted sideways by line ``k`` of ``n`` so lines stay apart."""
+    shift = (k - (n - 1) / 2) * 0.025
+    ax.scatter(np.asarray(x, float) + shift, y, s=12, color=colour, marker=marker, alpha=0.45)
+
+
+def variance_ratios_pooled(verdicts: pd.DataFrame, pooled: pd.DataFrame) -> Figure:
+    """Var[SHPG]/Var[HOPG] over training for every env and agent in one figure.
+
+    One panel per env, agent, critics and unit; per weight form a line through the geometric
+    mean over seeds with its 95% t-interval over seeds (``pooled``, from
+    :func:`gradvar.report.results.across_seeds`), learned critics solid and oracle critics
+    dashed, and each seed's own ratio as a small point beside it (``verdicts``). Below 1
+    favours SHPG; the log axis makes a halving and a doubling equally far from 1.
+    """
+    unit_of = dict(zip(verdicts["setting"], verdicts["unit"]))
+    form_of = dict(zip(verdicts["setting"], verdicts["form"]))
+    pooled = pooled.assign(unit=pooled["setting"].map(unit_of), form=pooled["setting"].map(form_of))
+    keys = ["env", "agent", "training", "critics", "unit"]
+    groups = sorted(pooled.groupby(keys, dropna=False).groups)
+    fig, axes = _grid(len(groups), 3)
+    for ax, key in zip(axes.flat, groups):
+        env, agent, training, critics, unit = key
+        p = pooled[(pooled[keys] == pd.Series(dict(zip(keys, key)))).all(axis=1)]
+        settings = sorted(
+            p["setting"].unique(),
+            key=lambda s: (FORMS.index(form_of[s]) if form_of[s] in FORMS else 9, s),
+        )
+        lines = [(which, s) for which in ("learned", "oracle") for s in settings]
+        several = p.groupby("form")["setting"].nunique().max() > 1
+        for k, (which, setting) in enumerate(lines):
+            rows = p[p["setting"] == setting].sort_values("stage")
+            colour = FORM_COLOURS.get(form_of[setting], _GREY)
+            marker = "o" if which == "learned" else "s"
+            ratio, lo, hi = (rows[f"{which}_ratio{s}"] for s in ("", "_lo", "_hi"))
+            if ratio.isna().all():
+                continue
+            label = f"{which}, form {form_of[setting]}"
+            if several:
+                label += f" ({setting.split(', ', 1)[-1]})"
+            err = np.vstack([(ratio - lo).clip(lower=0), (hi - ratio).clip(lower=0)])
+            ax.errorbar(
+                rows["stage"],
+                ratio,
+                yerr=np.where(np.isfinite(err), err, 0.0),
+                color=colour,
+                linestyle="-" if which == "learned" else "--",
+                marker=marker,
+                markersize=5,
+                capsize=3,
+                label=f"{label} ({int(rows['seeds'].max())} seeds)",
+            )
+            v = verdicts[verdicts["setting"] == setting]
+            v = v[(v["env"] == env) & (v["agent"] == agent) & (v["critics"] == critics)]
+            _seed_points(
+                ax, v["stage"], v[f"{which}_variance_ratio"], colour, marker, k, len(lines)
+            )
+        ax.axhline(1.0, color="black", linewidth=1)
+        title = f"{env} {agent}" + (f" ({training})" if training else "")
+        _panel(ax, "", "Var[SHPG] / Var[HOPG]", f"{title}\n{critics} critics, unit: {unit}")
+        _stage_axis(ax, p["stage"])
+        if (p[["learned_ratio", "oracle_ratio"]] > 0).any().any():
+            _log(ax)
+    return _finish(
+        fig,
+        "Var[SHPG] / Var[HOPG] over training: geometric mean and 95% interval over seeds, "
+        "each seed a point (below 1 favours SHPG)",
+        legend_rows=0,
+    )
+
+
+def bias_share_pooled(summary: pd.DataFrame, stages: Mapping[str, float]) -> Figure:
+    """How much of each learned-critic estimator's error is bias, over training.
+
+    At M = 1, one weight form (:func:`one_form`): ||bias||² / MSE of HOPG and SHPG against the
+    exact-critic estimator of their own form, one point per seed and the median over seeds as
+    a line; one panel per env, agent, critics and unit. ``stages`` maps each measurement to
+    its checkpoint's stage. Both numerator and denominator are unbiased estimates, so a ratio
+    can fall outside [0, 1] by noise; 0 is pure variance, 1 pure bias. Points beyond
+    :data:`SHARE_AXIS` are drawn at its edge.
+    """
+    rows = one_form(summary)
+    rows = rows[rows["estimator"].isin(("hopg", "shpg")) & rows["bias_sq"].notna()]
+    rows = rows[rows["batch_size"] == rows.groupby("measurement")["batch_size"].transform("min")]
+    rows = rows.assign(
+        stage=rows["measurement"].map(stages),
+        share=rows["bias_sq"] / rows["mse"].where(rows["mse"] > 0),
+    )
+    keys = ["env", "agent", "critics", "unit"]
+    groups = sorted(rows.groupby(keys).groups)
+    fig, axes = _grid(len(groups), 3)
+    for ax, key in zip(axes.flat, groups):
+        g = rows[(rows[keys] == pd.Series(dict(zip(keys, key)))).all(axis=1)]
+        for k, est in enumerate(("hopg", "shpg")):
+            e = g[g["estimator"] == est]
+            if e.empty:
+                continue
+            colour, style, marker = ESTIMATOR_STYLE[est]
+            median = e.groupby("stage")["share"].median()
+            n = int(e["seed"].nunique())
+            ax.plot(
+                median.index,
+                median,
+                color=colour,
+                linestyle=style,
+                marker=marker,
+                label=f"{est} (median of {n} seed{'s' if n != 1 else ''})",
+            )
+            _seed_points(ax, e["stage"], e["share"].clip(*SHARE_AXIS), colour, marker, k, 2)
+        ax.axhline(0.0, color="black", linewidth=0.8)
+        ax.axhline(1.0, color="black", linewidth=0.8, linestyle=":")
+        ax.set_ylim(SHARE_AXIS[0] - 0.1, SHARE_AXIS[1] + 0.1)
+        env, agent, critics, unit = key
+        _panel(ax, "", "||bias||² / MSE", f"{env} {agent}\n{critics} critics, unit: {unit}")
+        _stage_axis(ax, g["stage"])
+    form = str(rows["form"].iloc[0]) if "form" in rows and len(rows) else "q"
+    return _finish(
+        fig,
+        f"Share of the learned critics' gradient error that is bias (M = 1, form {form})",
+        legend_rows=0,
+    )
+
+
+def decomposition_pooled(decomp: pd.DataFrame, stages: Mapping[str, float]) -> Figure:
+    """The oracle variance gap over the state-sampling term, every measurement one point.
+
+    Theory says Var[shpg-oracle] − Var[hopg-oracle] equals E[‖γᵗ ∇log π‖² Var_{s|h} Q̃] (the
+    state-sampling term), so the ratio is 1 up to noise. One panel per env, agent and unit, one
+    weight form (:func:`one_form`); x is the training stage (``stages`` maps each measurement
+    to its checkpoint's stage), the bar the gap's 95% interval over the term's estimate (the
+    term's own noise is not in it). Ratios outside the axis are drawn hollow at its edge.
+    """
+    d = one_form(decomp)
+    wide = d[d["term"].isin(("oracle_variance_gap", "state_sampling_term"))].pivot_table(
+        index=["env", "agent", "seed", "measurement", "unit"],
+        columns="term",
+        values=["value", "lo", "hi"],
+    )
+    wide.columns = [f"{term}_{what}" for what, term in wide.columns]
+    wide = wide.dropna().reset_index()
+    term = wide["state_sampling_term_value"].where(wide["state_sampling_term_value"] > 0)
+    no_term = int(term.isna().sum())
+    wide = wide.assign(
+        stage=wide["measurement"].map(stages),
+        ratio=wide["oracle_variance_gap_value"] / term,
+        lo=wide["oracle_variance_gap_lo"] / term,
+        hi=wide["oracle_variance_gap_hi"] / term,
+    ).dropna(subset=["ratio"])
+    keys = ["env", "agent", "unit"]
+    groups = sorted(wide.groupby(keys).groups)
+    fig, axes = _grid(len(groups), 3)
+    bottom, top = RATIO_AXIS
+    for ax, key in zip(axes.flat, groups):
+        w = wide[(wide[keys] == pd.Series(dict(zip(keys, key)))).all(axis=1)]
+        inside = w["ratio"].between(bottom, top)
+        x = w["stage"] + np.linspace(-0.02, 0.02, len(w)) if len(w) > 1 else w["stage"]
+        lo, hi = w["lo"].clip(bottom, top), w["hi"].clip(bottom, top)
+        shown = w["ratio"].clip(bottom, top)
+        err = np.vstack([(shown - lo).clip(lower=0), (hi - shown).clip(lower=0)])
+        ax.errorbar(x, shown, yerr=err, fmt="none", ecolor=_GREEN, elinewidth=0.9, alpha=0.7)
+        ax.scatter(x[inside], shown[inside], s=20, color=_GREEN, zorder=3, label="a measurement")
+        if (~inside).any():
+            ax.scatter(
+                x[~inside],
+                shown[~inside],
+                s=24,
+                facecolors="none",
+                edgecolors=_GREEN,
+                zorder=3,
+                label="outside the axis",
+            )
+        ax.axhline(1.0, color="black", linestyle="--", linewidth=1, label="theory: 1")
+        ax.axhline(0.0, color="black", linewidth=0.6)
+        ax.set_ylim(bottom - 0.1, top + 0.1)
+        env, agent, unit = key
+        _panel(ax, "", "gap / state-sampling term", f"{env} {agent}\nunit: {unit}")
+        _stage_axis(ax, w["stage"])
+    if no_term:  # the state is a function of the history there: no gap to explain
+        fig.text(
+            0.01,
+            0.005,
+            f"{no_term} measurement(s) with a state-sampling term of 0 left out "
+            "(no state uncertainty given the history, so no gap to explain)",
+            fontsize=8,
+        )
+    return _finish(
+        fig,
+        "Oracle variance gap Var[shpg-oracle] − Var[hopg-oracle] over the state-sampling term",
+        legend_rows=0.4 if no_term else 0,
+    )

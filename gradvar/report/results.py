@@ -38,10 +38,11 @@ from envs.errors import GradvarError
 from gradvar.choices import split_list
 from gradvar.measure.stats import log_t_interval, t_half_width
 from gradvar.measure.training_log import FILE_NAME as GRADIENTS_FILE
+from gradvar.measure.training_log import binned as binned_gradients
 from gradvar.measure.verdict import conclusions
 from gradvar.report.solve import solve
 from gradvar.sweep import env_label, load_dataset
-from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_RUNS, EXPORT_SOLVES
+from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_GRADIENTS, EXPORT_RUNS, EXPORT_SOLVES
 
 #: Config fields that do not change what a run learns: never part of a variant label.
 _NOT_VARIANT = {
@@ -270,14 +271,38 @@ class Results:
         return frame.sort_values(["env", "agent", "seed"], kind="stable").reset_index(drop=True)
 
     def gradients(self) -> pd.DataFrame:
-        """The ``gradients.parquet`` rows of every run that logged gradients (may be empty)."""
+        """The HOPG and SHPG logs of every run trained with ``log_gradients``, binned by env
+        steps (:func:`gradvar.measure.training_log.binned`: ``kind`` "train" bins and "ref"
+        rows), with env, agent, seed, variant and run: each run dir's ``gradients.parquet``
+        binned here, and an export's ``gradients.parquet`` (binned when exported) for the runs
+        that only an export holds. Empty when no run logged gradients."""
         variants = self.variants()
-        frames = [
-            pd.read_parquet(r.path / GRADIENTS_FILE).assign(**self._run_columns(r, variants))
-            for r in self.runs
-            if r.job_id is None and (r.path / GRADIENTS_FILE).exists()
-        ]
+        frames, covered = [], set()
+        for r in self.runs:
+            if r.job_id is None and (r.path / GRADIENTS_FILE).exists():
+                logged = binned_gradients(pd.read_parquet(r.path / GRADIENTS_FILE))
+                frames.append(logged.assign(**self._run_columns(r, variants)))
+                covered.add(r.key)
+        # an export's runs are among self.runs (as dataset runs) unless select() left them out
+        wanted = {r.key for r in self.runs if r.job_id is not None}
+        for folder in self.exports:
+            if not (folder / EXPORT_GRADIENTS).exists():
+                continue
+            table = pd.read_parquet(folder / EXPORT_GRADIENTS)
+            keys = zip(table["env"], table["agent"], table["seed"])
+            table = table[[k in wanted and k not in covered for k in keys]]
+            frames.append(
+                table.assign(variant=table["agent"], run="dataset:" + table["job_id"].astype(str))
+            )
+        frames = [f for f in frames if len(f)]
         return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+    def logs_gradients(self) -> bool:
+        """Whether any run here was trained with ``log_gradients`` (a run dir's log or an
+        export's binned one)."""
+        return any(
+            r.job_id is None and (r.path / GRADIENTS_FILE).exists() for r in self.runs
+        ) or any((folder / EXPORT_GRADIENTS).exists() for folder in self.exports)
 
     def _measure_frame(self, name: str) -> pd.DataFrame:
         frames = []

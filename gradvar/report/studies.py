@@ -11,6 +11,7 @@ given with ``-p NAME VALUE``. The notebooks live in the source tree (``studies/`
 from __future__ import annotations
 
 import ast
+import html
 import json
 import shutil
 import tempfile
@@ -175,8 +176,7 @@ def _need_solves(found: gr.Results) -> None:
 
 
 def _need_measurements_or_gradients(found: gr.Results) -> None:
-    logged = [r for r in found.runs if (r.path / gr.GRADIENTS_FILE).exists()]
-    if not found.measurements and not logged:
+    if not found.measurements and not found.logs_gradients():
         raise gr.ResultsError(
             f"no gradient results under {found.root}: it needs `gradvar measure` outputs "
             f"(verdict.json + summary.parquet) or runs trained with --log-gradients "
@@ -374,17 +374,39 @@ def short_tracebacks(on: bool) -> None:
         shell.InteractiveTB.set_mode(mode="Minimal" if on else "Context")
 
 
-def statements(verdicts: pd.DataFrame):
-    """The verdicts' plain-language statements as a Markdown list, one per measured checkpoint."""
-    from IPython.display import Markdown
+def statements(verdicts: pd.DataFrame, fold: bool = False):
+    """The verdicts' plain-language statements as a list, one per measured checkpoint and
+    form; ``fold``: inside a closed ``<details>`` element (many measurements)."""
+    from IPython.display import HTML, Markdown
 
     if verdicts.empty:
         return Markdown("No measurements (`gradvar measure`) among these results: no verdict.")
-    return Markdown(
-        "\n".join(
-            f"- **{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,} steps"
-            f"{', form ' + str(r.form) if 'form' in verdicts else ''}** "
-            f"({r.measurement}): {r.statement}"
-            for r in verdicts.itertuples()
-        )
+    items = "".join(
+        f"<li><b>{html.escape(f'{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,} steps')}"
+        f"{html.escape(', form ' + str(r.form)) if 'form' in verdicts else ''}</b> "
+        f"({html.escape(r.measurement)}): {html.escape(r.statement)}</li>"
+        for r in verdicts.itertuples()
     )
+    listed = f"<ul>{items}</ul>"
+    if fold:
+        listed = _details(listed, f"the verdict of each of {len(verdicts)} measured checkpoint(s)")
+    return HTML(listed)
+
+
+def folded(content: Any, summary: str):
+    """``content`` (HTML text, or anything with ``to_html``, as a pandas Styler) inside a closed
+    ``<details>`` element headed ``summary``, as IPython HTML: long per-measurement output that
+    a reader opens on demand."""
+    from IPython.display import HTML
+
+    return HTML(_details(content if isinstance(content, str) else content.to_html(), summary))
+
+
+def _details(text: str, summary: str) -> str:
+    return f"<details><summary>{html.escape(summary)}</summary>{text}</details>"
+
+
+def each_measurement(n: int, limit: int) -> bool:
+    """Whether a study draws each of ``n`` measurements' own figures and tables: ``limit`` is
+    the study parameter ``figures_per_measurement`` (-1: always, 0: never)."""
+    return limit < 0 or n <= limit

@@ -13,6 +13,8 @@ from gradvar.sweep.spec import Job, SweepError, env_label
 
 #: The files of a sweep export (``gradvar sweep export``): binned curves, solves, provenance.
 EXPORT_CURVES, EXPORT_SOLVES, EXPORT_RUNS = "curves.parquet", "solves.csv", "runs.csv"
+#: The export's binned gradient logs (runs trained with ``log_gradients``; absent without).
+EXPORT_GRADIENTS = "gradients.parquet"
 
 DATASET_KINDS = ("metrics", "measure")
 

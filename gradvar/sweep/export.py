@@ -12,6 +12,9 @@ smaller:
   rows before binning;
 - ``runs.csv``: each run's job id, env, agent, seeds, budget, env steps done, wall-clock
   seconds, package version, source commit and the machine it ran on;
+- ``gradients.parquet``: for runs trained with ``log_gradients``, each run's HOPG and SHPG log
+  binned by env steps (:func:`gradvar.measure.training_log.binned`: mean squared norms and
+  cosines per bin, the reference rows whole);
 - ``measure/<job id>/<checkpoint>/``: each finished measurement of the job (its config,
   summary, decomposition and verdict, tens of kilobytes; not the per-draw estimates), which
   the studies read as they read ``gradvar measure``'s own output.
@@ -33,8 +36,9 @@ import pandas as pd
 
 import envs
 from agents.io import atomic_write, atomic_write_parquet, atomic_write_text, machine
+from gradvar.measure import training_log
 from gradvar.report.solve import solve
-from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_RUNS, EXPORT_SOLVES
+from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_GRADIENTS, EXPORT_RUNS, EXPORT_SOLVES
 from gradvar.sweep.jobs import job_dir, manifest_jobs
 from gradvar.sweep.spec import Job, SweepError
 
@@ -114,7 +118,7 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
     finished = [j for j in manifest_jobs(sweep_dir) if (_run_dir(sweep_dir, j) / "DONE").exists()]
     if not finished:
         raise SweepError(f"{sweep_dir} has no finished runs to export")
-    curves, solves, runs = [], [], []
+    curves, solves, runs, gradients = [], [], [], []
     for job in finished:
         run = _run_dir(sweep_dir, job)
         metrics = pd.read_parquet(run / "metrics.parquet")
@@ -127,6 +131,9 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
             "seed": job.seed,
         }
         curves.append(compact_metrics(metrics, bin_steps).assign(**keys))
+        if (run / training_log.FILE_NAME).exists():
+            logged = pd.read_parquet(run / training_log.FILE_NAME)
+            gradients.append(training_log.binned(logged, bin_steps).assign(**keys))
         optimum = envs.optimal_return(job.env)
         if optimum:
             found = solve(metrics, optimum, int(config.get("eval_episodes", 0)))
@@ -146,6 +153,9 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
     kept = _merge(out / EXPORT_RUNS, pd.DataFrame(runs), new_ids)
     _merge(out / EXPORT_SOLVES, pd.DataFrame(solves), new_ids)
     _merge(out / EXPORT_CURVES, pd.concat(curves, ignore_index=True), new_ids)
+    if gradients or (out / EXPORT_GRADIENTS).exists():
+        logged = pd.concat(gradients, ignore_index=True) if gradients else pd.DataFrame()
+        _merge(out / EXPORT_GRADIENTS, logged, new_ids)
     measured = sum(_copy_measurements(sweep_dir, job, out) for job in finished)
     return Export(runs=len(finished), kept=kept, out=out, measurements=measured)
 

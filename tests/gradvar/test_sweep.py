@@ -569,6 +569,63 @@ def test_export_writes_small_files_and_merges_other_jobs(reference, tmp_path, ca
     pd.testing.assert_frame_equal(computed[columns], exported[columns], check_dtype=False)
 
 
+def synthetic_log(updates: int, per_update: int) -> pd.DataFrame:
+    """A gradients.parquet as a --log-gradients run writes it: ||g_HOPG|| = 1, ||g_SHPG|| = 2
+    on every update, a reference every 10 updates."""
+    ref = [u % 10 == 0 for u in range(updates)]
+    nan = float("nan")
+    return pd.DataFrame(
+        {
+            "update": range(updates),
+            "env_steps": [u * per_update for u in range(updates)],
+            "agent_critic": "hs",
+            "hopg_norm": 1.0,
+            "shpg_norm": 2.0,
+            "cos_hopg_shpg": 0.5,
+            "cos_hopg_ref": [0.1 if r else nan for r in ref],
+            "cos_shpg_ref": [0.2 if r else nan for r in ref],
+            "ref_norm": [3.0 if r else nan for r in ref],
+            "ref_split_half_cos": [0.9 if r else nan for r in ref],
+            "ref_episodes": [256.0 if r else nan for r in ref],
+        }
+    )
+
+
+def test_export_keeps_the_gradient_log_binned(reference, tmp_path):
+    from gradvar.measure.training_log import binned
+    from gradvar.report.results import discover
+
+    sweep = tmp_path / "sweep"
+    shutil.copytree(reference, sweep)
+    job = manifest_jobs(sweep)[0]
+    log = synthetic_log(updates=50, per_update=100)
+    log.to_parquet(job_dir(sweep, job.id) / "run" / "gradients.parquet")
+    dest = tmp_path / "export"
+    assert main(["sweep", "export", str(sweep), "--to", str(dest)]) == 0
+    kept = pd.read_parquet(dest / "gradients.parquet")
+    assert set(kept["job_id"]) == {job.id}  # only the run that logged
+    want = binned(log)
+    assert len(kept) == len(want) == 5 + 1  # 5,000 env steps: one bin, and 5 reference rows
+    train = kept[kept["kind"] == "train"]
+    assert train["updates"].tolist() == [50] and train["shpg_sq"].tolist() == [4.0]
+    # what the studies read: the export's bins for an export-only run, the run dir's own log
+    # binned alike when the sweep is beside it
+    alone = discover(dest).gradients()
+    assert set(alone["run"]) == {f"dataset:{job.id}"}
+    both = tmp_path / "both"
+    shutil.copytree(dest, both / "export")
+    shutil.copytree(sweep, both / "sweep")
+    found = discover(both)
+    together = found.gradients()
+    assert not together["run"].str.startswith("dataset:").any() and found.logs_gradients()
+    columns = ["kind", "env_steps", "updates", "hopg_sq", "shpg_sq", "cos_shpg_ref"]
+
+    def ordered(frame):
+        return frame[columns].sort_values(["kind", "env_steps"]).reset_index(drop=True)
+
+    pd.testing.assert_frame_equal(ordered(alone), ordered(together), check_dtype=False)
+
+
 def test_the_device_is_where_jobs_run_not_what_they_are(tmp_path, monkeypatch, capsys):
     out = tmp_path / "sweep"
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)

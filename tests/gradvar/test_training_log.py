@@ -303,3 +303,36 @@ def test_restore_keeps_exactly_the_updates_before_the_counter(runs):
     assert logger.frame().empty and list(logger.frame()) == list(COLUMNS)
     logger.restore(run / "nowhere", 5)
     assert logger.frame().empty
+
+
+def test_binned_log_is_the_mean_square_norms_per_bin_and_keeps_the_references():
+    from gradvar.measure.training_log import binned
+
+    nan = float("nan")
+    rows = pd.DataFrame(
+        {
+            "update": [0, 1, 2, 3],
+            "env_steps": [0, 60, 100, 150],  # bins of 100: (0, 100] holds 0 too; (100, 200]
+            "agent_critic": "h",
+            "hopg_norm": [1.0, 3.0, 2.0, 2.0],
+            "shpg_norm": [2.0, 2.0, 1.0, 3.0],
+            "cos_hopg_shpg": [0.0, 1.0, 0.5, 0.5],
+            "cos_hopg_ref": [0.3, nan, 0.4, nan],
+            "cos_shpg_ref": [0.6, nan, 0.2, nan],
+            "ref_norm": [1.0, nan, 1.0, nan],
+            "ref_split_half_cos": [0.9, nan, 0.8, nan],
+            "ref_episodes": [256.0, nan, 256.0, nan],
+        }
+    )
+    out = binned(rows, bin_steps=100)
+    train = out[out["kind"] == "train"]
+    assert train["env_steps"].tolist() == [100, 150] and train["updates"].tolist() == [3, 1]
+    # mean squares, not squared means: (1 + 9 + 4) / 3, against ((1 + 3 + 2) / 3)^2 = 4
+    assert train["hopg_sq"].tolist() == pytest.approx([14 / 3, 4.0])
+    assert train["shpg_sq"].tolist() == pytest.approx([3.0, 9.0])
+    assert train["cos_hopg_shpg"].tolist() == pytest.approx([0.5, 0.5])
+    ref = out[out["kind"] == "ref"]
+    assert ref["update"].tolist() == [0, 2] and ref["cos_shpg_ref"].tolist() == [0.6, 0.2]
+    assert set(out["agent_critic"]) == {"h"}
+    with pytest.raises(ValueError, match="bin_steps must be >= 1"):
+        binned(rows, bin_steps=0)

@@ -7,7 +7,10 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+from matplotlib.collections import PathCollection as Scatter  # noqa: E402
 
 from gradvar.report.plots import minibatch_scaling  # noqa: E402
 
@@ -53,3 +56,155 @@ def test_the_cosine_panel_draws_the_corrected_cosine_and_says_when_g_is_unresolv
     fig = minibatch_scaling(raw, "t")
     panel = fig.axes[2]
     assert "raw" in panel.get_ylabel() and not panel.texts
+
+
+# --- the pooled figures: what they draw is the pooled numbers ------------------------------------
+
+
+def verdicts_two_seeds() -> pd.DataFrame:
+    """Two seeds at two stages, one setting: learned ratios 0.5 and 2 at 10% (geometric mean
+    1), 0.25 and 0.25 at 100%; oracle ratios 1."""
+    rows = []
+    for seed, (early, final) in enumerate(((0.5, 0.25), (2.0, 0.25))):
+        for stage, ratio in ((0.1, early), (1.0, final)):
+            rows.append(
+                {
+                    "env": "e",
+                    "agent": "asym-ac",
+                    "seed": seed,
+                    "measurement": f"m{seed}-{stage}",
+                    "critics": "fitted",
+                    "unit": "episodes",
+                    "form": "q",
+                    "setting": "episodes, form q",
+                    "training": "",
+                    "checkpoint_steps": int(stage * 1000),
+                    "budget_steps": 1000,
+                    "stage": stage,
+                    "policy_return": 0.0,
+                    "learned_variance_ratio": ratio,
+                    "learned_lower_variance": "tie",
+                    "oracle_variance_ratio": 1.0,
+                    "oracle_lower_variance": "tie",
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def test_pooled_variance_ratios_draw_the_geometric_mean_over_seeds_and_each_seed():
+    from gradvar.report import results as gr
+    from gradvar.report.plots import variance_ratios_pooled
+
+    verdicts = verdicts_two_seeds()
+    fig = variance_ratios_pooled(verdicts, gr.across_seeds(verdicts))
+    ax = fig.axes[0]
+    lines = {c.get_label(): c.lines[0] for c in ax.containers}  # errorbar: the data line
+    learned = next(v for k, v in lines.items() if k.startswith("learned"))
+    oracle = next(v for k, v in lines.items() if k.startswith("oracle"))
+    assert list(learned.get_xdata()) == [0.1, 1.0]
+    assert list(learned.get_ydata()) == pytest.approx([1.0, 0.25])  # sqrt(0.5 * 2) = 1
+    assert list(oracle.get_ydata()) == pytest.approx([1.0, 1.0])
+    # each seed's own ratio is a point: 2 seeds x 2 stages for each of the two lines
+    points = np.concatenate([c.get_offsets() for c in ax.collections if isinstance(c, Scatter)])
+    assert sorted(np.round(points[:, 1], 6)) == sorted([0.5, 2.0, 0.25, 0.25] + [1.0] * 4)
+    assert ax.get_yscale() == "log"
+
+
+def measured_summary() -> tuple[pd.DataFrame, dict[str, float]]:
+    rows = []
+    for seed, (bias_sq, mse) in enumerate(((1.0, 4.0), (3.0, 4.0), (40.0, 4.0))):
+        for est in ("hopg", "shpg", "mc"):
+            rows.append(
+                {
+                    "env": "e",
+                    "agent": "asym-ac",
+                    "seed": seed,
+                    "measurement": f"m{seed}",
+                    "critics": "fitted",
+                    "unit": "episodes",
+                    "form": "q",
+                    "estimator": est,
+                    "batch_size": 1,
+                    "bias_sq": bias_sq if est != "mc" else np.nan,
+                    "mse": mse,
+                }
+            )
+    return pd.DataFrame(rows), {f"m{s}": 0.5 for s in range(3)}
+
+
+def test_pooled_bias_share_is_the_median_of_bias_over_mse_and_clips_outliers_to_the_axis():
+    from gradvar.report.plots import SHARE_AXIS, bias_share_pooled
+
+    summary, stages = measured_summary()
+    fig = bias_share_pooled(summary, stages)
+    ax = fig.axes[0]
+    hopg = next(line for line in ax.get_lines() if line.get_label().startswith("hopg"))
+    # shares 0.25, 0.75 and 10: the median 0.75; the outlier drawn at the axis' edge
+    assert list(hopg.get_ydata()) == pytest.approx([0.75])
+    points = np.concatenate([c.get_offsets() for c in ax.collections if isinstance(c, Scatter)])
+    assert sorted(points[:, 1]) == pytest.approx([0.25, 0.25, 0.75, 0.75] + [SHARE_AXIS[1]] * 2)
+
+
+def test_pooled_decomposition_is_the_gap_over_the_term_and_leaves_out_a_zero_term():
+    from gradvar.report.plots import RATIO_AXIS, decomposition_pooled
+
+    rows = []
+    # gap 2 over term 4: 0.5; gap 100 over term 1: outside the axis; term 0: left out
+    for m, gap, term in (("a", 2.0, 4.0), ("b", 100.0, 1.0), ("c", 0.0, 0.0)):
+        for name, value in (("oracle_variance_gap", gap), ("state_sampling_term", term)):
+            rows.append(
+                {
+                    "env": "e",
+                    "agent": "asym-ac",
+                    "seed": 0,
+                    "measurement": m,
+                    "unit": "episodes",
+                    "form": "q",
+                    "checkpoint_steps": 10,
+                    "term": name,
+                    "value": value,
+                    "lo": value - 1.0,
+                    "hi": value + 1.0,
+                }
+            )
+    fig = decomposition_pooled(pd.DataFrame(rows), {"a": 0.1, "b": 0.1, "c": 0.1})
+    ax = fig.axes[0]
+    drawn = {
+        c.get_label(): c.get_offsets()[:, 1].tolist()
+        for c in ax.collections
+        if isinstance(c, Scatter)
+    }
+    assert drawn["a measurement"] == pytest.approx([0.5])
+    assert drawn["outside the axis"] == pytest.approx([RATIO_AXIS[1]])
+    assert any(
+        "1 measurement(s) with a state-sampling term of 0" in t.get_text() for t in fig.texts
+    )
+
+
+def test_training_gradients_draw_the_mean_square_ratio_beside_the_return():
+    from gradvar.report.plots import training_gradients
+
+    bins = []
+    for seed, shpg_sq in ((0, 2.0), (1, 8.0)):  # ratios 2 and 8: geometric mean 4
+        for k in range(3):
+            bins.append(
+                {
+                    "env": "e",
+                    "variant": "asym-ac",
+                    "run": f"r{seed}",
+                    "kind": "train",
+                    "env_steps": (k + 1) * 10_000,
+                    "hopg_sq": 1.0,
+                    "shpg_sq": shpg_sq,
+                    "cos_hopg_shpg": 0.5,
+                }
+            )
+    curves = pd.DataFrame(
+        {"env": "e", "variant": "asym-ac", "env_steps": [0, 30_000], "mean": 0.0, "sd": 0.0, "n": 2}
+    )
+    fig = training_gradients(pd.DataFrame(bins), curves)
+    ret, ratio = fig.axes[0], fig.axes[1]
+    assert ret.get_title().endswith("return") and len(fig.axes) == 4
+    (line,) = [li for li in ratio.get_lines() if li.get_label().startswith("E||g_SHPG||")]
+    assert list(line.get_ydata()) == pytest.approx([4.0, 4.0, 4.0])
+    assert ratio.get_yscale() == "log"

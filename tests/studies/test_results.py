@@ -26,7 +26,10 @@ def test_discovery_finds_nested_runs_and_measurements(results_dir, layout):
     assert {"env", "agent", "seed", "variant", "run"} <= set(metrics.columns)
     assert metrics.groupby("run")["kind"].count().size == 4
     grads = found.gradients()
-    assert grads["run"].nunique() == 4 and grads["cos_hopg_shpg"].notna().all()
+    # binned (training_log.binned): bins with every update's cosine, the reference rows whole
+    bins = grads[grads["kind"] == "train"]
+    assert grads["run"].nunique() == 4 and bins["cos_hopg_shpg"].notna().all()
+    assert grads.groupby("run")["kind"].apply(lambda k: set(k) == {"train", "ref"}).all()
     assert set(found.summary()["critics"]) == {"fitted"}
     with pytest.raises(
         gr.ResultsError,

@@ -186,6 +186,30 @@ def test_gradient_variance_tables_are_the_measurement(results_dir, executed):
     np.testing.assert_allclose(decomposition["value"], truth["value"], rtol=1e-12)
 
 
+def test_gradient_variance_pools_the_figures_when_there_are_many_measurements(
+    results_dir, executed, tmp_path
+):
+    # the default (at most 6 measurements) draws the measurement's own three figures beside
+    # the three pooled ones and the training-gradients one; with 0 only the pooled ones
+    assert images(executed["gradient_variance"] / "gradient_variance.ipynb") == 7
+    out = tmp_path / "pooled"
+    args = ["study", "run", "gradient_variance", "--results", str(results_dir), "--out", str(out)]
+    assert main([*args, "-p", "figures_per_measurement", "0"]) == 0
+    nb = out / "gradient_variance.ipynb"
+    assert_ran_cleanly(out, "gradient_variance", 4)
+    assert images(nb) == 4
+    printed = "".join("".join(o.get("text", "")) for o in outputs(nb))
+    assert "The minibatch-scaling figures of each of the 1 measurements: not drawn" in printed
+    html = "".join("".join(o.get("data", {}).get("text/html", "")) for o in outputs(nb))
+    assert "<details><summary>the verdict table: 4 measured checkpoint(s)" in html
+    # the tables are written all the same
+    for name in ("verdict", "summary", "decomposition"):
+        assert (
+            pd.read_csv(out / "tables" / f"{name}.csv").shape
+            == pd.read_csv(executed["gradient_variance"] / "tables" / f"{name}.csv").shape
+        )
+
+
 def test_critic_learning_table_is_the_decomposition(results_dir, executed):
     out = executed["critic_learning"]
     assert_ran_cleanly(out, "critic_learning", 2)  # oracle errors and TD losses
