@@ -288,29 +288,56 @@ def _toc(entries: list[tuple[int, str, str]]) -> str:
     return "".join(out)
 
 
+def shared_fields(configs: list[dict[str, Any]]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """(the fields every config has with one value, each config's other fields): a grid's
+    runs of one env and agent share all but a few fields, so the report shows those once."""
+    if not configs:
+        return {}, []
+
+    def same(key: str) -> bool:
+        first = json.dumps(configs[0].get(key), sort_keys=True)
+        return all(key in c and json.dumps(c[key], sort_keys=True) == first for c in configs)
+
+    shared = {k: v for k, v in configs[0].items() if same(k)}
+    return shared, [{k: v for k, v in c.items() if k not in shared} for c in configs]
+
+
+def _config_group(title: str, items: list[tuple[str, dict[str, Any]]]) -> str:
+    """One env and agent's configs, folded: the shared fields once, then each item's own."""
+    shared, own = shared_fields([config for _, config in items])
+    parts = [f"<details><summary>{html.escape(title)}</summary>"]
+    if len(items) > 1 and shared:
+        parts.append(f"<p>Shared by all {len(items)}:</p>{_config_table(shared)}")
+    for (label, _), extra in zip(items, own if len(items) > 1 else [shared]):
+        body = _config_table(extra) if extra else "<p>no other fields</p>"
+        parts.append(f"<details><summary>{html.escape(label)}</summary>{body}</details>")
+    return "".join(parts) + "</details>"
+
+
 def _configs(found: gr.Results) -> str:
-    parts = [f"<details><summary>{len(found.runs)} run(s) used</summary>"]
+    """The config of every run and measurement used, folded per env and agent."""
+    runs: dict[tuple[str, str], list[tuple[str, dict[str, Any]]]] = {}
     for r in found.runs:
         state = "finished" if r.finished else "unfinished"
         where = found.relative(r.path) if r.job_id is None else f"sweep dataset, job {r.job_id}"
-        parts.append(
-            f"<details><summary>{html.escape(f'{r.env} {r.agent} seed {r.seed}')} — "
-            f"{html.escape(where)} ({state})</summary>{_config_table(r.config)}"
-            "</details>"
-        )
-    parts.append("</details>")
-    parts.append(f"<details><summary>{len(found.measurements)} measurement(s) used</summary>")
+        label = f"{r.env} {r.agent} seed {r.seed} — {where} ({state})"
+        runs.setdefault((r.env, r.agent), []).append((label, r.config))
+    measured: dict[tuple[str, str], list[tuple[str, dict[str, Any]]]] = {}
     for m in found.measurements:
         config = {
             **m.config.get("measure", {}),
             "checkpoints": m.config.get("checkpoints"),
             "package_version": m.config.get("package_version"),
         }
-        parts.append(
-            f"<details><summary>{html.escape(f'{m.env} {m.agent} seed {m.seed}')} — "
-            f"{html.escape(found.relative(m.path))}</summary>{_config_table(config)}"
-            "</details>"
-        )
+        label = f"{m.env} {m.agent} seed {m.seed} — {found.relative(m.path)}"
+        measured.setdefault((m.env, m.agent), []).append((label, config))
+    parts = [f"<details><summary>{len(found.runs)} run(s) used</summary>"]
+    for (env, agent), items in runs.items():
+        parts.append(_config_group(f"{env} {agent}: {len(items)} run(s)", items))
+    parts.append("</details>")
+    parts.append(f"<details><summary>{len(found.measurements)} measurement(s) used</summary>")
+    for (env, agent), items in measured.items():
+        parts.append(_config_group(f"{env} {agent}: {len(items)} measurement(s)", items))
     parts.append("</details>")
     return "".join(parts)
 

@@ -55,6 +55,8 @@ def test_the_report_holds_everything_and_fetches_nothing(report, results_dir, ex
         for seed in (0, 1):
             assert f"heavenhell-3/{agent}/seed{seed}" in page
     assert page.count("<details>") >= 2 + 4 + 1
+    # each env and agent's shared fields once (two seeds of each agent), the seeds' own beneath
+    assert page.count("Shared by all 2:") == 2
     assert "open_study(" not in page and "plots.setup()" not in page  # code hidden
 
 
@@ -253,3 +255,13 @@ def test_compacted_figures_keep_their_pixels_within_the_palette_and_shrink(tmp_p
     path.write_text("<html><body>not a report</body></html>")
     with pytest.raises(ReportError, match="not a gradvar report"):
         refresh_file(path)
+
+
+def test_shared_fields_are_those_every_config_has_alike():
+    from gradvar.report.html import shared_fields
+
+    configs = [{"a": 1, "b": 2, "c": [1, 2], "d": 0}, {"a": 1, "b": 3, "c": [1, 2]}]
+    shared, own = shared_fields(configs)
+    assert shared == {"a": 1, "c": [1, 2]}  # "d" is missing from one: not shared
+    assert own == [{"b": 2, "d": 0}, {"b": 3}]
+    assert shared_fields([]) == ({}, [])
