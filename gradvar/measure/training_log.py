@@ -292,14 +292,14 @@ def binned(rows: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.DataFrame:
     update: up to hundreds of thousands).
 
     ``kind`` "train": one row per bin of ``bin_steps`` env steps (by the updates' env steps
-    before their batch; bins (k·bin_steps, (k+1)·bin_steps], the first also holding 0):
-    ``env_steps`` the bin's last update's, ``updates`` how many it holds, ``hopg_sq`` and
-    ``shpg_sq`` the mean over its updates of ||g_HOPG||² and ||g_SHPG||², ``cos_hopg_shpg``
-    the mean cosine. Mean squared norms, not mean norms: E||g||² = ||E g||² + tr Cov, so
-    their ratio is the variance ratio of the updates' estimates wherever the noise dominates
-    ||E g||² (a cosine to the reference well below 1 says it does). ``kind`` "ref": the rows
-    with a reference, whole (``update``, ``env_steps`` and :data:`REFERENCE_COLUMNS`). Every
-    row has ``agent_critic``.
+    before their batch; bin k is (k·bin_steps, (k+1)·bin_steps], bin 0 also holding 0):
+    ``bin`` its index k, ``env_steps`` the bin's last update's, ``updates`` how many it
+    holds, ``hopg_sq`` and ``shpg_sq`` the mean over its updates of ||g_HOPG||² and
+    ||g_SHPG||², ``cos_hopg_shpg`` the mean cosine. Mean squared norms, not mean norms:
+    E||g||² = ||E g||² + tr Cov, so their ratio is the variance ratio of the updates'
+    estimates wherever the noise dominates ||E g||² (a cosine to the reference well below 1
+    says it does). ``kind`` "ref": the rows with a reference, whole (``update``,
+    ``env_steps`` and :data:`REFERENCE_COLUMNS`). Every row has ``agent_critic``.
     """
     if bin_steps < 1:
         raise ValueError(f"bin_steps must be >= 1, got {bin_steps}")
@@ -323,7 +323,7 @@ def binned(rows: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.DataFrame:
         cos_hopg_shpg=("cos_hopg_shpg", "mean"),
         agent_critic=("agent_critic", "first"),
     )
-    train = train.reset_index(drop=True).assign(kind="train")
+    train = train.reset_index().assign(kind="train")
     refs = rows[rows["cos_hopg_ref"].notna()]
     refs = refs[["update", "env_steps", "agent_critic", *REFERENCE_COLUMNS]].assign(kind="ref")
     out = pd.concat([train, refs], ignore_index=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import Any
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -21,7 +22,6 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, LogFormatter, NullFormatter, ScalarFormatter
 
 from gradvar.choices import FORMS
-from gradvar.measure import training_log
 
 # seaborn's "colorblind" palette
 _BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _GREY = (
@@ -440,7 +440,8 @@ def training_gradients(gradients: pd.DataFrame, curves: pd.DataFrame | None = No
     - the cosine of each estimate to the Monte-Carlo reference (where it was taken);
     - the cosine between the two estimates;
 
-    mean ± 1 sd over seeds unless said.
+    mean ± 1 sd over seeds unless said. A bin sits at its updates' env steps before their
+    batch, the return at the steps after it: one batch apart.
     """
     groups = sorted(gradients.groupby(["env", "variant"]).groups)
     with_return = curves is not None and len(curves) > 0
@@ -473,10 +474,7 @@ def training_gradients(gradients: pd.DataFrame, curves: pd.DataFrame | None = No
             ax.set_title(f"{env} {variant}: return")
             row = row[1:]
         bins = g[g["kind"] == "train"]
-        bins = bins.assign(
-            bin=(bins["env_steps"] - 1).clip(lower=0) // training_log.BIN_STEPS,
-            log_ratio=np.log(bins["shpg_sq"] / bins["hopg_sq"]),
-        )
+        bins = bins.assign(log_ratio=np.log(bins["shpg_sq"] / bins["hopg_sq"]))
         _over_runs(row[0], bins, "log_ratio", _PURPLE, "E||g_SHPG||² / E||g_HOPG||²", log=True)
         row[0].axhline(1.0, color="black", linestyle="--", linewidth=1)
         _log(row[0])
@@ -504,7 +502,8 @@ def training_gradients(gradients: pd.DataFrame, curves: pd.DataFrame | None = No
 
 
 def _over_runs(ax, bins: pd.DataFrame, col: str, colour: str, label: str, log: bool = False):
-    """Mean ± sd over runs of ``col`` per bin (runs of one spec share the bins); ``log``: ``col``
+    """Mean ± sd over runs of ``col`` per ``bin`` (:func:`gradvar.measure.training_log.binned`'s
+    index: runs binned alike share it); ``log``: ``col``
     is a log, drawn as exp(mean) with the band exp(mean ± sd)."""
     if bins.empty:
         return
@@ -608,13 +607,15 @@ def critic_losses(curves: pd.DataFrame) -> Figure:
 
 # --- the measurements pooled: one figure for a whole grid -----------------------------------------
 
-#: the y range of the pooled ratio figures whose ratio should be near 0-1 (values beyond it
-#: are drawn at its edge, hollow): a noisy ratio of two small estimates can be anything
+#: the y range of the pooled decomposition figure, whose ratio should be near 1 (values
+#: beyond it are drawn at its edge, hollow): a noisy ratio of two small estimates can be anything
 RATIO_AXIS = (-1.0, 3.0)
-#: the same for a share that should lie in [0, 1]
+#: the y range of the pooled bias share, which should lie in [0, 1] (beyond: at the edge)
 SHARE_AXIS = (-0.5, 1.5)
 #: weight form -> colour of its lines in the pooled figures
 FORM_COLOURS = {"q": _PURPLE, "advantage": _GREEN}
+#: what tells two runs' measurements apart besides the seed: panels never mix them
+_RUN_KEYS = ["env", "agent", "training", "budget_steps", "critics"]
 
 
 def _stage_axis(ax, stages) -> None:
@@ -631,30 +632,64 @@ def _seed_points(ax, x, y, colour: str, marker: str, k: int, n: int) -> None:
     ax.scatter(np.asarray(x, float) + shift, y, s=12, color=colour, marker=marker, alpha=0.45)
 
 
+def _keyed(frame: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` with the run keys filled where missing ("" and -1), so that grouping and
+    matching on them never meets a NaN."""
+    fill = {"training": "", "budget_steps": -1, "critics": ""}
+    return frame.assign(**{k: frame[k].fillna(v) if k in frame else v for k, v in fill.items()})
+
+
+def _panel_title(key: dict[str, Any], unit: str) -> str:
+    title = f"{key['env']} {key['agent']}" + (f" ({key['training']})" if key["training"] else "")
+    return f"{title}\n{key['critics']} critics, unit: {unit}"
+
+
+def _staged(frame: pd.DataFrame, verdicts: pd.DataFrame) -> pd.DataFrame:
+    """Rows of a measurement's summary or decomposition with their checkpoint's stage and run
+    keys (:meth:`gradvar.report.results.Results.verdicts`, by measurement and checkpoint)."""
+    keys = ["measurement", "checkpoint_steps"]
+    staged = _keyed(verdicts)[[*keys, "stage", "training", "budget_steps"]].drop_duplicates(keys)
+    out = frame.drop(columns=["training", "budget_steps", "stage"], errors="ignore")
+    return _keyed(out.merge(staged, on=keys, how="inner"))
+
+
+def _one_form_each(frame: pd.DataFrame) -> pd.DataFrame:
+    """:func:`one_form` of each measurement and checkpoint (a grid can hold measurements of
+    different forms; a panel then shows each form apart)."""
+    if frame.empty:
+        return frame
+    parts = [one_form(g) for _, g in frame.groupby(["measurement", "checkpoint_steps"])]
+    return pd.concat(parts, ignore_index=True)
+
+
 def variance_ratios_pooled(verdicts: pd.DataFrame, pooled: pd.DataFrame) -> Figure:
     """Var[SHPG]/Var[HOPG] over training for every env and agent in one figure.
 
-    One panel per env, agent, critics and unit; per weight form a line through the geometric
-    mean over seeds with its 95% t-interval over seeds (``pooled``, from
-    :func:`gradvar.report.results.across_seeds`), learned critics solid and oracle critics
-    dashed, and each seed's own ratio as a small point beside it (``verdicts``). Below 1
-    favours SHPG; the log axis makes a halving and a doubling equally far from 1.
+    One panel per env, agent, training config, budget, critics and unit; per weight form a
+    line through the geometric mean over seeds with its 95% t-interval over seeds (``pooled``,
+    from :func:`gradvar.report.results.across_seeds`), learned critics solid and oracle
+    critics dashed, and each seed's own ratio as a small point beside it (``verdicts``). Below
+    1 favours SHPG; the log axis makes a halving and a doubling equally far from 1 (a ratio of
+    0 or below, possible for noise-corrected estimates, cannot be drawn on it).
     """
+    verdicts, pooled = _keyed(verdicts), _keyed(pooled)
     unit_of = dict(zip(verdicts["setting"], verdicts["unit"]))
     form_of = dict(zip(verdicts["setting"], verdicts["form"]))
     pooled = pooled.assign(unit=pooled["setting"].map(unit_of), form=pooled["setting"].map(form_of))
-    keys = ["env", "agent", "training", "critics", "unit"]
-    groups = sorted(pooled.groupby(keys, dropna=False).groups)
+    keys = [*_RUN_KEYS, "unit"]
+    groups = list(pooled.groupby(keys, sort=True))
     fig, axes = _grid(len(groups), 3)
-    for ax, key in zip(axes.flat, groups):
-        env, agent, training, critics, unit = key
-        p = pooled[(pooled[keys] == pd.Series(dict(zip(keys, key)))).all(axis=1)]
+    for ax, (key, p) in zip(axes.flat, groups):
+        key = dict(zip(keys, key))
         settings = sorted(
             p["setting"].unique(),
             key=lambda s: (FORMS.index(form_of[s]) if form_of[s] in FORMS else 9, s),
         )
         lines = [(which, s) for which in ("learned", "oracle") for s in settings]
         several = p.groupby("form")["setting"].nunique().max() > 1
+        mine = verdicts
+        for k in _RUN_KEYS:
+            mine = mine[mine[k] == key[k]]
         for k, (which, setting) in enumerate(lines):
             rows = p[p["setting"] == setting].sort_values("stage")
             colour = FORM_COLOURS.get(form_of[setting], _GREY)
@@ -675,16 +710,14 @@ def variance_ratios_pooled(verdicts: pd.DataFrame, pooled: pd.DataFrame) -> Figu
                 marker=marker,
                 markersize=5,
                 capsize=3,
-                label=f"{label} ({int(rows['seeds'].max())} seeds)",
+                label=f"{label} ({int(rows[f'{which}_seeds'].max())} seeds)",
             )
-            v = verdicts[verdicts["setting"] == setting]
-            v = v[(v["env"] == env) & (v["agent"] == agent) & (v["critics"] == critics)]
+            v = mine[mine["setting"] == setting]
             _seed_points(
                 ax, v["stage"], v[f"{which}_variance_ratio"], colour, marker, k, len(lines)
             )
         ax.axhline(1.0, color="black", linewidth=1)
-        title = f"{env} {agent}" + (f" ({training})" if training else "")
-        _panel(ax, "", "Var[SHPG] / Var[HOPG]", f"{title}\n{critics} critics, unit: {unit}")
+        _panel(ax, "", "Var[SHPG] / Var[HOPG]", _panel_title(key, key["unit"]))
         _stage_axis(ax, p["stage"])
         if (p[["learned_ratio", "oracle_ratio"]] > 0).any().any():
             _log(ax)
@@ -696,28 +729,25 @@ def variance_ratios_pooled(verdicts: pd.DataFrame, pooled: pd.DataFrame) -> Figu
     )
 
 
-def bias_share_pooled(summary: pd.DataFrame, stages: Mapping[str, float]) -> Figure:
+def bias_share_pooled(summary: pd.DataFrame, verdicts: pd.DataFrame) -> Figure:
     """How much of each learned-critic estimator's error is bias, over training.
 
-    At M = 1, one weight form (:func:`one_form`): ||bias||² / MSE of HOPG and SHPG against the
-    exact-critic estimator of their own form, one point per seed and the median over seeds as
-    a line; one panel per env, agent, critics and unit. ``stages`` maps each measurement to
-    its checkpoint's stage. Both numerator and denominator are unbiased estimates, so a ratio
-    can fall outside [0, 1] by noise; 0 is pure variance, 1 pure bias. Points beyond
-    :data:`SHARE_AXIS` are drawn at its edge.
+    At M = 1, one weight form per measurement (:func:`one_form`): ||bias||² / MSE of HOPG and
+    SHPG against the exact-critic estimator of their own form, one point per seed and the
+    median over seeds as a line; one panel per env, agent, training config, budget, critics,
+    unit and form. Each checkpoint's stage is its row of ``verdicts``. Both numerator and
+    denominator are unbiased estimates, so a ratio can fall outside [0, 1] by noise; 0 is pure
+    variance, 1 pure bias. Points beyond :data:`SHARE_AXIS` are drawn at its edge.
     """
-    rows = one_form(summary)
-    rows = rows[rows["estimator"].isin(("hopg", "shpg")) & rows["bias_sq"].notna()]
-    rows = rows[rows["batch_size"] == rows.groupby("measurement")["batch_size"].transform("min")]
-    rows = rows.assign(
-        stage=rows["measurement"].map(stages),
-        share=rows["bias_sq"] / rows["mse"].where(rows["mse"] > 0),
-    )
-    keys = ["env", "agent", "critics", "unit"]
-    groups = sorted(rows.groupby(keys).groups)
+    rows = summary[summary["estimator"].isin(("hopg", "shpg")) & (summary["batch_size"] == 1)]
+    rows = _one_form_each(rows[rows["bias_sq"].notna()])
+    rows = _staged(rows, verdicts) if len(rows) else rows
+    rows = rows.assign(share=rows["bias_sq"] / rows["mse"].where(rows["mse"] > 0))
+    keys = [*_RUN_KEYS, "unit", "form"]
+    groups = list(rows.groupby(keys, sort=True)) if len(rows) else []
     fig, axes = _grid(len(groups), 3)
-    for ax, key in zip(axes.flat, groups):
-        g = rows[(rows[keys] == pd.Series(dict(zip(keys, key)))).all(axis=1)]
+    for ax, (key, g) in zip(axes.flat, groups):
+        key = dict(zip(keys, key))
         for k, est in enumerate(("hopg", "shpg")):
             e = g[g["estimator"] == est]
             if e.empty:
@@ -737,55 +767,61 @@ def bias_share_pooled(summary: pd.DataFrame, stages: Mapping[str, float]) -> Fig
         ax.axhline(0.0, color="black", linewidth=0.8)
         ax.axhline(1.0, color="black", linewidth=0.8, linestyle=":")
         ax.set_ylim(SHARE_AXIS[0] - 0.1, SHARE_AXIS[1] + 0.1)
-        env, agent, critics, unit = key
-        _panel(ax, "", "||bias||² / MSE", f"{env} {agent}\n{critics} critics, unit: {unit}")
+        title = _panel_title(key, key["unit"]) + f", form {key['form']}"
+        _panel(ax, "", "||bias||² / MSE", title)
         _stage_axis(ax, g["stage"])
-    form = str(rows["form"].iloc[0]) if "form" in rows and len(rows) else "q"
     return _finish(
-        fig,
-        f"Share of the learned critics' gradient error that is bias (M = 1, form {form})",
-        legend_rows=0,
+        fig, "Share of the learned critics' gradient error that is bias (M = 1)", legend_rows=0
     )
 
 
-def decomposition_pooled(decomp: pd.DataFrame, stages: Mapping[str, float]) -> Figure:
-    """The oracle variance gap over the state-sampling term, every measurement one point.
+def decomposition_pooled(decomp: pd.DataFrame, verdicts: pd.DataFrame) -> Figure:
+    """Per transition, the oracle variance gap over the state-sampling term, every measured
+    checkpoint one point.
 
-    Theory says Var[shpg-oracle] − Var[hopg-oracle] equals E[‖γᵗ ∇log π‖² Var_{s|h} Q̃] (the
-    state-sampling term), so the ratio is 1 up to noise. One panel per env, agent and unit, one
-    weight form (:func:`one_form`); x is the training stage (``stages`` maps each measurement
-    to its checkpoint's stage), the bar the gap's 95% interval over the term's estimate (the
-    term's own noise is not in it). Ratios outside the axis are drawn hollow at its edge.
+    Theory says that per transition Var[shpg-oracle] − Var[hopg-oracle] equals
+    E[‖γᵗ ∇log π‖² Var_{s|h} Q̃] (the state-sampling term), so the ratio is 1 up to noise.
+    Per episode no value is predicted (the cross term 2 Cov(g_H, g_S − g_H) is not 0 there),
+    so measurements in episode units are not drawn. One panel per env, agent, training
+    config, budget and critics, one weight form per measurement (:func:`one_form`); x is the
+    training stage (each checkpoint's row of ``verdicts``), the bar the gap's 95% interval
+    over the term's estimate (the term's own noise is not in it). Ratios outside
+    :data:`RATIO_AXIS` are drawn hollow at its edge.
     """
-    d = one_form(decomp)
-    wide = d[d["term"].isin(("oracle_variance_gap", "state_sampling_term"))].pivot_table(
-        index=["env", "agent", "seed", "measurement", "unit"],
-        columns="term",
-        values=["value", "lo", "hi"],
-    )
-    wide.columns = [f"{term}_{what}" for what, term in wide.columns]
-    wide = wide.dropna().reset_index()
-    term = wide["state_sampling_term_value"].where(wide["state_sampling_term_value"] > 0)
-    no_term = int(term.isna().sum())
-    wide = wide.assign(
-        stage=wide["measurement"].map(stages),
-        ratio=wide["oracle_variance_gap_value"] / term,
-        lo=wide["oracle_variance_gap_lo"] / term,
-        hi=wide["oracle_variance_gap_hi"] / term,
-    ).dropna(subset=["ratio"])
-    keys = ["env", "agent", "unit"]
-    groups = sorted(wide.groupby(keys).groups)
-    fig, axes = _grid(len(groups), 3)
+    d = decomp[decomp["unit"] == "transitions"] if "unit" in decomp else decomp.iloc[:0]
+    d = _one_form_each(d[d["term"].isin(("oracle_variance_gap", "state_sampling_term"))])
+    index = ["env", "agent", "critics", "seed", "measurement", "checkpoint_steps", "form"]
+    if len(d):
+        # set_index + unstack refuses duplicates: one value per checkpoint, form and term
+        wide = d.set_index([*index, "term"])[["value", "lo", "hi"]].unstack("term")
+        wide.columns = [f"{term}_{what}" for what, term in wide.columns]
+        wide = _staged(wide.dropna().reset_index(), verdicts)
+    else:
+        wide = pd.DataFrame(columns=[*index, *_RUN_KEYS, "stage"])
+    if len(wide):
+        term = wide["state_sampling_term_value"].where(wide["state_sampling_term_value"] > 0)
+        no_term = int(term.isna().sum())
+        wide = wide.assign(
+            ratio=wide["oracle_variance_gap_value"] / term,
+            lo=wide["oracle_variance_gap_lo"] / term,
+            hi=wide["oracle_variance_gap_hi"] / term,
+        ).dropna(subset=["ratio"])
+    else:
+        no_term = 0
+    groups = list(wide.groupby(_RUN_KEYS, sort=True)) if len(wide) else []
+    fig, axes = _grid(max(len(groups), 1), 3)
     bottom, top = RATIO_AXIS
-    for ax, key in zip(axes.flat, groups):
-        w = wide[(wide[keys] == pd.Series(dict(zip(keys, key)))).all(axis=1)]
+    for ax, (key, w) in zip(axes.flat, groups):
+        key = dict(zip(_RUN_KEYS, key))
         inside = w["ratio"].between(bottom, top)
-        x = w["stage"] + np.linspace(-0.02, 0.02, len(w)) if len(w) > 1 else w["stage"]
+        # the checkpoints of one stage side by side, 0.02 apart
+        rank, n = w.groupby("stage").cumcount(), w.groupby("stage")["stage"].transform("size")
+        x = w["stage"] + (rank - (n - 1) / 2) * 0.02
         lo, hi = w["lo"].clip(bottom, top), w["hi"].clip(bottom, top)
         shown = w["ratio"].clip(bottom, top)
         err = np.vstack([(shown - lo).clip(lower=0), (hi - shown).clip(lower=0)])
         ax.errorbar(x, shown, yerr=err, fmt="none", ecolor=_GREEN, elinewidth=0.9, alpha=0.7)
-        ax.scatter(x[inside], shown[inside], s=20, color=_GREEN, zorder=3, label="a measurement")
+        ax.scatter(x[inside], shown[inside], s=20, color=_GREEN, zorder=3, label="a checkpoint")
         if (~inside).any():
             ax.scatter(
                 x[~inside],
@@ -799,19 +835,27 @@ def decomposition_pooled(decomp: pd.DataFrame, stages: Mapping[str, float]) -> F
         ax.axhline(1.0, color="black", linestyle="--", linewidth=1, label="theory: 1")
         ax.axhline(0.0, color="black", linewidth=0.6)
         ax.set_ylim(bottom - 0.1, top + 0.1)
-        env, agent, unit = key
-        _panel(ax, "", "gap / state-sampling term", f"{env} {agent}\nunit: {unit}")
+        _panel(ax, "", "gap / state-sampling term", _panel_title(key, "transitions"))
         _stage_axis(ax, w["stage"])
+    if not groups:
+        axes.flat[0].text(
+            0.5,
+            0.5,
+            "no measurement per transition with an oracle",
+            ha="center",
+            transform=axes.flat[0].transAxes,
+        )
     if no_term:  # the state is a function of the history there: no gap to explain
         fig.text(
             0.01,
             0.005,
-            f"{no_term} measurement(s) with a state-sampling term of 0 left out "
+            f"{no_term} checkpoint(s) with a state-sampling term of 0 left out "
             "(no state uncertainty given the history, so no gap to explain)",
             fontsize=8,
         )
     return _finish(
         fig,
-        "Oracle variance gap Var[shpg-oracle] − Var[hopg-oracle] over the state-sampling term",
+        "Per transition: oracle variance gap Var[shpg-oracle] − Var[hopg-oracle] over the "
+        "state-sampling term",
         legend_rows=0.4 if no_term else 0,
     )

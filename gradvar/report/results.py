@@ -291,6 +291,7 @@ class Results:
             table = pd.read_parquet(folder / EXPORT_GRADIENTS)
             keys = zip(table["env"], table["agent"], table["seed"])
             table = table[[k in wanted and k not in covered for k in keys]]
+            covered |= set(zip(table["env"], table["agent"], table["seed"]))  # once each
             frames.append(
                 table.assign(variant=table["agent"], run="dataset:" + table["job_id"].astype(str))
             )

@@ -384,7 +384,7 @@ def statements(verdicts: pd.DataFrame, fold: bool = False):
     items = "".join(
         f"<li><b>{html.escape(f'{r.env} {r.agent} seed {r.seed} @ {r.checkpoint_steps:,} steps')}"
         f"{html.escape(', form ' + str(r.form)) if 'form' in verdicts else ''}</b> "
-        f"({html.escape(r.measurement)}): {html.escape(r.statement)}</li>"
+        f"({html.escape(str(r.measurement))}): {html.escape(str(r.statement))}</li>"
         for r in verdicts.itertuples()
     )
     listed = f"<ul>{items}</ul>"

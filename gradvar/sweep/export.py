@@ -184,7 +184,8 @@ def _merge(path: Path, new: pd.DataFrame, new_ids: set[str]) -> int:
         old = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
         old = old[~old["job_id"].isin(new_ids)]
     frame = pd.concat([old, new], ignore_index=True) if old is not None else new
-    if frame.empty:
+    if frame.empty:  # nothing left to keep: no stale file either
+        path.unlink(missing_ok=True)
         return 0
     order = [c for c in ("env", "agent", "seed_index", "kind", "env_steps") if c in frame]
     frame = frame.sort_values(order, kind="stable").reset_index(drop=True)

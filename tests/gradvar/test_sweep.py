@@ -624,6 +624,10 @@ def test_export_keeps_the_gradient_log_binned(reference, tmp_path):
         return frame[columns].sort_values(["kind", "env_steps"]).reset_index(drop=True)
 
     pd.testing.assert_frame_equal(ordered(alone), ordered(together), check_dtype=False)
+    # the run exported again without its log: no stale rows are kept for it
+    (job_dir(sweep, job.id) / "run" / "gradients.parquet").unlink()
+    assert main(["sweep", "export", str(sweep), "--to", str(dest)]) == 0
+    assert not (dest / "gradients.parquet").exists()
 
 
 def test_the_device_is_where_jobs_run_not_what_they_are(tmp_path, monkeypatch, capsys):

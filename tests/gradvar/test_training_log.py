@@ -327,6 +327,7 @@ def test_binned_log_is_the_mean_square_norms_per_bin_and_keeps_the_references():
     out = binned(rows, bin_steps=100)
     train = out[out["kind"] == "train"]
     assert train["env_steps"].tolist() == [100, 150] and train["updates"].tolist() == [3, 1]
+    assert train["bin"].tolist() == [0, 1]
     # mean squares, not squared means: (1 + 9 + 4) / 3, against ((1 + 3 + 2) / 3)^2 = 4
     assert train["hopg_sq"].tolist() == pytest.approx([14 / 3, 4.0])
     assert train["shpg_sq"].tolist() == pytest.approx([3.0, 9.0])

@@ -110,75 +110,104 @@ def test_pooled_variance_ratios_draw_the_geometric_mean_over_seeds_and_each_seed
     assert ax.get_yscale() == "log"
 
 
-def measured_summary() -> tuple[pd.DataFrame, dict[str, float]]:
+def staged_verdicts(checkpoints: dict[str, list[tuple[int, float]]]) -> pd.DataFrame:
+    """Verdict rows giving each measurement's checkpoints their stages."""
+    return pd.DataFrame(
+        [
+            {
+                "measurement": m,
+                "checkpoint_steps": c,
+                "stage": stage,
+                "training": "",
+                "budget_steps": 1000,
+            }
+            for m, stages in checkpoints.items()
+            for c, stage in stages
+        ]
+    )
+
+
+def measured_summary() -> pd.DataFrame:
     rows = []
     for seed, (bias_sq, mse) in enumerate(((1.0, 4.0), (3.0, 4.0), (40.0, 4.0))):
         for est in ("hopg", "shpg", "mc"):
-            rows.append(
-                {
-                    "env": "e",
-                    "agent": "asym-ac",
-                    "seed": seed,
-                    "measurement": f"m{seed}",
-                    "critics": "fitted",
-                    "unit": "episodes",
-                    "form": "q",
-                    "estimator": est,
-                    "batch_size": 1,
-                    "bias_sq": bias_sq if est != "mc" else np.nan,
-                    "mse": mse,
-                }
-            )
-    return pd.DataFrame(rows), {f"m{s}": 0.5 for s in range(3)}
+            for m in (1, 2):  # only M = 1 is drawn
+                rows.append(
+                    {
+                        "env": "e",
+                        "agent": "asym-ac",
+                        "seed": seed,
+                        "measurement": f"m{seed}",
+                        "checkpoint_steps": 500,
+                        "critics": "fitted",
+                        "unit": "episodes",
+                        "form": "q",
+                        "estimator": est,
+                        "batch_size": m,
+                        "bias_sq": (bias_sq if m == 1 else 0.0) if est != "mc" else np.nan,
+                        "mse": mse,
+                    }
+                )
+    return pd.DataFrame(rows)
 
 
 def test_pooled_bias_share_is_the_median_of_bias_over_mse_and_clips_outliers_to_the_axis():
     from gradvar.report.plots import SHARE_AXIS, bias_share_pooled
 
-    summary, stages = measured_summary()
-    fig = bias_share_pooled(summary, stages)
+    summary = measured_summary()
+    verdicts = staged_verdicts({f"m{s}": [(500, 0.5)] for s in range(3)})
+    fig = bias_share_pooled(summary, verdicts)
     ax = fig.axes[0]
     hopg = next(line for line in ax.get_lines() if line.get_label().startswith("hopg"))
     # shares 0.25, 0.75 and 10: the median 0.75; the outlier drawn at the axis' edge
-    assert list(hopg.get_ydata()) == pytest.approx([0.75])
+    assert list(hopg.get_xdata()) == [0.5] and list(hopg.get_ydata()) == pytest.approx([0.75])
     points = np.concatenate([c.get_offsets() for c in ax.collections if isinstance(c, Scatter)])
     assert sorted(points[:, 1]) == pytest.approx([0.25, 0.25, 0.75, 0.75] + [SHARE_AXIS[1]] * 2)
 
 
-def test_pooled_decomposition_is_the_gap_over_the_term_and_leaves_out_a_zero_term():
-    from gradvar.report.plots import RATIO_AXIS, decomposition_pooled
-
+def decomposition_rows(unit: str = "transitions") -> pd.DataFrame:
     rows = []
-    # gap 2 over term 4: 0.5; gap 100 over term 1: outside the axis; term 0: left out
-    for m, gap, term in (("a", 2.0, 4.0), ("b", 100.0, 1.0), ("c", 0.0, 0.0)):
+    # one measurement, two checkpoints: gap 2 over term 4 at the first (0.5), gap 100 over
+    # term 1 at the second (outside the axis); another with a term of 0: left out
+    for m, step, gap, term in (("a", 100, 2.0, 4.0), ("a", 1000, 100.0, 1.0), ("c", 100, 0, 0)):
         for name, value in (("oracle_variance_gap", gap), ("state_sampling_term", term)):
             rows.append(
                 {
                     "env": "e",
                     "agent": "asym-ac",
+                    "critics": "fitted",
                     "seed": 0,
                     "measurement": m,
-                    "unit": "episodes",
+                    "unit": unit,
                     "form": "q",
-                    "checkpoint_steps": 10,
+                    "checkpoint_steps": step,
                     "term": name,
                     "value": value,
                     "lo": value - 1.0,
                     "hi": value + 1.0,
                 }
             )
-    fig = decomposition_pooled(pd.DataFrame(rows), {"a": 0.1, "b": 0.1, "c": 0.1})
+    return pd.DataFrame(rows)
+
+
+def test_pooled_decomposition_is_the_gap_over_the_term_per_checkpoint_and_transition():
+    from gradvar.report.plots import RATIO_AXIS, decomposition_pooled
+
+    verdicts = staged_verdicts({"a": [(100, 0.1), (1000, 1.0)], "c": [(100, 0.1)]})
+    fig = decomposition_pooled(decomposition_rows(), verdicts)
     ax = fig.axes[0]
     drawn = {
-        c.get_label(): c.get_offsets()[:, 1].tolist()
+        c.get_label(): c.get_offsets().ravel().tolist()
         for c in ax.collections
         if isinstance(c, Scatter)
     }
-    assert drawn["a measurement"] == pytest.approx([0.5])
-    assert drawn["outside the axis"] == pytest.approx([RATIO_AXIS[1]])
-    assert any(
-        "1 measurement(s) with a state-sampling term of 0" in t.get_text() for t in fig.texts
-    )
+    # each checkpoint at its own stage, never averaged with the other
+    assert drawn["a checkpoint"] == pytest.approx([0.1, 0.5])  # (stage, ratio)
+    assert drawn["outside the axis"] == pytest.approx([1.0, RATIO_AXIS[1]])
+    assert any("1 checkpoint(s) with a state-sampling term of 0" in t.get_text() for t in fig.texts)
+    # per episode theory predicts no value: nothing drawn
+    fig = decomposition_pooled(decomposition_rows("episodes"), verdicts)
+    assert not [c for c in fig.axes[0].collections if isinstance(c, Scatter)]
 
 
 def test_training_gradients_draw_the_mean_square_ratio_beside_the_return():
@@ -193,6 +222,7 @@ def test_training_gradients_draw_the_mean_square_ratio_beside_the_return():
                     "variant": "asym-ac",
                     "run": f"r{seed}",
                     "kind": "train",
+                    "bin": k,
                     "env_steps": (k + 1) * 10_000,
                     "hopg_sq": 1.0,
                     "shpg_sq": shpg_sq,
@@ -208,3 +238,18 @@ def test_training_gradients_draw_the_mean_square_ratio_beside_the_return():
     (line,) = [li for li in ratio.get_lines() if li.get_label().startswith("E||g_SHPG||")]
     assert list(line.get_ydata()) == pytest.approx([4.0, 4.0, 4.0])
     assert ratio.get_yscale() == "log"
+
+
+def test_pooled_variance_ratios_never_mix_training_configs():
+    from gradvar.report import results as gr
+    from gradvar.report.plots import variance_ratios_pooled
+
+    one = verdicts_two_seeds()
+    other = one.assign(training="actor_lr=0.1", measurement=one["measurement"] + "-b")
+    verdicts = pd.concat([one, other], ignore_index=True)
+    fig = variance_ratios_pooled(verdicts, gr.across_seeds(verdicts))
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(panels) == 2
+    for ax in panels:  # 2 seeds x 2 stages, learned and oracle: its own 8 points, no more
+        scattered = [c for c in ax.collections if isinstance(c, Scatter)]
+        assert sum(len(c.get_offsets()) for c in scattered) == 8
