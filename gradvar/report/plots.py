@@ -186,6 +186,8 @@ def learning_curves(
                 c["env_steps"],
                 c["mean"],
                 color=colours[variant],
+                # AIS agents dash-dotted: asym-ac-ais apart from asym-ac also in greyscale
+                linestyle="-." if _agent_of(variant).endswith("-ais") else "-",
                 label=f"{variant} ({n} seed{'s' if n != 1 else ''})",
             )
             if n > 1:

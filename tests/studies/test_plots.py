@@ -253,3 +253,26 @@ def test_pooled_variance_ratios_never_mix_training_configs():
     for ax in panels:  # 2 seeds x 2 stages, learned and oracle: its own 8 points, no more
         scattered = [c for c in ax.collections if isinstance(c, Scatter)]
         assert sum(len(c.get_offsets()) for c in scattered) == 8
+
+
+def test_learning_curves_tell_the_ais_agent_apart_by_its_line_style():
+    from gradvar.report.plots import learning_curves
+
+    curves = pd.concat(
+        pd.DataFrame(
+            {
+                "env": "e",
+                "variant": v,
+                "env_steps": [0, 1],
+                "mean": 0.0,
+                "sd": 0.0,
+                "n": 2,
+                "ci_lo": 0.0,
+                "ci_hi": 0.0,
+            }
+        )
+        for v in ("asym-ac", "asym-ac-ais")
+    )
+    ax = learning_curves(curves).axes[0]
+    styles = {line.get_label().split(" (")[0]: line.get_linestyle() for line in ax.get_lines()}
+    assert styles["asym-ac"] == "-" and styles["asym-ac-ais"] == "-."
