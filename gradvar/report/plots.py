@@ -477,7 +477,9 @@ def training_gradients(gradients: pd.DataFrame, curves: pd.DataFrame | None = No
             row = row[1:]
         bins = g[g["kind"] == "train"]
         bins = bins.assign(log_ratio=np.log(bins["shpg_sq"] / bins["hopg_sq"]))
-        _over_runs(row[0], bins, "log_ratio", _PURPLE, "E||g_SHPG||² / E||g_HOPG||²", log=True)
+        _mean_sd(
+            row[0], bins, "log_ratio", _PURPLE, "E||g_SHPG||² / E||g_HOPG||²", by="bin", log=True
+        )
         row[0].axhline(1.0, color="black", linestyle="--", linewidth=1)
         _log(row[0])
         row[0].set_ylabel("mean-square ratio")
@@ -490,7 +492,7 @@ def training_gradients(gradients: pd.DataFrame, curves: pd.DataFrame | None = No
             _mean_sd(row[1], ref, col, colour, label)
         row[1].set_ylabel("cos(g, g_ref)")
         row[1].set_title("cosine to the MC reference")
-        _over_runs(row[2], bins, "cos_hopg_shpg", _GREEN, "cos(g_HOPG, g_SHPG)")
+        _mean_sd(row[2], bins, "cos_hopg_shpg", _GREEN, "cos(g_HOPG, g_SHPG)", by="bin")
         row[2].set_ylabel("cosine")
         row[2].set_title("HOPG vs SHPG direction")
         for ax in axes_row:
@@ -503,44 +505,32 @@ def training_gradients(gradients: pd.DataFrame, curves: pd.DataFrame | None = No
     )
 
 
-def _over_runs(ax, bins: pd.DataFrame, col: str, colour: str, label: str, log: bool = False):
-    """Mean ± sd over runs of ``col`` per ``bin`` (:func:`gradvar.measure.training_log.binned`'s
-    index: runs binned alike share it); ``log``: ``col``
-    is a log, drawn as exp(mean) with the band exp(mean ± sd)."""
-    if bins.empty:
-        return
-    stats = (
-        bins.groupby("bin")
-        .agg(x=("env_steps", "mean"), m=(col, "mean"), s=(col, "std"))
-        .sort_values("x")
-    )
-    lo, hi = stats["m"] - stats["s"].fillna(0), stats["m"] + stats["s"].fillna(0)
-    m = stats["m"]
-    if log:
-        m, lo, hi = np.exp(m), np.exp(lo), np.exp(hi)
-    ax.plot(stats["x"], m, color=colour, label=label)
-    ax.fill_between(stats["x"], lo, hi, color=colour, alpha=0.2, linewidth=0)
-
-
-def _mean_sd(ax, frame: pd.DataFrame, col: str, colour: str, label: str) -> None:
-    """Mean ± sd over runs at each logged update (runs log the same update indices)."""
+def _mean_sd(
+    ax,
+    frame: pd.DataFrame,
+    col: str,
+    colour: str,
+    label: str,
+    by: str = "update",
+    log: bool = False,
+) -> None:
+    """Mean ± sd over runs of ``col`` at each value of ``by``: the logged ``update`` (runs log
+    the same update indices) or the ``bin`` of :func:`gradvar.measure.training_log.binned`
+    (runs binned alike share it); ``log``: ``col`` is a log, drawn as exp(mean) with the band
+    exp(mean ± sd)."""
     if frame.empty:
         return
     stats = (
-        frame.groupby("update")
+        frame.groupby(by)
         .agg(x=("env_steps", "mean"), m=(col, "mean"), s=(col, "std"))
         .sort_values("x")
     )
-    ax.plot(stats["x"], stats["m"], color=colour, label=label)
+    m, lo, hi = stats["m"], stats["m"] - stats["s"].fillna(0), stats["m"] + stats["s"].fillna(0)
+    if log:
+        m, lo, hi = np.exp(m), np.exp(lo), np.exp(hi)
+    ax.plot(stats["x"], m, color=colour, label=label)
     if stats["s"].notna().any():
-        ax.fill_between(
-            stats["x"],
-            stats["m"] - stats["s"].fillna(0),
-            stats["m"] + stats["s"].fillna(0),
-            color=colour,
-            alpha=0.2,
-            linewidth=0,
-        )
+        ax.fill_between(stats["x"], lo, hi, color=colour, alpha=0.2, linewidth=0)
 
 
 def critic_errors(errors: pd.DataFrame) -> Figure:

@@ -255,15 +255,7 @@ class Results:
                 }
             )
             covered.add(run.key)
-        frames = [pd.DataFrame(rows)] if rows else []
-        # an export's runs are among self.runs (as dataset runs) unless select() left them out
-        wanted = {r.key for r in self.runs if r.job_id is not None}
-        for folder in self.exports:
-            if not (folder / EXPORT_SOLVES).exists():
-                continue
-            table = pd.read_csv(folder / EXPORT_SOLVES)
-            keys = zip(table["env"], table["agent"], table["seed"])
-            frames.append(table[[k in wanted and k not in covered for k in keys]])
+        frames = ([pd.DataFrame(rows)] if rows else []) + self._export_rows(EXPORT_SOLVES, covered)
         if not frames:
             return pd.DataFrame()
         frame = pd.concat(frames, ignore_index=True)
@@ -283,20 +275,29 @@ class Results:
                 logged = binned_gradients(pd.read_parquet(r.path / GRADIENTS_FILE))
                 frames.append(logged.assign(**self._run_columns(r, variants)))
                 covered.add(r.key)
-        # an export's runs are among self.runs (as dataset runs) unless select() left them out
-        wanted = {r.key for r in self.runs if r.job_id is not None}
-        for folder in self.exports:
-            if not (folder / EXPORT_GRADIENTS).exists():
-                continue
-            table = pd.read_parquet(folder / EXPORT_GRADIENTS)
-            keys = zip(table["env"], table["agent"], table["seed"])
-            table = table[[k in wanted and k not in covered for k in keys]]
-            covered |= set(zip(table["env"], table["agent"], table["seed"]))  # once each
+        for table in self._export_rows(EXPORT_GRADIENTS, covered):
             frames.append(
                 table.assign(variant=table["agent"], run="dataset:" + table["job_id"].astype(str))
             )
         frames = [f for f in frames if len(f)]
         return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+    def _export_rows(self, name: str, covered: set[tuple[str, str, int]]) -> list[pd.DataFrame]:
+        """Each export's file ``name`` (parquet or CSV), the rows of the runs that only an
+        export holds (they are among self.runs as dataset runs unless select() left them out)
+        and that ``covered`` lacks; a run in several exports is read from the first."""
+        wanted = {r.key for r in self.runs if r.job_id is not None}
+        seen, frames = set(covered), []
+        for folder in self.exports:
+            path = folder / name
+            if not path.exists():
+                continue
+            table = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+            keys = list(zip(table["env"], table["agent"], table["seed"]))
+            table = table[[k in wanted and k not in seen for k in keys]]
+            seen |= set(zip(table["env"], table["agent"], table["seed"]))
+            frames.append(table)
+        return frames
 
     def logs_gradients(self) -> bool:
         """Whether any run here was trained with ``log_gradients`` (a run dir's log or an
