@@ -1,16 +1,17 @@
 """The reference implementation's own training throughput, installed from its public repository.
 
-Run: python benchmarks/reference_code.py --env heavenhell-3 [--workdir runs/reference-code]
-         [--sources DIR] [--warmup 10] [--window 60]
+Run: python benchmarks/reference_code.py --env heavenhell-3 [--agent asym-ac|asym-ac-ais]
+         [--workdir runs/reference-code] [--sources DIR] [--warmup 10] [--window 60]
 
 The reference code (Baisero & Amato's asym-rlpo, the actor-critic code behind Sinha & Mahajan
-(2023), "Asymmetric actor-critic with approximate information state") is not on PyPI and is
-never copied into this repository. This script clones it and the three repositories it imports
-at the commits in :data:`REPOS` into ``WORKDIR/src`` (or copies them from ``--sources DIR``,
-one folder per repository name, for machines without GitHub access), builds a virtual
-environment for them in ``WORKDIR/venv`` (gym 0.21 needs old build tooling), and runs its
-``main_a2c.py`` unchanged for ``asym-a2c`` on the env's reference id, with ``--seed 0`` and the
-episode cap of ``gradvar train --reference``. Throughput is read from outside: a driver wraps
+(2023), "Asymmetric actor-critic with approximate information state", and the fork of it with
+the approximate information state, ``main_a2c_ais.py``) is not on PyPI and is never copied into
+this repository. This script clones both and the three repositories they import at the commits
+in :data:`REPOS` into ``WORKDIR/src`` (or copies them from ``--sources DIR``, one folder per
+name of :data:`REPOS`, for machines without GitHub access), builds a virtual environment for
+them in ``WORKDIR/venv`` (gym 0.21 needs old build tooling), and runs the agent's script
+(:data:`SCRIPTS`) unchanged for ``asym-a2c`` on the env's reference id, with ``--seed 0`` and
+the episode cap of ``gradvar train --reference``. Throughput is read from outside: a driver wraps
 the sampling function before the script imports it and records the env steps and the time of
 every batch; the rate is the env steps per second over ``--window`` seconds after
 ``--warmup`` seconds, at 1 thread. Where cloning or installing fails, the script says why in
@@ -29,12 +30,19 @@ from pathlib import Path
 
 from agents.config import resolve
 
-#: name -> (public repository, commit); asym-rlpo imports the other three.
+#: name -> (public repository, commit); both asym-rlpo versions import the other three.
 REPOS = {
     "asym-rlpo": ("https://github.com/abaisero/asym-rlpo", "5b6ded2"),
+    "asym-rlpo-ais": ("https://github.com/amitfishy/asym-rlpo", "586f100"),
     "gym-pomdps": ("https://github.com/abaisero/gym-pomdps", "81ffa37"),
     "rl-parsers": ("https://github.com/abaisero/rl-parsers", "da1b488"),
     "gym-gridverse": ("https://github.com/abaisero/gym-gridverse", "07909d9"),
+}
+#: gradvar agent -> (the repository of :data:`REPOS`, its script, the module of the sampling
+#: function that the script imports and the driver times).
+SCRIPTS = {
+    "asym-ac": ("asym-rlpo", "main_a2c.py", "asym_rlpo.sampling"),
+    "asym-ac-ais": ("asym-rlpo-ais", "main_a2c_ais.py", "asym_rlpo.sampling_ais"),
 }
 #: gradvar env -> the reference's gym id.
 REFERENCE_IDS = {
@@ -57,15 +65,17 @@ INSTALL_STEPS = (
 #: Imported by asym-rlpo, made importable by a .pth file rather than installed.
 HELPERS = ("rl-parsers", "gym-pomdps", "gym-gridverse")
 
-#: Runs in the reference's environment: wraps its sampling function, runs main_a2c.py as its
-#: own __main__, prints {"steps_per_second": ...} once the window is over and exits.
+#: Runs in the reference's environment: wraps its sampling function (before the script imports
+#: it by name), runs the script as its own __main__, prints {"steps_per_second": ...} once the
+#: window is over and exits.
 DRIVER = """\
-import json, os, runpy, sys, time
-repo, warmup, window = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+import importlib, json, os, runpy, sys, time
+repo, script, module = sys.argv[1], sys.argv[2], sys.argv[3]
+warmup, window = float(sys.argv[4]), float(sys.argv[5])
 sys.path.insert(0, repo)
 os.chdir(repo)
-import asym_rlpo.algorithms  # first, as main_a2c.py does: the package's imports are circular
-import asym_rlpo.sampling as sampling
+import asym_rlpo.algorithms  # first, as the scripts do: the package's imports are circular
+sampling = importlib.import_module(module)
 original = sampling.sample_episodes
 marks = []
 def timed(*args, **kwargs):
@@ -79,8 +89,8 @@ def timed(*args, **kwargs):
         os._exit(0)
     return episodes
 sampling.sample_episodes = timed
-sys.argv = ["main_a2c.py", *sys.argv[4:]]
-runpy.run_path("main_a2c.py", run_name="__main__")
+sys.argv = [script, *sys.argv[6:]]
+runpy.run_path(script, run_name="__main__")
 """
 
 
@@ -139,12 +149,18 @@ def reference_rate(
     sources: Path | None = None,
     warmup: float = 10.0,
     window: float = 60.0,
+    agent: str = "asym-ac",
 ) -> float | None:
-    """Env steps/s of the reference's asym-a2c on ``env`` (None, with a message, where the
-    code cannot be installed or run here)."""
+    """Env steps/s of the reference's asym-a2c (the script of ``agent``, :data:`SCRIPTS`) on
+    ``env``, at 1 thread (None, with a message, where the code cannot be installed or run
+    here)."""
     if env not in REFERENCE_IDS:
         print(f"reference code: no reference id for {env}; known: {', '.join(REFERENCE_IDS)}")
         return None
+    if agent not in SCRIPTS:
+        print(f"reference code: no reference script for {agent}; known: {', '.join(SCRIPTS)}")
+        return None
+    name, script, module = SCRIPTS[agent]
     try:
         python = install(workdir, sources)
         driver = workdir / "driver.py"
@@ -152,11 +168,11 @@ def reference_rate(
         cap = resolve(env, "asym-ac", reference=True).max_episode_steps
         args = [REFERENCE_IDS[env], "asym-a2c", "--seed", "0"]
         args += ["--max-simulation-timesteps", "1000000000", "--max-episode-timesteps", str(cap)]
-        repo = str((workdir / "src" / "asym-rlpo").resolve())
+        repo = str((workdir / "src" / name).resolve())
         one_thread = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
         done = _run(
-            [str(python), str(driver), repo, str(warmup), str(window), *args],
-            f"running main_a2c.py on {env}",
+            [str(python), str(driver), repo, script, module, str(warmup), str(window), *args],
+            f"running {script} on {env}",
             env={**os.environ, **one_thread},
             timeout=warmup + window + 600,
         )
@@ -169,14 +185,18 @@ def reference_rate(
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="heavenhell-3", choices=sorted(REFERENCE_IDS))
+    p.add_argument("--agent", default="asym-ac", choices=sorted(SCRIPTS))
     p.add_argument("--workdir", type=Path, default=Path("runs/reference-code"))
     p.add_argument("--sources", type=Path, help="local checkouts, one folder per repository")
     p.add_argument("--warmup", type=float, default=10.0)
     p.add_argument("--window", type=float, default=60.0)
     args = p.parse_args()
-    rate = reference_rate(args.env, args.workdir, args.sources, args.warmup, args.window)
+    rate = reference_rate(
+        args.env, args.workdir, args.sources, args.warmup, args.window, args.agent
+    )
     if rate is not None:
-        print(f"reference code, asym-a2c on {args.env}: {rate:.0f} env steps/s (1 thread)")
+        script = SCRIPTS[args.agent][1]
+        print(f"reference code, {script} asym-a2c on {args.env}: {rate:.0f} env steps/s (1 thread)")
 
 
 if __name__ == "__main__":

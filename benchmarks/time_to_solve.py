@@ -161,14 +161,17 @@ def summarise(runs: pd.DataFrame) -> pd.DataFrame:
     return table
 
 
-def reference_code_runs(runs: pd.DataFrame, workdir: Path, sources: Path | None) -> pd.DataFrame:
+def reference_code_runs(
+    runs: pd.DataFrame, agent: str, workdir: Path, sources: Path | None
+) -> pd.DataFrame:
     """The reference runs again as the reference code would take them: the same steps to
-    solve, at the reference code's own throughput on the env (none where it is unavailable)."""
+    solve, at the reference code's own throughput for ``agent`` on the env (none where it is
+    unavailable)."""
     from reference_code import reference_rate  # a sibling script
 
     rows = []
     for env, g in runs[runs["config"] == "reference"].groupby("env"):
-        rate = reference_rate(env, workdir, sources)
+        rate = reference_rate(env, workdir, sources, agent=agent)
         if rate is None:
             continue
         print(f"reference code on {env}: {rate:.0f} env steps/s", flush=True)
@@ -204,7 +207,7 @@ def main() -> None:
     runs = pd.concat([f for f in frames if len(f)], ignore_index=True)
     if args.reference_code == "auto" and "reference" in args.configs:
         workdir = args.out / "reference-code"
-        estimated = reference_code_runs(runs, workdir, args.reference_sources)
+        estimated = reference_code_runs(runs, args.agent, workdir, args.reference_sources)
         runs = pd.concat([runs, estimated], ignore_index=True)
     summary = summarise(runs)
     header = (

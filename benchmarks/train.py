@@ -1,37 +1,60 @@
-"""Env steps per second of `gradvar train` against the reference and the arithmetic limit.
+"""Env steps per second of `gradvar train` against the reference code, measured in one run.
 
-Run: python benchmarks/train.py [--steps 40000] [--episodes-per-update 1,2,16] [--threads 1,2].
-For asym-ac and asym-ac-ais on heavenhell-3 and cleaner at the default network sizes, with 1 and 2
-torch threads (by default), and 1 episode per update (the reference's setting), 2 (the shipped
-configs') and 16 (by default), prints:
-- steps/s of the real training loop (`agents.train`, fresh run, no evaluation during training),
-  as the run logs it, and of the whole call (set-up and the final evaluation included);
-- the ratio to the reference implementation's 1,100-1,400 steps/s (its midpoint, 1,250);
-- FLOPs per env step (torch's FlopCounterMode over one sampling + update, matmuls only);
-- the machine's measured fp32 matmul throughput and the resulting arithmetic limit in steps/s,
-  and how close training gets to it.
+Run: python benchmarks/train.py [--steps 40000] [--episodes-per-update 2,16,32] [--threads 1,2]
+         [--envs heavenhell-3,cleaner] [--agents asym-ac,asym-ac-ais] [--reps 2]
+         [--reference-code auto|none] [--reference-sources DIR]
+         [--reference-workdir runs/reference-code] [--warmup 10] [--window 60]
+         [--out benchmarks/results/train_speed.csv]
+
+For every env and agent, in this one invocation, rep by rep (every config once per rep, one
+run at a time, so the machine's drift between reps falls on all configs alike):
+
+- ``reference code``: the reference implementation's own steps/s at 1 thread and 1 episode per
+  update (``benchmarks/reference_code.py``: asym-a2c of ``main_a2c.py``, or of the AIS fork's
+  ``main_a2c_ais.py`` for asym-ac-ais), over ``--window`` seconds after ``--warmup``; skipped
+  with a message where it cannot be installed or run;
+- ``--reference``: `gradvar train --reference`, the reference's algorithm and
+  hyper-parameters (1 episode per update);
+- ``N ep/update``: the env's shipped config with N episodes per update (2 is shipped).
+
+Per row: steps/s of the training loop (the last figure a run of ``--steps`` env steps logs) and
+of the whole ``agents.train`` call; ``x ref``, the ratio to the mean of the reference code's
+reps on that env and agent in this run (its 1-thread rate, also against gradvar's 2-thread
+rows; empty where the reference code was skipped); FLOPs per env step (matmuls, padding
+included) and the arithmetic limit they give at the machine's fp32 matmul throughput, measured
+in the same run. Printed, and written to ``--out`` (one row per run) under a line naming the
+version, commit, machine, date and command.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import shlex
+import sys
 import tempfile
 import time
+from datetime import datetime, timezone
+from pathlib import Path
 
 import pandas as pd
 import torch
+from reference_code import reference_rate  # a sibling script
 from torch.utils.flop_counter import FlopCounterMode
 
 import agents
 from agents.a2c import Learner, update
 from agents.config import resolve
+from agents.io import atomic_write_text, machine, package_version, source_commit
 from agents.rollout import sample_episodes
+from gradvar.choices import split_list
 
-REFERENCE_STEPS_PER_SECOND = 1250.0
+REFERENCE_CODE = "reference code"
+REFERENCE_FLAG = "--reference"
 
 
 def matmul_gflops(threads: int) -> float:
+    """The machine's fp32 matmul throughput at ``threads`` (GFLOP/s), measured now."""
     torch.set_num_threads(threads)
     a, b = torch.randn(1024, 512), torch.randn(512, 512)
     for _ in range(5):
@@ -43,6 +66,7 @@ def matmul_gflops(threads: int) -> float:
 
 
 def flops_per_step(cfg) -> float:
+    """Matmul FLOPs per env step of one sampling and one update of a fresh agent."""
     torch.manual_seed(0)
     agent = agents.build_agent(cfg)
     learner = Learner.build(agent, cfg)
@@ -74,51 +98,126 @@ def train_rates(cfg) -> tuple[float, float]:
     return float(train_rows["steps_per_second"].iloc[-1]), rows["env_steps"].max() / elapsed
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=40_000, help="env steps per measurement")
-    parser.add_argument(
-        "--episodes-per-update",
-        default="1,2,16",
-        help="comma-separated episodes per update to measure",
-    )
-    parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
-    parser.add_argument("--envs", default="heavenhell-3,cleaner", help="comma-separated envs")
-    parser.add_argument("--agents", default="asym-ac,asym-ac-ais", help="comma-separated agents")
-    args = parser.parse_args()
-    batches = [int(x) for x in args.episodes_per_update.split(",")]
-    thread_counts = [int(x) for x in args.threads.split(",")]
-    print(
-        f"{'env':13s} {'agent':12s} {'thr':>3s} {'ep/up':>5s} {'steps/s':>8s} {'x ref':>6s} "
-        f"{'call st/s':>9s} "
-        f"{'MFLOP/step':>10s} {'GFLOP/s mm':>10s} {'limit st/s':>10s} {'% limit':>7s}"
-    )
-    for threads in thread_counts:
-        peak = matmul_gflops(threads)
-        for env, agent, episodes in itertools.product(
-            args.envs.split(","), args.agents.split(","), batches
-        ):
-            cfg = resolve(
+def gradvar_config(env: str, agent: str, config: str, steps: int, threads: int):
+    """The TrainConfig of one gradvar row: ``--reference`` or ``N ep/update``."""
+    fields = dict(steps=steps, threads=threads, checkpoint_every=10**6, eval_episodes=4)
+    if config == REFERENCE_FLAG:
+        return resolve(env, agent, fields, reference=True)
+    return resolve(env, agent, {**fields, "episodes_per_update": int(config.split()[0])})
+
+
+def measure_rep(args, rep: int, peaks: dict[int, float]) -> list[dict]:
+    """One rep of every env, agent and config, one run at a time."""
+    rows = []
+    configs = [REFERENCE_FLAG] + [f"{n} ep/update" for n in args.episodes_per_update]
+    for env, agent in itertools.product(args.envs, args.agents):
+        if args.reference_code == "auto":
+            rate = reference_rate(
                 env,
+                args.reference_workdir,
+                args.reference_sources,
+                args.warmup,
+                args.window,
                 agent,
-                dict(
-                    steps=args.steps,
-                    threads=threads,
-                    episodes_per_update=episodes,
-                    checkpoint_every=10**6,
-                    eval_episodes=4,
-                ),
             )
+            if rate is not None:
+                rows.append(
+                    dict(
+                        rep=rep,
+                        env=env,
+                        agent=agent,
+                        config=REFERENCE_CODE,
+                        threads=1,
+                        steps_per_second=rate,
+                    )
+                )
+                print_row(rows[-1])
+        for config, threads in itertools.product(configs, args.threads):
+            cfg = gradvar_config(env, agent, config, args.steps, threads)
             torch.set_num_threads(threads)
             flops = flops_per_step(cfg)
             rate, call_rate = train_rates(cfg)
-            limit = peak * 1e9 / flops
-            print(
-                f"{env:13s} {agent:12s} {threads:3d} {episodes:5d} {rate:8.0f} "
-                f"{rate / REFERENCE_STEPS_PER_SECOND:5.1f}x {call_rate:9.0f} {flops / 1e6:10.2f} "
-                f"{peak:10.0f} {limit:10.0f} {100 * rate / limit:6.0f}%",
-                flush=True,
+            limit = peaks[threads] * 1e9 / flops
+            rows.append(
+                dict(
+                    rep=rep,
+                    env=env,
+                    agent=agent,
+                    config=config,
+                    threads=threads,
+                    steps_per_second=rate,
+                    call_steps_per_second=call_rate,
+                    mflop_per_step=flops / 1e6,
+                    matmul_gflops=peaks[threads],
+                    limit_steps_per_second=limit,
+                    percent_of_limit=100 * rate / limit,
+                )
             )
+            print_row(rows[-1])
+    return rows
+
+
+def print_row(row: dict) -> None:
+    extra = ""
+    if "limit_steps_per_second" in row:
+        extra = (
+            f" {row['call_steps_per_second']:9.0f} {row['mflop_per_step']:10.2f}"
+            f" {row['limit_steps_per_second']:10.0f} {row['percent_of_limit']:6.0f}%"
+        )
+    print(
+        f"rep {row['rep']} {row['env']:13s} {row['agent']:12s} {row['config']:15s}"
+        f" {row['threads']:3d} {row['steps_per_second']:8.0f}{extra}",
+        flush=True,
+    )
+
+
+def with_ratios(runs: pd.DataFrame) -> pd.DataFrame:
+    """``x_ref``: each row's steps/s over the mean reference-code rate of its env and agent."""
+    ref = runs[runs["config"] == REFERENCE_CODE].groupby(["env", "agent"])["steps_per_second"]
+    base = ref.mean().rename("reference_code_steps_per_second")
+    runs = runs.merge(base, left_on=["env", "agent"], right_index=True, how="left")
+    return runs.assign(x_ref=runs["steps_per_second"] / runs["reference_code_steps_per_second"])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=40_000, help="env steps per gradvar run")
+    p.add_argument(
+        "--episodes-per-update",
+        type=lambda v: [int(x) for x in split_list(v)],
+        default=[2, 16, 32],
+        help="comma-separated episodes per update of the shipped-config rows",
+    )
+    p.add_argument("--threads", type=lambda v: [int(x) for x in split_list(v)], default=[1, 2])
+    p.add_argument("--envs", type=split_list, default=["heavenhell-3", "cleaner"])
+    p.add_argument("--agents", type=split_list, default=["asym-ac", "asym-ac-ais"])
+    p.add_argument("--reps", type=int, default=2)
+    p.add_argument("--reference-code", choices=("auto", "none"), default="auto")
+    p.add_argument("--reference-sources", type=Path, help="local checkouts of the reference")
+    p.add_argument("--reference-workdir", type=Path, default=Path("runs/reference-code"))
+    p.add_argument("--warmup", type=float, default=10.0, help="reference code: seconds")
+    p.add_argument("--window", type=float, default=60.0, help="reference code: seconds")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/train_speed.csv"))
+    args = p.parse_args()
+    peaks = {t: matmul_gflops(t) for t in args.threads}
+    print(
+        f"{'':5s} {'env':13s} {'agent':12s} {'config':15s} {'thr':>3s} {'steps/s':>8s}"
+        f" {'call st/s':>9s} {'MFLOP/step':>10s} {'limit st/s':>10s} {'% limit':>7s}"
+    )
+    runs = pd.DataFrame([row for rep in range(args.reps) for row in measure_rep(args, rep, peaks)])
+    runs = with_ratios(runs)
+    command = shlex.join(["python", "benchmarks/train.py", *sys.argv[1:]])
+    header = (
+        f"# gradvar {package_version()} at {source_commit()}, {machine()}, "
+        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {command}\n"
+    )
+    atomic_write_text(args.out, header + runs.to_csv(index=False, float_format="%.4g"))
+    table = runs.pivot_table(
+        index=["env", "agent", "config", "threads"],
+        values=["steps_per_second", "x_ref"],
+        aggfunc=["min", "max"],
+    )
+    print(header + table.to_string(float_format=lambda v: f"{v:.2f}" if v < 100 else f"{v:.0f}"))
 
 
 if __name__ == "__main__":
