@@ -6,8 +6,9 @@ its checkpoints are larger still; neither belongs in a repository, and a determi
 be made again from its job. What a figure of learning curves or a solve table needs is far
 smaller:
 
-- ``curves.parquet``: each run's training rows binned by env steps (episodes summed, returns,
-  lengths and entropies episode-weighted), its evaluation rows kept whole;
+- ``curves.parquet``: each run's training rows binned by env steps (episodes summed; returns,
+  lengths, entropies and explained variances episode-weighted; losses and gradient norms
+  averaged over the bin's updates), its evaluation rows kept whole;
 - ``solves.csv``: each run's :func:`gradvar.report.solve.solve` figures, computed from the full
   rows before binning;
 - ``runs.csv``: each run's job id, env, agent, seeds, budget, env steps done, wall-clock
@@ -48,7 +49,24 @@ MEASURE_FILES = ("config.json", "summary.parquet", "decomposition.parquet", "ver
 #: Env steps per bin of the exported training curves.
 BIN_STEPS = 10_000
 #: Columns averaged over a bin's episodes (where the run logged them).
-_WEIGHTED = ("return_mean", "length_mean", "entropy", "critic_explained_variance")
+_WEIGHTED = (
+    "return_mean",
+    "length_mean",
+    "entropy",
+    "critic_explained_variance",
+    "shadow_explained_variance",
+)
+#: Columns averaged over a bin's updates (where the run logged them): one figure per update,
+#: whatever its number of episodes. The gradient norms are those before any clipping.
+_PER_UPDATE = (
+    "critic_loss",
+    "critic_grad_norm",
+    "shadow_loss",
+    "shadow_grad_norm",
+    "actor_grad_norm",
+    "ais_loss_total",
+    "ais_grad_norm",
+)
 _EVAL = ("eval_return_greedy", "eval_length_greedy", "eval_return_sampled", "eval_length_sampled")
 _KEYS = ["job_id", "env", "agent", "seed_index", "seed"]
 
@@ -72,14 +90,16 @@ def compact_metrics(metrics: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.Dat
 
     A bin ends at the last update whose env steps fall in it: ``env_steps`` and ``episodes``
     (the running count) are that update's, ``bin_episodes`` the bin's own, and the weighted
-    columns are means over the bin's episodes,
-    so a bin's return is the mean return of its episodes, as one long update's would be.
+    columns are means over the bin's episodes, so a bin's return is the mean return of its
+    episodes, as one long update's would be; the per-update columns (losses, gradient norms)
+    are means over the bin's updates.
     """
     if bin_steps < 1:
         raise ValueError(f"bin_steps must be >= 1, got {bin_steps}")
     train = metrics[metrics["kind"] == "train"]
     evals = metrics[metrics["kind"] == "eval"]
     cols = [c for c in _WEIGHTED if c in train]
+    per_update = [c for c in _PER_UPDATE if c in train]
     # the logged count is the running total: each update's own episodes are its increments
     episodes = np.diff(np.concatenate([[0.0], train["episodes"].to_numpy(float)]))
     frame = pd.DataFrame(
@@ -87,12 +107,16 @@ def compact_metrics(metrics: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.Dat
     )
     for c in cols:
         frame[c] = train[c].to_numpy(float) * episodes
+    for c in per_update:
+        frame[c] = train[c].to_numpy(float)
     frame["env_steps"] = train["env_steps"].to_numpy()
     frame["running"] = train["episodes"].to_numpy()
     grouped = frame.groupby("bin", sort=True)
     binned = grouped[["episodes", *cols]].sum().rename(columns={"episodes": "bin_episodes"})
     for c in cols:
         binned[c] = binned[c] / binned["bin_episodes"].where(binned["bin_episodes"] > 0, np.nan)
+    for c in per_update:
+        binned[c] = grouped[c].mean()
     binned["env_steps"] = grouped["env_steps"].max()
     binned["episodes"] = grouped["running"].max()
     binned = binned.reset_index(drop=True).assign(kind="train")

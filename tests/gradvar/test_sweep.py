@@ -500,6 +500,7 @@ def test_compact_metrics_bins_episodes_and_keeps_evaluations():
             "env_steps": [4, 9, 14, 14],
             "episodes": [2, 5, 6, 6],
             "return_mean": [1.0, 0.0, 3.0, None],
+            "critic_grad_norm": [2.0, 4.0, 9.0, None],
             "eval_return_sampled": [None, None, None, 0.5],
         }
     )
@@ -508,6 +509,8 @@ def test_compact_metrics_bins_episodes_and_keeps_evaluations():
     # bin 1: steps 1-10 holds updates 1-2, 5 episodes with returns summing to 2; bin 2: 1 of 3
     assert train["bin_episodes"].tolist() == [5, 1] and train["episodes"].tolist() == [5, 6]
     assert train["return_mean"].tolist() == pytest.approx([2 / 5, 3.0])
+    # a gradient norm is one figure per update: the mean over the bin's updates, not episodes
+    assert train["critic_grad_norm"].tolist() == pytest.approx([3.0, 9.0])
     assert train["env_steps"].tolist() == [9, 14]
     assert out[out.kind == "eval"]["eval_return_sampled"].tolist() == [0.5]
 
