@@ -212,10 +212,11 @@ def main() -> None:
         f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {command}\n"
     )
     atomic_write_text(args.out, header + runs.to_csv(index=False, float_format="%.4g"))
-    table = runs.pivot_table(
-        index=["env", "agent", "config", "threads"],
-        values=["steps_per_second", "x_ref"],
-        aggfunc=["min", "max"],
+    table = runs.groupby(["env", "agent", "config", "threads"], sort=False).agg(
+        steps_min=("steps_per_second", "min"),
+        steps_max=("steps_per_second", "max"),
+        x_ref_min=("x_ref", "min"),
+        x_ref_max=("x_ref", "max"),
     )
     print(header + table.to_string(float_format=lambda v: f"{v:.2f}" if v < 100 else f"{v:.0f}"))
 
