@@ -431,10 +431,12 @@ class StreamingEstimates:
             _to_numpy(torch.linalg.vector_norm(scratch, dim=1).square().double())
         )
         if self.ref_groups is not None:
-            # <g_k / ||g_k||, m_j> for every reference group j: the noise-corrected alignment
+            # <g_k / ||g_k||, m_j> for every reference group j: the noise-corrected alignment.
+            # A zero draw counts as 0, as in :func:`cosine`: the division is in float64, since a
+            # floor of 1e-300 is 0 in float32, where 0 / 0 made the alignment NaN.
             groups = self.ref_groups.means.to(x.dtype)
-            norms = sq.sqrt().clamp(min=1e-300).to(x.dtype)[:, None]
-            self._draw_group_dots.append(_to_numpy((x @ groups.T / norms).double()))
+            norms = sq.sqrt().clamp(min=1e-300)[:, None]
+            self._draw_group_dots.append(_to_numpy((x @ groups.T).double() / norms))
         self._n += x.shape[0]
 
         rest = x

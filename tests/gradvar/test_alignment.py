@@ -56,3 +56,27 @@ def test_grad_sq_norm_of_distinct_groups_is_unbiased_and_unresolved_when_noise_s
     means = torch.from_numpy(rng.normal(scale=0.25, size=(8, 400)))
     sq = ReferenceGroups.of(means).grad_sq_norm()
     assert sq.lo < 0 < sq.hi
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_a_zero_draw_counts_as_a_cosine_of_zero_in_either_precision(dtype):
+    """A minibatch whose gradient is exactly 0 (every weight 0: a transition after the last
+    reward) has no direction: it counts as a cosine of 0, as the raw cosines count it. In
+    float32 a norm floor of 1e-300 is 0, and 0 / 0 made the alignment NaN."""
+    rng = np.random.default_rng(2)
+    g, means, x = _setup(rng)
+    x = x.to(dtype)
+    x[::4] = 0.0
+    groups = ReferenceGroups.of(means)
+    sink = StreamingEstimates(means.mean(0), 1, ref_groups=groups)
+    sink.add(x)
+    summary = sink.summary(n_boot=200, seed=0)
+    nonzero = x[1::4].double(), x[2::4].double(), x[3::4].double()
+    dots = torch.cat([(v @ means.T) / v.norm(dim=1, keepdim=True) for v in nonzero])
+    off = ~np.eye(means.shape[0], dtype=bool)
+    expected = (
+        float(dots.sum()) / (len(x) * means.shape[0]) / math.sqrt(float(groups.gram[off].mean()))
+    )
+    assert summary["cos_true_mean"] == pytest.approx(expected, rel=1e-5)
+    assert summary["cos_true_lo"] <= summary["cos_true_mean"] <= summary["cos_true_hi"]
+    assert summary["cos_ref_mean"] == pytest.approx(float(np.mean(sink.cos_ref_values)), rel=1e-12)
