@@ -123,12 +123,13 @@ def fetch_sources(src: Path, sources: Path | None) -> None:
 
 
 def install(workdir: Path, sources: Path | None = None) -> Path:
-    """The Python of a ready environment for the reference code in ``workdir`` (built once)."""
+    """The Python of a ready environment for the reference code in ``workdir`` (built once;
+    a repository of :data:`REPOS` that a workdir built before it was listed lacks is fetched)."""
     venv, ready = workdir / "venv", workdir / "READY"
     python = venv / "bin" / "python"
+    fetch_sources(workdir / "src", sources)
     if ready.exists():
         return python
-    fetch_sources(workdir / "src", sources)
     _run([sys.executable, "-m", "venv", "--clear", str(venv)], "creating the venv")
     for step in INSTALL_STEPS:
         _run([str(python), "-m", "pip", "install", "--quiet", *step], f"pip install {step}")
