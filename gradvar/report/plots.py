@@ -574,7 +574,8 @@ def critic_errors(errors: pd.DataFrame) -> Figure:
 def critic_losses(curves: pd.DataFrame) -> Figure:
     """The critics' TD losses during training per env and variant, mean over seeds (curves of
     :func:`gradvar.report.results.seed_curves` by env, variant, critic and role): the agent's critic
-    solid, the shadow critic dashed."""
+    solid, the shadow critic dashed; each legend entry says over how many runs (an export made
+    before 0.6.1 keeps no losses, so its runs are not among them)."""
     groups = sorted(curves.groupby(["env", "variant"]).groups)
     fig, axes = _grid(len(groups), 3)
     for ax, (env, variant) in zip(axes.flat, groups):
@@ -585,7 +586,7 @@ def critic_losses(curves: pd.DataFrame) -> Figure:
                 c["mean"],
                 color=CRITIC_COLOURS.get(critic, "black"),
                 linestyle="-" if role == "agent" else "--",
-                label=f"{critic} ({role})",
+                label=f"{critic} ({role}, {int(c['n'].iloc[0])} runs)",
             )
         _panel(
             ax,

@@ -276,3 +276,35 @@ def test_learning_curves_tell_the_ais_agent_apart_by_its_line_style():
     ax = learning_curves(curves).axes[0]
     styles = {line.get_label().split(" (")[0]: line.get_linestyle() for line in ax.get_lines()}
     assert styles["asym-ac"] == "-" and styles["asym-ac-ais"] == "-."
+
+
+def test_critic_losses_of_an_export_say_over_how_many_runs_each_curve_is():
+    """An export's binned curves carry the critics' losses since 0.6.1: the losses of the runs
+    that have them are drawn, and each legend entry counts its runs (older exports' runs, with
+    no losses, are not silently in a mean that excludes them)."""
+    from gradvar.report import plots
+    from gradvar.report import results as gr
+
+    rows = []
+    for run, loss in (("dataset:a", 2.0), ("dataset:b", 4.0), ("dataset:old", None)):
+        for steps in (10, 20, 30):
+            rows.append(
+                {
+                    "kind": "train",
+                    "env": "cleaner",
+                    "agent": "asym-ac",
+                    "variant": "asym-ac",
+                    "run": run,
+                    "env_steps": steps,
+                    "critic_loss": loss,
+                    "shadow_loss": None if loss is None else 10 * loss,
+                }
+            )
+    losses = gr.critic_losses(pd.DataFrame(rows))
+    assert set(losses["run"]) == {"dataset:a", "dataset:b"}
+    curves = gr.seed_curves(losses, "loss", ["env", "variant", "critic", "role"], smooth=0.0)
+    agent = curves[curves["role"] == "agent"]
+    assert agent["mean"].to_numpy() == pytest.approx(3.0) and set(agent["n"]) == {2}
+    fig = plots.critic_losses(curves)
+    labels = sorted(t.get_text() for t in fig.axes[0].get_legend().get_texts())
+    assert labels == ["V(h) (shadow, 2 runs)", "V(h,s) (agent, 2 runs)"]
