@@ -389,6 +389,13 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     )
     what.add_argument("--agents", type=split_list, help=f"comma-separated: {', '.join(AGENTS)}")
     what.add_argument("--seeds", type=int, help="seeds per env and agent (default 1)")
+    what.add_argument(
+        "--seed-indices",
+        type=_ints,
+        metavar="I,J",
+        help="run only these seed indices of the grid (0-based; the others stay pending in "
+        "the folder): one grid shared between machines, each exporting what it ran",
+    )
     what.add_argument("--steps", type=int, help="env steps per run (default: each env's config)")
     what.add_argument("--root-seed", type=int, help="every job's seeds derive from it (default 0)")
     what.add_argument(
@@ -566,6 +573,8 @@ def _sweep_run(args: argparse.Namespace) -> int:
     if options.kind == "local" and options.device is not None:
         resolve_device(options.device)  # the jobs run here: fail once, not once per job
     jobs = sweep.prepare(spec, out, force=args.force)
+    if args.seed_indices is not None:
+        jobs = sweep.select_seed_indices(jobs, args.seed_indices, spec.seeds)
     print(f"sweep of {len(jobs)} job(s) in {out} ({options.kind} executor)", flush=True)
     bar = tqdm(total=len(jobs), unit="job", desc="sweep", disable=not sys.stderr.isatty())
 
@@ -589,7 +598,8 @@ def _sweep_run(args: argparse.Namespace) -> int:
     if options.kind == "slurm" and not options.wait:
         print(f"follow it with: gradvar sweep status {out} --watch 60")
         return 0
-    return 0 if all(s.state == "done" for s in statuses) else 1
+    ran = {job.id for job in jobs}
+    return 0 if all(s.state == "done" for s in statuses if s.job.id in ran) else 1
 
 
 def _sweep_status(args: argparse.Namespace) -> int:

@@ -71,6 +71,7 @@ from gradvar.sweep.spec import (
     expand,
     job_seeds,
     load_spec,
+    select_seed_indices,
 )
 from gradvar.sweep.status import (
     STATES,
@@ -111,6 +112,7 @@ __all__ = [
     "expand",
     "job_seeds",
     "load_spec",
+    "select_seed_indices",
     "STATES",
     "JobStatus",
     "counts",

@@ -424,6 +424,24 @@ class Job:
         return cls(**data)
 
 
+def select_seed_indices(
+    jobs: list[Job], indices: tuple[int, ...], seeds: tuple[int, ...]
+) -> list[Job]:
+    """The jobs of the seed ``indices`` among a grid whose seed indices are ``seeds``, in order.
+
+    A grid shared between machines runs a few seed indices on each; job ids and seeds do not
+    depend on which indices run where, so every machine's export merges into one. An index
+    outside the grid is one SweepError naming the valid ones.
+    """
+    bad = sorted(set(indices) - set(seeds))
+    if bad:
+        raise SweepError(
+            f"--seed-indices {', '.join(map(str, bad))} not in the grid; its seed indices: "
+            f"{', '.join(map(str, seeds))}"
+        )
+    return [job for job in jobs if job.seed_index in set(indices)]
+
+
 def expand(spec: SweepSpec) -> list[Job]:
     """Every job of a spec, in env, agent, seed order, with its config resolved.
 

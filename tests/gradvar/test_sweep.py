@@ -126,6 +126,29 @@ def test_local_sweep_layout_and_dataset(reference, capsys):
 
 
 @pytest.mark.timeout(300)
+def test_seed_indices_run_a_share_of_the_grid_with_the_grid_s_own_jobs(reference, tmp_path, capsys):
+    """`--seed-indices 1` runs seed index 1 of every env and agent and leaves the rest pending;
+    its jobs are the whole grid's (same ids, same rows), so machines that share a grid export
+    runs that merge into one. An index outside the grid is one line naming the valid ones."""
+    out = tmp_path / "share"
+    assert main(sweep_args(out, "--workers", "2", "--seed-indices", "1")) == 0
+    states = {s.job.id: s.state for s in sweep_status(out)}
+    share = {j.id for j in manifest_jobs(out) if j.seed_index == 1}
+    assert {i for i, st in states.items() if st == "done"} == share and len(share) == 4
+    assert set(states) == {j.id for j in manifest_jobs(reference)}
+    mine, whole = rows(out), rows(reference)
+    whole = whole[whole.job_id.isin(share)]
+    keys = ["job_id", "kind", "update"]
+    mine, whole = (f.sort_values(keys).reset_index(drop=True) for f in (mine, whole))
+    pd.testing.assert_frame_equal(mine, whole[mine.columns], check_dtype=False)
+    capsys.readouterr()
+    assert main(sweep_args(out, "--seed-indices", "1,2")) == 2
+    err = capsys.readouterr().err
+    assert "--seed-indices 2 not in the grid; its seed indices: 0, 1" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(300)
 def test_sigkill_midway_then_rerun_runs_every_job_exactly_once(reference, tmp_path):
     out = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "gradvar.cli", *sweep_args(out, "--workers", "2")]
