@@ -433,13 +433,14 @@ def select_seed_indices(
     depend on which indices run where, so every machine's export merges into one. An index
     outside the grid is one SweepError naming the valid ones.
     """
-    bad = sorted(set(indices) - set(seeds))
+    wanted = set(indices)
+    bad = sorted(wanted - set(seeds))
     if bad:
         raise SweepError(
             f"--seed-indices {', '.join(map(str, bad))} not in the grid; its seed indices: "
             f"{', '.join(map(str, seeds))}"
         )
-    return [job for job in jobs if job.seed_index in set(indices)]
+    return [job for job in jobs if job.seed_index in wanted]
 
 
 def expand(spec: SweepSpec) -> list[Job]:
