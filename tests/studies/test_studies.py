@@ -281,3 +281,18 @@ def test_a_notebook_run_directly_stops_in_its_first_cell_with_the_message(result
     assert err.ename == "ResultsError" and "no results for env(s) car-flag" in err.evalue
     # the short traceback mode: the message alone, no frames of gradvar's code
     assert len(err.traceback) == 1 and "results.py" not in "".join(err.traceback)
+
+
+def test_gradient_variance_runs_on_gradient_logs_without_measurements(
+    results_dir, executed, tmp_path
+):
+    # runs trained with --log-gradients and never measured: the measurement cells say so in
+    # a line each and the training-gradients figure is still drawn
+    runs = tmp_path / "runs"
+    shutil.copytree(results_dir, runs, ignore=shutil.ignore_patterns("measure", "studies"))
+    out = tmp_path / "out"
+    args = ["study", "run", "gradient_variance", "--results", str(runs), "--out", str(out)]
+    assert main(args) == 0
+    assert_ran_cleanly(out, "gradient_variance", 1)
+    printed = "".join("".join(o.get("text", "")) for o in outputs(out / "gradient_variance.ipynb"))
+    assert "no measurements (`gradvar measure`) among these results" in printed
