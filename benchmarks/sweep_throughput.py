@@ -1,6 +1,7 @@
 """Total env steps per second of a grid of seeds, lockstep against one process per seed.
 
 Run: python benchmarks/sweep_throughput.py [--k 4,8,16] [--cores N] [--warmup 20] [--window 60]
+         [--out benchmarks/results/sweep_throughput.csv]
 
 For each (env, agent) at its shipped config (agents/configs/<env>.json, 2 episodes per update)
 and each K, on a machine of N cores (all of them by default), in one run:
@@ -18,6 +19,9 @@ Two phases: ``early`` (fresh networks: Heaven-Hell episodes run to the 100-step 
 ``late`` (episodes cut at ``--late-steps``, 10 by default, the length of a solved Heaven-Hell
 episode, where the per-update cost dominates).
 
+Prints one line per row as it is measured and writes every row to ``--out`` (CSV, a first
+comment line with the version, commit, machine, date and command).
+
 The figures are only meaningful from a quiet machine: any other load on the cores changes
 them (and the ratios, since the rows do not meet it alike).
 """
@@ -26,14 +30,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from datetime import datetime, timezone
 from multiprocessing import get_context
+from pathlib import Path
 
+import pandas as pd
 import torch
 
 from agents.a2c import Learner, update, update_seeds
 from agents.config import resolve
+from agents.io import atomic_write_text, machine, package_version, source_commit
 from agents.rollout import sample_episodes, sample_seed_blocks
 from agents.stacked import stack_agents, stacked_policy_step
 from agents.train import build_agent, entropy_weight, make_env, stream_seeds
@@ -120,6 +130,7 @@ def main() -> None:
     p.add_argument("--window", type=float, default=60.0, help="seconds counted")
     p.add_argument("--late-steps", type=int, default=10, help="episode cap of the late phase")
     p.add_argument("--cases", default=",".join(f"{e}:{a}" for e, a in CASES))
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/sweep_throughput.csv"))
     args = p.parse_args()
     cores = args.cores
     ks = [int(k) for k in args.k.split(",")]
@@ -128,6 +139,7 @@ def main() -> None:
         f"{'env':13s} {'agent':12s} {'phase':5s} {'K':>3s} {'per-seed':>9s} "
         f"{'lockstep':>9s} {'ratio':>6s} {'lockstep-1p':>11s} {'ratio':>6s}"
     )
+    rows = []
     with ProcessPoolExecutor(max_workers=cores, mp_context=get_context("spawn")) as pool:
         for case in args.cases.split(","):
             env, agent = case.split(":")
@@ -143,6 +155,28 @@ def main() -> None:
                         f"{lock / single:5.2f}x {one:11.0f} {one / single:5.2f}x",
                         flush=True,
                     )
+                    rows.append(
+                        dict(
+                            env=env,
+                            agent=agent,
+                            phase=phase,
+                            k=k,
+                            cores=cores,
+                            per_seed=single,
+                            lockstep=lock,
+                            lockstep_ratio=lock / single,
+                            lockstep_1p=one,
+                            lockstep_1p_ratio=one / single,
+                        )
+                    )
+    command = shlex.join(["python", "benchmarks/sweep_throughput.py", *sys.argv[1:]])
+    header = (
+        f"# gradvar {package_version()} at {source_commit()}, {machine()}, "
+        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {command}\n"
+    )
+    frame = pd.DataFrame(rows)
+    atomic_write_text(args.out, header + frame.to_csv(index=False, float_format="%.4g"))
+    print(f"written to {args.out}")
 
 
 if __name__ == "__main__":
