@@ -9,9 +9,12 @@ from __future__ import annotations
 import functools
 import os
 import platform
+import shlex
 import subprocess
+import sys
 import tempfile
 from collections.abc import Callable
+from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -122,3 +125,16 @@ def machine() -> str:
     except OSError:  # not Linux
         pass
     return f"{platform.node()}, {os.cpu_count()} cores, {model}"
+
+
+def write_benchmark_csv(path: str | os.PathLike, frame: pd.DataFrame, script: str) -> str:
+    """Write a benchmark's rows to ``path`` atomically, after a first comment line with the
+    version, commit, machine, date and the command that ran (``script`` and this process's
+    arguments); returns that line."""
+    command = shlex.join(["python", script, *sys.argv[1:]])
+    header = (
+        f"# gradvar {package_version()} at {source_commit()}, {machine()}, "
+        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {command}\n"
+    )
+    atomic_write_text(path, header + frame.to_csv(index=False, float_format="%.4g"))
+    return header

@@ -30,11 +30,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import shlex
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from datetime import datetime, timezone
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -43,7 +40,7 @@ import torch
 
 from agents.a2c import Learner, update, update_seeds
 from agents.config import resolve
-from agents.io import atomic_write_text, machine, package_version, source_commit
+from agents.io import write_benchmark_csv
 from agents.rollout import sample_episodes, sample_seed_blocks
 from agents.stacked import stack_agents, stacked_policy_step
 from agents.train import build_agent, entropy_weight, make_env, stream_seeds
@@ -169,13 +166,7 @@ def main() -> None:
                             lockstep_1p_ratio=one / single,
                         )
                     )
-    command = shlex.join(["python", "benchmarks/sweep_throughput.py", *sys.argv[1:]])
-    header = (
-        f"# gradvar {package_version()} at {source_commit()}, {machine()}, "
-        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {command}\n"
-    )
-    frame = pd.DataFrame(rows)
-    atomic_write_text(args.out, header + frame.to_csv(index=False, float_format="%.4g"))
+    write_benchmark_csv(args.out, pd.DataFrame(rows), "benchmarks/sweep_throughput.py")
     print(f"written to {args.out}")
 
 

@@ -30,11 +30,8 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import shlex
-import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import pandas as pd
@@ -45,7 +42,7 @@ from torch.utils.flop_counter import FlopCounterMode
 import agents
 from agents.a2c import Learner, update
 from agents.config import resolve
-from agents.io import atomic_write_text, machine, package_version, source_commit
+from agents.io import write_benchmark_csv
 from agents.rollout import sample_episodes
 from gradvar.choices import split_list
 
@@ -206,12 +203,7 @@ def main() -> None:
     )
     runs = pd.DataFrame([row for rep in range(args.reps) for row in measure_rep(args, rep, peaks)])
     runs = with_ratios(runs)
-    command = shlex.join(["python", "benchmarks/train.py", *sys.argv[1:]])
-    header = (
-        f"# gradvar {package_version()} at {source_commit()}, {machine()}, "
-        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {command}\n"
-    )
-    atomic_write_text(args.out, header + runs.to_csv(index=False, float_format="%.4g"))
+    header = write_benchmark_csv(args.out, runs, "benchmarks/train.py")
     table = runs.groupby(["env", "agent", "config", "threads"], sort=False).agg(
         steps_min=("steps_per_second", "min"),
         steps_max=("steps_per_second", "max"),
