@@ -147,24 +147,24 @@ def main() -> None:
                     groups = [list(range(c * k, (c + 1) * k)) for c in range(cores)]
                     lock = row_rate(pool, env, agent, groups, 1, cap, *timing)
                     one = row_rate(pool, env, agent, [list(range(k))], cores, cap, *timing)
+                    row = dict(
+                        env=env,
+                        agent=agent,
+                        phase=phase,
+                        k=k,
+                        cores=cores,
+                        per_seed=single,
+                        lockstep=lock,
+                        lockstep_ratio=lock / single,
+                        lockstep_1p=one,
+                        lockstep_1p_ratio=one / single,
+                    )
+                    rows.append(row)
                     print(
                         f"{env:13s} {agent:12s} {phase:5s} {k:3d} {single:9.0f} {lock:9.0f} "
-                        f"{lock / single:5.2f}x {one:11.0f} {one / single:5.2f}x",
+                        f"{row['lockstep_ratio']:5.2f}x {one:11.0f} "
+                        f"{row['lockstep_1p_ratio']:5.2f}x",
                         flush=True,
-                    )
-                    rows.append(
-                        dict(
-                            env=env,
-                            agent=agent,
-                            phase=phase,
-                            k=k,
-                            cores=cores,
-                            per_seed=single,
-                            lockstep=lock,
-                            lockstep_ratio=lock / single,
-                            lockstep_1p=one,
-                            lockstep_1p_ratio=one / single,
-                        )
                     )
     write_benchmark_csv(args.out, pd.DataFrame(rows), "benchmarks/sweep_throughput.py")
     print(f"written to {args.out}")
