@@ -517,6 +517,11 @@ def _sweep_export(args: argparse.Namespace) -> int:
         f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to "
         f"{done.out} ({done.kept} other run(s) kept)"
     )
+    if done.short:
+        print(
+            f"not exported: {len(done.short)} run(s) finished at another budget than their "
+            f"job's, to be resumed by the sweep: {', '.join(done.short)}"
+        )
     return 0
 
 

@@ -82,6 +82,9 @@ class Export:
     out: Path
     measurements: int = 0
     """Finished measurements of the exported runs copied into ``out/measure``."""
+    short: tuple[str, ...] = ()
+    """Jobs whose run folder holds a run finished at another budget than the job's (a run
+    copied in to be continued): not the job's run until the sweep has resumed it."""
 
 
 def compact_metrics(metrics: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.DataFrame:
@@ -139,7 +142,9 @@ def training_seconds(metrics: pd.DataFrame) -> float:
 def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int = BIN_STEPS):
     """Write the finished runs of the sweep in ``sweep_dir`` into ``out`` (see the module)."""
     sweep_dir, out = Path(sweep_dir), Path(out)
-    finished = [j for j in manifest_jobs(sweep_dir) if (_run_dir(sweep_dir, j) / "DONE").exists()]
+    done = [j for j in manifest_jobs(sweep_dir) if (_run_dir(sweep_dir, j) / "DONE").exists()]
+    short = tuple(j.id for j in done if _run_budget(sweep_dir, j) != j.budget)
+    finished = [j for j in done if j.id not in short]
     if not finished:
         raise SweepError(f"{sweep_dir} has no finished runs to export")
     curves, solves, runs, gradients = [], [], [], []
@@ -181,7 +186,7 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
         logged = pd.concat(gradients, ignore_index=True) if gradients else pd.DataFrame()
         _merge(out / EXPORT_GRADIENTS, logged, new_ids)
     measured = sum(_copy_measurements(sweep_dir, job, out) for job in finished)
-    return Export(runs=len(finished), kept=kept, out=out, measurements=measured)
+    return Export(runs=len(finished), kept=kept, out=out, measurements=measured, short=short)
 
 
 def _copy_measurements(sweep_dir: Path, job: Job, out: Path) -> int:
@@ -198,6 +203,12 @@ def _copy_measurements(sweep_dir: Path, job: Job, out: Path) -> int:
 
 def _run_dir(sweep_dir: Path, job: Job) -> Path:
     return job_dir(sweep_dir, job.id) / "run"
+
+
+def _run_budget(sweep_dir: Path, job: Job) -> int:
+    """The budget the job's finished run was trained to (its ``config.json``'s ``steps``)."""
+    config = json.loads((_run_dir(sweep_dir, job) / "config.json").read_text())
+    return int(config["steps"])
 
 
 def _merge(path: Path, new: pd.DataFrame, new_ids: set[str]) -> int:

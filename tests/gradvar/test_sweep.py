@@ -697,3 +697,22 @@ def test_lockstep_trains_each_seed_group_together_and_keeps_the_ids(reference, t
         ExecutorOptions.from_dict({"kind": "ray", "lockstep": 2})
     with pytest.raises(SweepError, match="executor lockstep must be >= 1, got 0"):
         ExecutorOptions.from_dict({"lockstep": 0})
+
+
+def test_export_leaves_out_a_run_finished_at_another_budget(reference, tmp_path, capsys):
+    """A finished run copied into a job's folder to be continued to the job's larger budget is
+    not the job's run until the sweep has resumed it: exporting it would file a shorter run
+    under the job's budget."""
+    sweep = tmp_path / "sweep"
+    shutil.copytree(reference, sweep)
+    job = manifest_jobs(sweep)[0]
+    config_path = job_dir(sweep, job.id) / "run" / "config.json"
+    config = json.loads(config_path.read_text())
+    config["steps"] = job.budget // 2
+    config_path.write_text(json.dumps(config))
+    dest = tmp_path / "export"
+    assert main(["sweep", "export", str(sweep), "--to", str(dest)]) == 0
+    out = capsys.readouterr().out
+    assert "exported 7 finished run(s)" in out
+    assert "not exported: 1 run(s) finished at another budget than their job's" in out
+    assert job.id in out and job.id not in set(pd.read_csv(dest / "runs.csv").job_id)
