@@ -29,6 +29,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from agents.io import write_benchmark_csv
 from gradvar.report.compare import compare_samples
 
 FIGURES = {
@@ -49,7 +50,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("single", type=Path, help="export of the one-process-per-seed sweep")
     parser.add_argument("lockstep", type=Path, help="export of the --lockstep sweep")
-    parser.add_argument("--out", type=Path, help="write the comparison as CSV")
+    parser.add_argument(
+        "--out", type=Path, help="write the comparison as CSV, after a provenance line"
+    )
     args = parser.parse_args()
     single, lockstep = _load(args.single), _load(args.lockstep)
     seeds = single.index.intersection(lockstep.index)
@@ -82,7 +85,7 @@ def main() -> None:
     for label, c in found.items():
         print(f"{label}: {'DIFFERENT' if c.differ else 'indistinguishable'}")
     if args.out:
-        table.to_csv(args.out, index=False)
+        write_benchmark_csv(args.out, table, "benchmarks/lockstep_agreement.py")
 
 
 if __name__ == "__main__":
