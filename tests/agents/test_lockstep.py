@@ -201,3 +201,26 @@ def test_stop_when_solved_stops_each_seed_on_its_own_confirming_evaluation(tmp_p
         first = train_rows.index[train_rows.episodes >= 100][0]
         expected = m[(m.kind == "eval") & (m.index > first)].env_steps.iloc[0]
         assert json.loads((run / "DONE").read_text())["solved_at"] == expected
+
+
+def test_each_seed_follows_its_own_run_update_after_update(tmp_path):
+    """Beyond the first update: with the same episodes, every update of a seed in lockstep is
+    its own run's (losses, schedules, counters, evaluations) to rounding. The rounding lets
+    the two runs part when a sampled action flips, so the rows are compared up to there."""
+    seeds, fast = (3, 4, 5), dict(entropy_steps=1000)  # each seed's weight far from the others'
+    runs = agents.train_lockstep(
+        [tiny(seed=s, **fast) for s in seeds], [tmp_path / f"lockstep{s}" for s in seeds]
+    )
+    for seed, run in zip(seeds, runs):
+        own = metrics(agents.train(tiny(seed=seed, **fast), tmp_path / f"single{seed}"))
+        ours = metrics(run)
+        same = (ours["env_steps"].to_numpy() == own["env_steps"].to_numpy()).cumprod().sum()
+        assert same >= 8, f"seed {seed}: the episodes part after {same} rows"
+        for key in own.columns:
+            if own[key].dtype.kind == "f":
+                got, want = ours[key].iloc[:same], own[key].iloc[:same]
+                assert got.to_numpy() == pytest.approx(
+                    want.to_numpy(), rel=1e-3, abs=1e-5, nan_ok=True
+                ), key
+            else:
+                assert ours[key].iloc[:same].tolist() == own[key].iloc[:same].tolist(), key
