@@ -32,7 +32,7 @@ from agents.a2c import Learner, update
 from agents.agent import Agent
 from agents.config import ConfigError, TrainConfig
 from agents.device import resolve_device
-from agents.io import atomic_write_text, package_version, source_commit
+from agents.io import atomic_write_text, machine, package_version, source_commit
 from agents.rollout import EpisodeBatch, sample_episodes
 from agents.rowlog import RowLog
 from agents.solved import SolveWatch, solve_threshold
@@ -251,8 +251,8 @@ def skip_missed_milestones(out: Path, milestone_steps: list[int], counters: Coun
 
 
 def write_run_config(out: Path, cfg: TrainConfig) -> None:
-    """Write a run's ``config.json``: the resolved config with the package version and the
-    source commit that trained it (atomically)."""
+    """Write a run's ``config.json``: the resolved config with the package version, the
+    source commit and the machine that trained it (atomically)."""
     atomic_write_text(
         out / "config.json",
         json.dumps(
@@ -260,6 +260,7 @@ def write_run_config(out: Path, cfg: TrainConfig) -> None:
                 **cfg.to_dict(),
                 "package_version": package_version(),
                 "source_commit": source_commit(),
+                "machine": machine(),
             },
             indent=2,
         ),

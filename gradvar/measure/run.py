@@ -37,7 +37,13 @@ import agents
 from agents import LoadedAgent
 from agents.critics import Critic
 from agents.device import resolve_device
-from agents.io import atomic_write_parquet, atomic_write_text, package_version, source_commit
+from agents.io import (
+    atomic_write_parquet,
+    atomic_write_text,
+    machine,
+    package_version,
+    source_commit,
+)
 from agents.rollout import EpisodeBatch
 from gradvar.choices import CHECKPOINT_WORDS, split_list
 from gradvar.measure.config import MeasureConfig, MeasureError
@@ -868,8 +874,12 @@ def measure(
     out = Path(out)
     check_out(out, force)
     # the version and commit of the code now running, read before the hours of measuring in
-    # which the checkout may move on (both are cached)
-    provenance = {"package_version": package_version(), "source_commit": source_commit()}
+    # which the checkout may move on (both are cached), and the machine it runs on
+    provenance = {
+        "package_version": package_version(),
+        "source_commit": source_commit(),
+        "machine": machine(),
+    }
     loaded = [agents.load_file(p, device) for p in paths]
     results = [measure_checkpoint(run, mc, log) for run in loaded]
     out.mkdir(parents=True, exist_ok=True)

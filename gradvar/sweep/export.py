@@ -175,7 +175,9 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
                 "wall_seconds": training_seconds(metrics),
                 "package_version": config.get("package_version"),
                 "source_commit": config.get("source_commit"),
-                "machine": machine(),
+                # the training machine; runs from before 0.6.2 do not record it, and for
+                # them it is this one, where the export runs
+                "machine": config.get("machine", machine()),
             }
         )
     new_ids = {j.id for j in finished}

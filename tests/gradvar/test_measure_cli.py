@@ -149,7 +149,7 @@ def test_measure_a_run_writes_every_output(run, tmp_path, capsys):
         assert ref["groups"] == 8 and "grad_sq_norm" in ref
     config = json.loads((out / "config.json").read_text())
     assert config["measure"]["draws"] == 8 and config["runs"][0]["agent"] == "asym-ac"
-    assert "package_version" in config and "source_commit" in config
+    assert {"package_version", "source_commit", "machine"} <= set(config)
 
 
 def test_the_config_records_the_code_that_started_the_measurement(run, tmp_path, monkeypatch):

@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from agents.config import ConfigError
+from agents.io import machine
 from envs import UnknownEnvError
 from gradvar.cli import main
 from gradvar.sweep import (
@@ -710,9 +711,16 @@ def test_export_leaves_out_a_run_finished_at_another_budget(reference, tmp_path,
     config = json.loads(config_path.read_text())
     config["steps"] = job.budget // 2
     config_path.write_text(json.dumps(config))
+    # the machine a run trained on is the one its config records, not the exporting one
+    other = manifest_jobs(sweep)[1]
+    other_path = job_dir(sweep, other.id) / "run" / "config.json"
+    assert json.loads(other_path.read_text())["machine"] == machine()
+    other_path.write_text(json.dumps({**json.loads(other_path.read_text()), "machine": "node 7"}))
     dest = tmp_path / "export"
     assert main(["sweep", "export", str(sweep), "--to", str(dest)]) == 0
     out = capsys.readouterr().out
     assert "exported 7 finished run(s)" in out
     assert "not exported: 1 run(s) finished at another budget than their job's" in out
-    assert job.id in out and job.id not in set(pd.read_csv(dest / "runs.csv").job_id)
+    runs = pd.read_csv(dest / "runs.csv").set_index("job_id")
+    assert job.id in out and job.id not in runs.index
+    assert runs.loc[other.id, "machine"] == "node 7"

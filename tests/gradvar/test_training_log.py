@@ -118,6 +118,7 @@ def test_cli_logs_one_row_per_update_and_the_reference_every_k(runs):
     stored = json.loads((run / "config.json").read_text())
     stored.pop("package_version")
     stored.pop("source_commit")
+    stored.pop("machine")
     assert stored == json.loads(json.dumps(tiny("asym-ac").to_dict()))  # the flags' mapping
     g = grads_of(run)
     train_rows = metrics(run).query("kind == 'train'")
