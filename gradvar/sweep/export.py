@@ -143,7 +143,9 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
     """Write the finished runs of the sweep in ``sweep_dir`` into ``out`` (see the module)."""
     sweep_dir, out = Path(sweep_dir), Path(out)
     done = [j for j in manifest_jobs(sweep_dir) if (_run_dir(sweep_dir, j) / "DONE").exists()]
-    short = tuple(j.id for j in done if _run_budget(sweep_dir, j) != j.budget)
+    configs = {j.id: json.loads((_run_dir(sweep_dir, j) / "config.json").read_text()) for j in done}
+    # a run copied in to be continued to the job's larger budget is not yet the job's run
+    short = tuple(j.id for j in done if int(configs[j.id]["steps"]) != j.budget)
     finished = [j for j in done if j.id not in short]
     if not finished:
         raise SweepError(f"{sweep_dir} has no finished runs to export")
@@ -151,7 +153,7 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
     for job in finished:
         run = _run_dir(sweep_dir, job)
         metrics = pd.read_parquet(run / "metrics.parquet")
-        config = json.loads((run / "config.json").read_text())
+        config = configs[job.id]
         keys = {
             "job_id": job.id,
             "env": job.env,
@@ -205,12 +207,6 @@ def _copy_measurements(sweep_dir: Path, job: Job, out: Path) -> int:
 
 def _run_dir(sweep_dir: Path, job: Job) -> Path:
     return job_dir(sweep_dir, job.id) / "run"
-
-
-def _run_budget(sweep_dir: Path, job: Job) -> int:
-    """The budget the job's finished run was trained to (its ``config.json``'s ``steps``)."""
-    config = json.loads((_run_dir(sweep_dir, job) / "config.json").read_text())
-    return int(config["steps"])
 
 
 def _merge(path: Path, new: pd.DataFrame, new_ids: set[str]) -> int:
