@@ -341,6 +341,7 @@ folder, on this machine (local), a Ray cluster (ray) or SLURM (slurm, through su
   gradvar sweep status SPEC.toml|DIR        done / running / failed / pending, per job
   gradvar sweep export SPEC.toml|DIR --to OUT   finished runs' binned curves, solves,
                                             provenance and measurements, small enough to commit
+  gradvar sweep export EXPORT --to OUT      merge one export folder into another
 
 `gradvar sweep SPEC.toml ...` and `gradvar sweep --envs ...` are short for `gradvar sweep run`.
 A rerun skips finished jobs, resumes interrupted ones from their checkpoints and retries failed
@@ -491,12 +492,20 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         help="write finished runs' binned curves, solves and provenance to a folder",
         description="Write the finished runs of a sweep as small files to keep "
         "(curves.parquet, solves.csv, runs.csv, measure/<job>/<checkpoint>/), replacing those "
-        "jobs' rows in --to and keeping the rest.",
+        "jobs' rows in --to and keeping the rest. Given an export folder instead, merge it "
+        "into --to the same way.",
     )
-    e.add_argument("target", type=Path, help="the sweep folder, or its TOML spec")
+    e.add_argument(
+        "target",
+        type=Path,
+        help="the sweep folder, or its TOML spec, or an export folder to merge into --to",
+    )
     e.add_argument("--to", required=True, type=Path, help="destination folder")
     e.add_argument(
-        "--bin-steps", type=int, default=10_000, help="env steps per curve bin (default 10000)"
+        "--bin-steps",
+        type=int,
+        default=None,
+        help="env steps per curve bin (default 10000; a sweep folder only)",
     )
 
 
@@ -508,15 +517,33 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _sweep_export(args: argparse.Namespace) -> int:
     from gradvar import sweep
-    from gradvar.sweep.export import export
+    from gradvar.sweep.export import BIN_STEPS, export, is_export, merge
 
-    if args.bin_steps < 1:
-        raise sweep.SweepError(f"--bin-steps must be >= 1, got {args.bin_steps}")
-    done = export(sweep.resolve_sweep_dir(args.target), args.to, args.bin_steps)
-    print(
-        f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to "
-        f"{done.out} ({done.kept} other run(s) kept)"
-    )
+    if is_export(args.target):
+        if args.bin_steps is not None:
+            raise sweep.SweepError(
+                f"--bin-steps applies to a sweep folder; {args.target} is an export, "
+                "whose curves are binned already"
+            )
+        if args.target.resolve() == args.to.resolve():
+            raise sweep.SweepError(f"{args.target} cannot be merged into itself")
+        done = merge(args.target, args.to)
+        verb = f"merged {done.runs} run(s) and {done.measurements} measurement(s) of"
+        print(f"{verb} the export {args.target} into {done.out} ({done.kept} other run(s) kept)")
+    else:
+        bin_steps = BIN_STEPS if args.bin_steps is None else args.bin_steps
+        if bin_steps < 1:
+            raise sweep.SweepError(f"--bin-steps must be >= 1, got {bin_steps}")
+        done = export(sweep.resolve_sweep_dir(args.target), args.to, bin_steps)
+        print(
+            f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to "
+            f"{done.out} ({done.kept} other run(s) kept)"
+        )
+    if done.stale:
+        print(
+            f"removed {done.stale} measurement(s) of earlier runs of the same jobs "
+            "(checkpoints that the new runs replace)"
+        )
     if done.short:
         print(
             f"not exported: {len(done.short)} run(s) finished at another budget than their "

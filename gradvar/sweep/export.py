@@ -21,7 +21,14 @@ smaller:
   the studies read as they read ``gradvar measure``'s own output.
 
 The rows of jobs already in the destination are replaced and those of other jobs kept, so one
-destination gathers a sweep run on several machines, a batch of jobs at a time.
+destination gathers a sweep run on several machines, a batch of jobs at a time. A job's
+measurements are merged likewise, checkpoint by checkpoint; where the job's run is not the one
+the destination held (it ends at other env steps: trained on to a larger budget), the
+destination's measurements of that job that the export does not replace are removed, since
+they measured checkpoints of the earlier run.
+
+:func:`merge` does the same from one export folder into another: the way to gather exports
+made on machines whose sweep folders are gone.
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ from agents.io import atomic_write, atomic_write_parquet, atomic_write_text, mac
 from gradvar.measure import training_log
 from gradvar.report.solve import solve
 from gradvar.sweep.dataset import EXPORT_CURVES, EXPORT_GRADIENTS, EXPORT_RUNS, EXPORT_SOLVES
-from gradvar.sweep.jobs import job_dir, manifest_jobs
+from gradvar.sweep.jobs import MANIFEST, job_dir, manifest_jobs
 from gradvar.sweep.spec import Job, SweepError
 
 #: A measurement's files that are kept (``estimates.parquet``, every draw's numbers, is not);
@@ -85,6 +92,8 @@ class Export:
     short: tuple[str, ...] = ()
     """Jobs whose run folder holds a run finished at another budget than the job's (a run
     copied in to be continued): not the job's run until the sweep has resumed it."""
+    stale: int = 0
+    """Measurements of an earlier run of an exported job removed from ``out/measure``."""
 
 
 def compact_metrics(metrics: pd.DataFrame, bin_steps: int = BIN_STEPS) -> pd.DataFrame:
@@ -183,26 +192,89 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
             }
         )
     new_ids = {j.id for j in finished}
+    retrained = _retrained(out, pd.DataFrame(runs))
     kept = _merge(out / EXPORT_RUNS, pd.DataFrame(runs), new_ids)
     _merge(out / EXPORT_SOLVES, pd.DataFrame(solves), new_ids)
     _merge(out / EXPORT_CURVES, pd.concat(curves, ignore_index=True), new_ids)
     if gradients or (out / EXPORT_GRADIENTS).exists():
         logged = pd.concat(gradients, ignore_index=True) if gradients else pd.DataFrame()
         _merge(out / EXPORT_GRADIENTS, logged, new_ids)
-    measured = sum(_copy_measurements(sweep_dir, job, out) for job in finished)
-    return Export(runs=len(finished), kept=kept, out=out, measurements=measured, short=short)
+    measured, stale = 0, 0
+    for job in finished:
+        copied, removed = _copy_measurements(
+            job_dir(sweep_dir, job.id) / "measure", out / "measure" / job.id, job.id in retrained
+        )
+        measured, stale = measured + copied, stale + removed
+    return Export(
+        runs=len(finished), kept=kept, out=out, measurements=measured, short=short, stale=stale
+    )
 
 
-def _copy_measurements(sweep_dir: Path, job: Job, out: Path) -> int:
-    """Copy the job's finished measurements into ``out/measure/<job id>/``; returns how many."""
-    copied = 0
-    for mdir in sorted((job_dir(sweep_dir, job.id) / "measure").glob("*/verdict.json")):
-        src, dest = mdir.parent, out / "measure" / job.id / mdir.parent.name
+def is_export(folder: str | os.PathLike) -> bool:
+    """Whether ``folder`` is an export (a ``runs.csv``, no sweep manifest) rather than a sweep."""
+    folder = Path(folder)
+    return (folder / EXPORT_RUNS).is_file() and not (folder / MANIFEST).exists()
+
+
+def merge(src: str | os.PathLike, out: str | os.PathLike) -> Export:
+    """Merge the export folder ``src`` into the export folder ``out``, as :func:`export` merges
+    a sweep's finished runs: the rows and measurements of ``src``'s jobs replace ``out``'s, the
+    other jobs of ``out`` are kept."""
+    src, out = Path(src), Path(out)
+    if not is_export(src):
+        raise SweepError(f"{src} is not an export folder ({EXPORT_RUNS} not found)")
+    runs = pd.read_csv(src / EXPORT_RUNS)
+    if runs.empty:
+        raise SweepError(f"{src} has no runs to merge")
+    ids = set(runs["job_id"])
+    retrained = _retrained(out, runs)
+    kept = _merge(out / EXPORT_RUNS, runs, ids)
+    for name in (EXPORT_SOLVES, EXPORT_CURVES, EXPORT_GRADIENTS):
+        path = src / name
+        if path.exists():
+            rows = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+            _merge(out / name, rows, ids)
+        elif (out / name).exists():  # src's runs have none of these rows: none are kept
+            _merge(out / name, pd.DataFrame(), ids)
+    measured, stale = 0, 0
+    for job_id in sorted(ids):
+        copied, removed = _copy_measurements(
+            src / "measure" / job_id, out / "measure" / job_id, job_id in retrained
+        )
+        measured, stale = measured + copied, stale + removed
+    return Export(runs=len(ids), kept=kept, out=out, measurements=measured, stale=stale)
+
+
+def _retrained(out: Path, runs: pd.DataFrame) -> set[str]:
+    """The jobs of ``runs`` that ``out`` holds a different run of (other final env steps)."""
+    path = out / EXPORT_RUNS
+    if not path.exists():
+        return set()
+    held = pd.read_csv(path)
+    if "env_steps" not in held:
+        return set(runs["job_id"]) & set(held["job_id"])
+    held = held.set_index("job_id")["env_steps"]
+    new = runs.set_index("job_id")["env_steps"]
+    # a held row without env steps cannot be told to be the same run: treated as another one
+    return {j for j in new.index.intersection(held.index) if not held[j] == new[j]}
+
+
+def _copy_measurements(src: Path, dest: Path, retrained: bool) -> tuple[int, int]:
+    """Copy the finished measurements in ``src`` (one job's ``measure/``) into ``dest``; where
+    the job was ``retrained``, remove ``dest``'s others. Returns (copied, removed)."""
+    finished = sorted(p.parent for p in src.glob("*/verdict.json"))
+    for mdir in finished:
         for name in MEASURE_FILES:
-            if (src / name).exists():
-                atomic_write(dest / name, lambda tmp, f=src / name: shutil.copyfile(f, tmp))
-        copied += 1
-    return copied
+            if (mdir / name).exists():
+                target = dest / mdir.name / name
+                atomic_write(target, lambda tmp, f=mdir / name: shutil.copyfile(f, tmp))
+    removed = 0
+    if retrained and dest.is_dir():
+        for old in sorted(p for p in dest.iterdir() if p.is_dir()):
+            if old.name not in {m.name for m in finished}:
+                shutil.rmtree(old)
+                removed += 1
+    return len(finished), removed
 
 
 def _run_dir(sweep_dir: Path, job: Job) -> Path:

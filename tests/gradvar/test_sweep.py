@@ -724,3 +724,61 @@ def test_export_leaves_out_a_run_finished_at_another_budget(reference, tmp_path,
     runs = pd.read_csv(dest / "runs.csv").set_index("job_id")
     assert job.id in out and job.id not in runs.index
     assert runs.loc[other.id, "machine"] == "node 7"
+
+
+@pytest.mark.parametrize("source", ["sweep", "export"])
+def test_a_new_run_of_a_job_replaces_the_measurements_of_its_earlier_run(
+    reference, tmp_path, capsys, source
+):
+    """Exporting a sweep, or merging an export of it, into a folder that holds an earlier run
+    of the same job (other final env steps, e.g. a smaller budget) removes that run's
+    measurements that are not replaced; the measurements of the same run are kept."""
+    sweep = tmp_path / "sweep"
+    shutil.copytree(reference, sweep)
+    first, second = manifest_jobs(sweep)[:2]
+    for job in (first, second):
+        mdir = job_dir(sweep, job.id) / "measure" / "early"
+        mdir.mkdir(parents=True)
+        (mdir / "verdict.json").write_text('{"run": "new"}')
+    part = tmp_path / "part"
+    assert main(["sweep", "export", str(sweep), "--to", str(part)]) == 0
+    dest = tmp_path / "dest"
+    shutil.copytree(part, dest)
+    runs = pd.read_csv(dest / "runs.csv")
+    new_steps = runs.set_index("job_id").loc[first.id, "env_steps"]
+    runs.loc[runs.job_id == first.id, "env_steps"] //= 2  # dest holds an earlier, shorter run
+    elsewhere = {"job_id": "elsewhere", "env": "x", "agent": "y", "seed_index": 0, "seed": 1}
+    pd.concat([runs, pd.DataFrame([elsewhere])]).to_csv(dest / "runs.csv", index=False)
+    for job, name in ((first, "early"), (first, "mid"), (second, "mid")):
+        mdir = dest / "measure" / job.id / name
+        mdir.mkdir(parents=True, exist_ok=True)
+        (mdir / "verdict.json").write_text('{"run": "old"}')
+    capsys.readouterr()
+    assert (
+        main(["sweep", "export", str(sweep if source == "sweep" else part), "--to", str(dest)]) == 0
+    )
+    out = capsys.readouterr().out
+    verb = "exported 8 finished run(s)" if source == "sweep" else "merged 8 run(s)"
+    assert f"{verb} and 2 measurement(s)" in out and "(1 other run(s) kept)" in out
+    assert "removed 1 measurement(s) of earlier runs of the same jobs" in out
+    assert {p.name for p in (dest / "measure" / first.id).iterdir()} == {"early"}
+    assert (dest / "measure" / first.id / "early" / "verdict.json").read_text() == '{"run": "new"}'
+    assert {p.name for p in (dest / "measure" / second.id).iterdir()} == {"early", "mid"}
+    merged = pd.read_csv(dest / "runs.csv").set_index("job_id")
+    assert len(merged) == 9 and merged.loc[first.id, "env_steps"] == new_steps
+    for name in ("curves.parquet", "solves.csv"):
+        read = pd.read_parquet if name.endswith(".parquet") else pd.read_csv
+        pd.testing.assert_frame_equal(read(dest / name), read(part / name))
+
+
+def test_merge_refuses_itself_and_bin_steps(reference, tmp_path, capsys):
+    part = tmp_path / "part"
+    assert main(["sweep", "export", str(reference), "--to", str(part)]) == 0
+    capsys.readouterr()
+    assert main(["sweep", "export", str(part), "--to", str(part)]) == 2
+    assert capsys.readouterr().err.endswith("cannot be merged into itself\n")
+    assert (
+        main(["sweep", "export", str(part), "--to", str(tmp_path / "x"), "--bin-steps", "5"]) == 2
+    )
+    assert "--bin-steps applies to a sweep folder" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
