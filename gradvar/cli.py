@@ -11,6 +11,7 @@ import functools
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import agents
 import envs
@@ -25,6 +26,9 @@ from gradvar.choices import (
     split_ints,
     split_list,
 )
+
+if TYPE_CHECKING:  # the sweep package is imported when a sweep command runs
+    from gradvar.sweep.export import Export
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -428,6 +432,13 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         "batch_sizes=[1,2], fit.updates=20; repeatable",
     )
     what.add_argument("--out", type=Path, help="the sweep folder (default: the spec's out)")
+    what.add_argument(
+        "--export-to",
+        type=Path,
+        metavar="DIR",
+        help="after each job that finishes, export the sweep's finished runs into DIR "
+        "(as gradvar sweep export): a machine that goes away keeps its finished work there",
+    )
     where = r.add_argument_group("where to run it (each overrides the spec's [executor] table)")
     where.add_argument("--executor", choices=EXECUTORS, help="default local")
     where.add_argument(
@@ -527,29 +538,35 @@ def _sweep_export(args: argparse.Namespace) -> int:
             )
         if args.target.resolve() == args.to.resolve():
             raise sweep.SweepError(f"{args.target} cannot be merged into itself")
-        done = merge(args.target, args.to)
-        verb = f"merged {done.runs} run(s) and {done.measurements} measurement(s) of"
-        print(f"{verb} the export {args.target} into {done.out} ({done.kept} other run(s) kept)")
+        print(_export_lines(merge(args.target, args.to), merged=args.target))
+        return 0
+    bin_steps = BIN_STEPS if args.bin_steps is None else args.bin_steps
+    if bin_steps < 1:
+        raise sweep.SweepError(f"--bin-steps must be >= 1, got {bin_steps}")
+    print(_export_lines(export(sweep.resolve_sweep_dir(args.target), args.to, bin_steps)))
+    return 0
+
+
+def _export_lines(done: Export, merged: Path | None = None) -> str:
+    """What an export (or, from ``merged``, a merge) wrote: a line, and one for each thing left
+    out or removed."""
+    if merged is None:
+        lines = [f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to"]
     else:
-        bin_steps = BIN_STEPS if args.bin_steps is None else args.bin_steps
-        if bin_steps < 1:
-            raise sweep.SweepError(f"--bin-steps must be >= 1, got {bin_steps}")
-        done = export(sweep.resolve_sweep_dir(args.target), args.to, bin_steps)
-        print(
-            f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to "
-            f"{done.out} ({done.kept} other run(s) kept)"
-        )
+        lines = [f"merged {done.runs} run(s) and {done.measurements} measurement(s) of the export"]
+        lines[0] += f" {merged} into"
+    lines[0] += f" {done.out} ({done.kept} other run(s) kept)"
     if done.stale:
-        print(
+        lines.append(
             f"removed {done.stale} measurement(s) of earlier runs of the same jobs "
             "(checkpoints that the new runs replace)"
         )
     if done.short:
-        print(
+        lines.append(
             f"not exported: {len(done.short)} run(s) finished at another budget than their "
             f"job's, to be resumed by the sweep: {', '.join(done.short)}"
         )
-    return 0
+    return "\n".join(lines)
 
 
 def _sweep_run(args: argparse.Namespace) -> int:
@@ -557,6 +574,7 @@ def _sweep_run(args: argparse.Namespace) -> int:
 
     from gradvar import sweep
     from gradvar.sweep.executors import ExecutorOptions
+    from gradvar.sweep.export import export
 
     flags = {
         "envs": args.envs and list(args.envs),
@@ -604,6 +622,10 @@ def _sweep_run(args: argparse.Namespace) -> int:
     )
     if options.kind == "local" and options.device is not None:
         resolve_device(options.device)  # the jobs run here: fail once, not once per job
+    if args.export_to is not None and (args.export_to / sweep.MANIFEST).exists():
+        raise sweep.SweepError(
+            f"--export-to {args.export_to} is a sweep folder; give an export folder"
+        )
     jobs = sweep.prepare(spec, out, force=args.force)
     if args.seed_indices is not None:
         jobs = sweep.select_seed_indices(jobs, args.seed_indices, spec.seeds)
@@ -622,9 +644,15 @@ def _sweep_run(args: argparse.Namespace) -> int:
         if outcome["error"]:
             line += f": {outcome['error']}"
         bar.write(line)
+        if outcome["outcome"] == "done" and args.export_to is not None:
+            bar.write(_export_lines(export(out, args.export_to)))
 
     sweep.run_jobs(out, jobs, options, report)
     bar.close()
+    if args.export_to is not None and any(
+        (sweep.job_dir(out, j.id) / "DONE").exists() for j in jobs
+    ):
+        print(_export_lines(export(out, args.export_to)))  # the jobs done before this run too
     statuses = sweep.sweep_status(out)
     print(sweep.format_status(out, statuses))
     if options.kind == "slurm" and not options.wait:

@@ -21,7 +21,8 @@ smaller:
   the studies read as they read ``gradvar measure``'s own output.
 
 The rows of jobs already in the destination are replaced and those of other jobs kept, so one
-destination gathers a sweep run on several machines, a batch of jobs at a time. A job's
+destination gathers a sweep run on several machines, a batch of jobs at a time; exports into
+one destination from several processes at once take turns (a lock on the folder). A job's
 measurements are merged likewise, checkpoint by checkpoint; where the job's run is not the one
 the destination held (it ends at other env steps: trained on to a larger budget), the
 destination's measurements of that job that the export does not replace are removed, since
@@ -33,9 +34,12 @@ made on machines whose sweep folders are gone.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,6 +162,19 @@ def export(sweep_dir: str | os.PathLike, out: str | os.PathLike, bin_steps: int 
     finished = [j for j in done if j.id not in short]
     if not finished:
         raise SweepError(f"{sweep_dir} has no finished runs to export")
+    with _held(out):
+        return _write(sweep_dir, out, finished, configs, short, bin_steps)
+
+
+def _write(
+    sweep_dir: Path,
+    out: Path,
+    finished: list[Job],
+    configs: dict[str, dict],
+    short: tuple[str, ...],
+    bin_steps: int,
+) -> Export:
+    """:func:`export`'s writing of the ``finished`` jobs' files, with ``out`` held."""
     curves, solves, runs, gradients = [], [], [], []
     for job in finished:
         run = _run_dir(sweep_dir, job)
@@ -226,6 +243,12 @@ def merge(src: str | os.PathLike, out: str | os.PathLike) -> Export:
     runs = pd.read_csv(src / EXPORT_RUNS)
     if runs.empty:
         raise SweepError(f"{src} has no runs to merge")
+    with _held(out):
+        return _merge_export(src, out, runs)
+
+
+def _merge_export(src: Path, out: Path, runs: pd.DataFrame) -> Export:
+    """:func:`merge`'s writing, with ``out`` held."""
     ids = set(runs["job_id"])
     retrained = _retrained(out, runs)
     kept = _merge(out / EXPORT_RUNS, runs, ids)
@@ -243,6 +266,19 @@ def merge(src: str | os.PathLike, out: str | os.PathLike) -> Export:
         )
         measured, stale = measured + copied, stale + removed
     return Export(runs=len(ids), kept=kept, out=out, measurements=measured, stale=stale)
+
+
+@contextlib.contextmanager
+def _held(out: Path) -> Iterator[None]:
+    """``out`` (made if missing) locked for this process: the read, merge and write of its
+    files by two exports at once would lose one of them."""
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # released when fd is closed
+        yield
+    finally:
+        os.close(fd)
 
 
 def _retrained(out: Path, runs: pd.DataFrame) -> set[str]:

@@ -782,3 +782,21 @@ def test_merge_refuses_itself_and_bin_steps(reference, tmp_path, capsys):
     )
     assert "--bin-steps applies to a sweep folder" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_export_to_exports_each_job_as_it_finishes(reference, tmp_path, capsys):
+    """`--export-to DIR` exports after every job that finishes (and once at the end, for the
+    jobs done before), so a machine that goes away has left its finished work in DIR."""
+    sweep = tmp_path / "sweep"
+    shutil.copytree(reference, sweep)
+    job = manifest_jobs(sweep)[0]
+    (job_dir(sweep, job.id) / "DONE").unlink()  # the job's run is finished: only its rows remain
+    dest = tmp_path / "export"
+    capsys.readouterr()
+    assert main(sweep_args(sweep, "--export-to", str(dest))) == 0
+    out = capsys.readouterr().out
+    assert f"done    {job.id}" in out
+    assert out.count("exported 8 finished run(s) and 0 measurement(s) to") == 2
+    assert set(pd.read_csv(dest / "runs.csv").job_id) == {j.id for j in manifest_jobs(sweep)}
+    assert main(sweep_args(sweep, "--export-to", str(sweep))) == 2
+    assert "is a sweep folder; give an export folder" in capsys.readouterr().err
