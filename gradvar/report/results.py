@@ -376,11 +376,16 @@ class Results:
     def verdicts(self) -> pd.DataFrame:
         """One row per measured checkpoint: the verdict with learned and with oracle critics."""
         rows, run_configs = [], []
+        # the training stage is a checkpoint's env steps over the run's budget: the largest in
+        # the configs of the run's measured checkpoints, in this measurement or another of the
+        # same run, since a run extended with --resume --steps records the larger budget only
+        # in its later checkpoints (a sweep measures each checkpoint on its own)
+        budgets: dict[str, int] = {}
         for m in self.measurements:
-            # the training stage is a checkpoint's env steps over the run's budget: the largest
-            # in the measured checkpoints' configs, since a run extended with --resume --steps
-            # records the larger budget only in its later checkpoints
-            budget = max((r.get("steps") or 0 for r in m.config.get("runs", [])), default=0)
+            run, largest = _measured_run_of(m), _largest_budget(m)
+            budgets[run] = max(budgets.get(run, 0), largest)
+        for m in self.measurements:
+            budget = budgets[_measured_run_of(m)]
             settings = m.config.get("measure", {})
             run_config = (m.config.get("runs") or [{}])[0]
             for c, form in _checkpoint_forms(m.verdict.get("checkpoints", []), settings):
@@ -428,6 +433,21 @@ class Results:
                 [(r["env"], r["agent"], cfg) for r, cfg in zip(rows, run_configs)], ignore={"steps"}
             )
         return frame
+
+
+def _measured_run_of(m: Measurement) -> str:
+    """What names the run a measurement measured: its sweep job, else the run folder of its
+    checkpoints (``<run>/checkpoints/<file>.pt``), else the measurement itself."""
+    job = m.config.get("sweep_job") or m.job_id
+    if job:
+        return f"job {job}"
+    folders = sorted({str(Path(c).parent.parent) for c in m.config.get("checkpoints", [])})
+    return f"run {folders[0]}" if len(folders) == 1 else f"measurement {m.path}"
+
+
+def _largest_budget(m: Measurement) -> int:
+    """The largest budget (env steps) in the configs of the checkpoints ``m`` measured."""
+    return max((r.get("steps") or 0 for r in m.config.get("runs", [])), default=0)
 
 
 def _checkpoint_forms(checkpoints: list[dict[str, Any]], settings: dict[str, Any]):

@@ -320,6 +320,33 @@ def test_the_stage_of_an_extended_run_uses_its_largest_budget(tmp_path):
     assert found.verdicts()["stage"].tolist() == [0.05, 1.0]
 
 
+@pytest.mark.parametrize("same_run", ["sweep_job", "run_folder"])
+def test_the_stage_of_an_extended_run_measured_a_checkpoint_at_a_time(tmp_path, same_run):
+    """A sweep measures each checkpoint on its own: the budget of a run extended from 1.5M to
+    3M env steps is the largest over every measurement of that run, so its 1.5M checkpoint is
+    at 50%, not at 100% of the budget its own config records. Another run of the same seed
+    (another job, another run folder) keeps its own budget."""
+
+    def measured(name, run, steps, budget):
+        ckpt = f"{run}/checkpoints/step_{steps:010d}.pt"
+        config = {"checkpoints": [ckpt], "measure": {}, "runs": [{"steps": budget}]}
+        if same_run == "sweep_job":
+            config["sweep_job"] = run
+        verdict = {"checkpoints": [{"checkpoint_steps": steps}]}
+        return gr.Measurement(tmp_path / name, "shopping-6", "asym-ac", 0, config, verdict)
+
+    found = gr.Results(
+        tmp_path,
+        [],
+        [
+            measured("mid", "job-a", 1_500_000, 1_500_000),
+            measured("final", "job-a", 3_000_000, 3_000_000),
+            measured("other", "job-b", 1_500_000, 1_500_000),
+        ],
+    )
+    assert found.verdicts()["stage"].tolist() == [0.5, 1.0, 1.0]
+
+
 def test_stored_verdicts_are_stated_with_todays_rules(tmp_path):
     # a verdict.json of an earlier version: a tie it called a failed claim
     tie = {
