@@ -536,8 +536,6 @@ def _sweep_export(args: argparse.Namespace) -> int:
                 f"--bin-steps applies to a sweep folder; {args.target} is an export, "
                 "whose curves are binned already"
             )
-        if args.target.resolve() == args.to.resolve():
-            raise sweep.SweepError(f"{args.target} cannot be merged into itself")
         print(_export_lines(merge(args.target, args.to), merged=args.target))
         return 0
     bin_steps = BIN_STEPS if args.bin_steps is None else args.bin_steps
@@ -550,12 +548,13 @@ def _sweep_export(args: argparse.Namespace) -> int:
 def _export_lines(done: Export, merged: Path | None = None) -> str:
     """What an export (or, from ``merged``, a merge) wrote: a line, and one for each thing left
     out or removed."""
-    if merged is None:
-        lines = [f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to"]
-    else:
-        lines = [f"merged {done.runs} run(s) and {done.measurements} measurement(s) of the export"]
-        lines[0] += f" {merged} into"
-    lines[0] += f" {done.out} ({done.kept} other run(s) kept)"
+    head = (
+        f"exported {done.runs} finished run(s) and {done.measurements} measurement(s) to"
+        if merged is None
+        else f"merged {done.runs} run(s) and {done.measurements} measurement(s) of the export "
+        f"{merged} into"
+    )
+    lines = [f"{head} {done.out} ({done.kept} other run(s) kept)"]
     if done.stale:
         lines.append(
             f"removed {done.stale} measurement(s) of earlier runs of the same jobs "

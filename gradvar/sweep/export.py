@@ -238,6 +238,8 @@ def merge(src: str | os.PathLike, out: str | os.PathLike) -> Export:
     a sweep's finished runs: the rows and measurements of ``src``'s jobs replace ``out``'s, the
     other jobs of ``out`` are kept."""
     src, out = Path(src), Path(out)
+    if src.resolve() == out.resolve():
+        raise SweepError(f"{src} cannot be merged into itself")
     if not is_export(src):
         raise SweepError(f"{src} is not an export folder ({EXPORT_RUNS} not found)")
     runs = pd.read_csv(src / EXPORT_RUNS)
