@@ -209,8 +209,9 @@ def _write(
             }
         )
     new_ids = {j.id for j in finished}
-    retrained = _retrained(out, pd.DataFrame(runs))
-    kept = _merge(out / EXPORT_RUNS, pd.DataFrame(runs), new_ids)
+    runs_frame = pd.DataFrame(runs)
+    retrained = _retrained(out, runs_frame)
+    kept = _merge(out / EXPORT_RUNS, runs_frame, new_ids)
     _merge(out / EXPORT_SOLVES, pd.DataFrame(solves), new_ids)
     _merge(out / EXPORT_CURVES, pd.concat(curves, ignore_index=True), new_ids)
     if gradients or (out / EXPORT_GRADIENTS).exists():
