@@ -296,6 +296,285 @@ def start_run(
     return agent, learner, env, gen, log, counters
 
 
+@dataclass(frozen=True)
+class Resumption:
+    """What a run directory gives a starting run."""
+
+    data: dict[str, Any] | None
+    """The checkpoint to continue from (``None``: a fresh start)."""
+    extending: bool
+    """Whether the run is a finished one continued to a larger budget."""
+
+
+def find_resumption(out: Path, cfg: TrainConfig, resume: bool) -> Resumption | None:
+    """Where a run of ``cfg`` in ``out`` starts from; ``None`` when ``resume`` finds it already
+    finished at ``cfg.steps`` (there is nothing to do)."""
+    latest = out / "checkpoints" / "latest.pt"
+    data = ckpt.load(latest) if resume and latest.exists() else None
+    stored = ckpt.config_of(data) if data is not None else None
+    if data is not None:
+        check_resume(out, stored, cfg, json.loads(data["counters"])["env_steps"])
+    if not (resume and (out / "DONE").exists()):
+        return Resumption(data, extending=False)
+    if (stored if stored is not None else stored_config(out)).get("steps") == cfg.steps:
+        return None
+    if data is None:
+        raise RunExistsError(
+            f"{out} holds a finished run without checkpoints/latest.pt: "
+            "there is nothing to continue to a larger --steps from"
+        )
+    # DONE goes (and config.json changes) only with the first checkpoint at the new budget:
+    # until then the finished run stays as it was
+    return Resumption(data, extending=True)
+
+
+@dataclass
+class TrainingRun:
+    """A run in progress: its config, directory, learner, streams, log and schedule.
+
+    :func:`open_run` makes one, :meth:`train_to_budget` trains it and :meth:`finish` closes it.
+    """
+
+    cfg: TrainConfig
+    out: Path
+    agent: Agent
+    learner: Learner
+    env: Any
+    gen: torch.Generator
+    log: RowLog
+    counters: Counters
+    hooks: tuple[TrainHook, ...]
+    watch: SolveWatch | None
+    """The solve watch (``stop_when_solved``)."""
+    writer: Any
+    """The tensorboard writer (``tensorboard``)."""
+    milestone_steps: list[int]
+    extending: bool
+    """A finished run continued to a larger budget, until its first checkpoint at the new
+    budget."""
+
+    @property
+    def latest(self) -> Path:
+        return self.out / "checkpoints" / "latest.pt"
+
+    def save_checkpoint(self, final: bool = False) -> None:
+        """Write the metrics, the hooks' files and ``latest.pt``."""
+        if self.extending:  # the run is no longer the finished one
+            (self.out / "DONE").unlink()
+            write_run_config(self.out, self.cfg)
+            self.extending = False
+        # rows first: a kill between the writes leaves metrics.parquet ahead of the checkpoint,
+        # and a resume reads only the prefix the checkpoint names
+        self.log.write(self.out / "metrics.parquet", force=final)
+        states = {}
+        for hook in self.hooks:
+            hook.write(self.out, final)
+            states.update(hook.state())
+        ckpt.save(
+            self.latest,
+            {
+                **checkpoint_payload(
+                    self.cfg, learner_state(self.learner), self.gen, self.env, self.counters
+                ),
+                **self.log.state(),
+                **states,
+            },
+        )
+
+    def keep_milestones(self, final: bool) -> None:
+        """Keep a checkpoint ``step_<env steps>.pt`` of every milestone now due."""
+        counters = self.counters
+        for m in self.milestone_steps:
+            due = counters.env_steps >= m or (final and m >= self.cfg.steps)
+            if due and m not in counters.milestones_done:
+                counters.milestones_done.append(m)
+                ckpt.save(
+                    self.out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
+                    checkpoint_payload(
+                        self.cfg, learner_state(self.learner), self.gen, self.env, counters
+                    ),
+                )
+
+    def eval_row(self, scheduled: bool = True) -> dict[str, Any]:
+        """Evaluate the agent now and log the row."""
+        counters = self.counters
+        row = {
+            "kind": "eval",
+            "env_steps": counters.env_steps,
+            "update": counters.update,
+            "episodes": counters.episodes,
+            **evaluate(self.agent, self.cfg, counters.evals_done),
+        }
+        # the final evaluation is not on the schedule: a run continued to a larger budget
+        # then evaluates when, and with the seeds that, a run started with it does
+        counters.evals_done += scheduled
+        self.log.append(row)
+        return row
+
+    def update_once(self, attempt: Attempt) -> dict[str, Any] | None:
+        """Sample a batch, update on it, log, evaluate and checkpoint when due; returns the
+        evaluation that confirmed a solve, if this one did."""
+        cfg, counters = self.cfg, self.counters
+        batch = sample_episodes(
+            self.env,
+            self.agent.frozen_policy_step(),
+            self.agent.initial_hidden(self.env.num_envs),
+            self.gen,
+        )
+        # the A2C update's order (docs/training.md): the batch's steps are counted before the
+        # entropy weight and the target sync read the step count
+        counted = counters.env_steps + batch.num_steps
+        weight = entropy_weight(cfg, counted)
+        if (
+            counters.last_target_sync is None
+            or counted - counters.last_target_sync >= cfg.target_update_steps
+        ):
+            self.learner.sync_targets()
+            counters.last_target_sync = counted
+        for hook in self.hooks:
+            hook.before_update(self.learner, batch, counters.update, counters.env_steps)
+        metrics = update(self.learner, batch, cfg, weight)
+        counters.env_steps += batch.num_steps
+        counters.update += 1
+        counters.episodes += batch.batch_size
+        elapsed = time.perf_counter() - attempt.start
+        counters.wall_seconds = attempt.wall_at_start + elapsed
+        row = {
+            "kind": "train",
+            "env_steps": counters.env_steps,
+            "update": counters.update,
+            "episodes": counters.episodes,
+            "return_mean": float(batch.returns().mean()),
+            "length_mean": float(batch.lengths.float().mean()),
+            "entropy_weight": weight,
+            **metrics,
+            "wall_time": counters.wall_seconds,
+            # the rate of this attempt alone
+            "steps_per_second": (counters.env_steps - attempt.steps_at_start) / max(elapsed, 1e-9),
+        }
+        self.log.append(row)
+        if self.watch is not None:
+            self.watch.add_update(batch.batch_size, row["return_mean"])
+        if self.writer is not None:
+            for k, v in row.items():
+                if isinstance(v, float):
+                    self.writer.add_scalar(k, v, counters.env_steps)
+        solved = None
+        if cfg.eval_every and counters.env_steps >= (counters.evals_done + 1) * cfg.eval_every:
+            evaluated = self.eval_row()
+            if self.watch is not None and self.watch.confirms(
+                evaluated["eval_return_sampled"], cfg.eval_episodes
+            ):
+                solved = evaluated
+        self.keep_milestones(final=False)
+        if counters.update % cfg.checkpoint_every == 0:
+            self.save_checkpoint()
+        attempt.bar.update(min(batch.num_steps, max(cfg.steps - attempt.bar.n, 0)))
+        attempt.bar.set_postfix(
+            ret=f"{row['return_mean']:.2f}", sps=f"{row['steps_per_second']:.0f}"
+        )
+        return solved
+
+    def train_to_budget(self, progress: bool | None) -> dict[str, Any] | None:
+        """Update until the budget is spent or an evaluation confirms a solve; returns that
+        evaluation, if one did."""
+        attempt = Attempt(
+            start=time.perf_counter(),
+            steps_at_start=self.counters.env_steps,
+            wall_at_start=self.counters.wall_seconds,
+            bar=tqdm(
+                total=self.cfg.steps,
+                initial=min(self.counters.env_steps, self.cfg.steps),
+                unit="step",
+                disable=not (sys.stderr.isatty() if progress is None else progress),
+                desc=f"{self.cfg.agent} {self.cfg.env}",
+            ),
+        )
+        solved = None
+        while self.counters.env_steps < self.cfg.steps and solved is None:
+            solved = self.update_once(attempt)
+        attempt.bar.close()
+        return solved
+
+    def finish(self, solved: dict[str, Any] | None) -> dict[str, Any]:
+        """The final evaluation, milestones and checkpoint, then ``DONE``; returns what DONE
+        says. ``solved`` is :meth:`train_to_budget`'s."""
+        cfg = self.cfg
+        # a solved run ends on the evaluation that confirmed it, which is its final one
+        final = solved if solved is not None else self.eval_row(scheduled=False)
+        if solved is None and self.watch is not None:
+            confirmed = self.watch.confirms(final["eval_return_sampled"], cfg.eval_episodes)
+            solved = final if confirmed else None
+        self.keep_milestones(final=True)
+        self.save_checkpoint(final=True)
+        if self.writer is not None:
+            self.writer.close()
+        summary = {
+            "env_steps": self.counters.env_steps,
+            "updates": self.counters.update,
+            "final_eval_return_greedy": final["eval_return_greedy"],
+            "final_eval_return_sampled": final["eval_return_sampled"],
+        }
+        if cfg.stop_when_solved:
+            summary["solved_at"] = solved["env_steps"] if solved is not None else None
+        atomic_write_text(self.out / "DONE", json.dumps(summary, indent=2))
+        return summary
+
+
+@dataclass
+class Attempt:
+    """One process's stretch of a run (a resume starts another): its clock and progress bar."""
+
+    start: float
+    """``time.perf_counter()`` when it started."""
+    steps_at_start: int
+    wall_at_start: float
+    bar: Any
+
+
+def open_run(
+    cfg: TrainConfig,
+    device: torch.device,
+    out: Path,
+    found: Resumption,
+    hooks: tuple[TrainHook, ...],
+) -> TrainingRun:
+    """Build (fresh) or restore (``found.data``) the run of ``cfg`` in ``out`` and write what a
+    started run has: its directory, ``config.json`` (unless extending: that waits for the
+    first checkpoint at the new budget) and its first milestone."""
+    agent, learner, env, gen, log, counters = start_run(cfg, device, out, found.data)
+    if found.data is not None:
+        for hook in hooks:
+            hook.restore(out, counters.update, found.data)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in (out / "DONE", out / "metrics.parquet"):
+            stale.unlink(missing_ok=True)
+    watch = solve_watch(cfg, log.frame()) if cfg.stop_when_solved else None
+    if not found.extending:
+        write_run_config(out, cfg)
+    run = TrainingRun(
+        cfg=cfg,
+        out=out,
+        agent=agent,
+        learner=learner,
+        env=env,
+        gen=gen,
+        log=log,
+        counters=counters,
+        hooks=hooks,
+        watch=watch,
+        writer=_tensorboard(out) if cfg.tensorboard else None,
+        milestone_steps=sorted({int(round(m * cfg.steps)) for m in cfg.milestones}),
+        extending=found.extending,
+    )
+    if found.data is None:
+        run.keep_milestones(final=False)
+    else:
+        skip_missed_milestones(out, run.milestone_steps, counters)
+    return run
+
+
 def train(
     cfg: TrainConfig,
     out_dir: str | Path,
@@ -320,172 +599,12 @@ def train(
             "log_gradients needs a gradient-logging hook passed as hooks= "
             "(`gradvar train` passes one)"
         )
-    latest = out / "checkpoints" / "latest.pt"
-    resuming = resume and latest.exists()
-    data = ckpt.load(latest) if resuming else None
-    stored = ckpt.config_of(data) if data is not None else None
-    if data is not None:
-        check_resume(out, stored, cfg, json.loads(data["counters"])["env_steps"])
-    done = out / "DONE"
-    extending = False
-    if resume and done.exists():
-        if (stored if stored is not None else stored_config(out)).get("steps") == cfg.steps:
-            return out
-        if data is None:
-            raise RunExistsError(
-                f"{out} holds a finished run without checkpoints/latest.pt: "
-                "there is nothing to continue to a larger --steps from"
-            )
-        # DONE goes (and config.json changes) only with the first checkpoint at the new budget:
-        # until then the finished run stays as it was
-        extending = True
+    found = find_resumption(out, cfg, resume)
+    if found is None:
+        return out
     torch.set_num_threads(cfg.threads)
-    agent, learner, env, gen, log, counters = start_run(cfg, device, out, data)
-    if data is not None:
-        for hook in hooks:
-            hook.restore(out, counters.update, data)
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        for stale in (out / "DONE", out / "metrics.parquet"):
-            stale.unlink(missing_ok=True)
-    watch = solve_watch(cfg, log.frame()) if cfg.stop_when_solved else None
-
-    if not extending:
-        write_run_config(out, cfg)
-    writer = _tensorboard(out) if cfg.tensorboard else None
-    milestone_steps = sorted({int(round(m * cfg.steps)) for m in cfg.milestones})
-
-    def save_checkpoint(final: bool = False) -> None:
-        nonlocal extending
-        if extending:  # the run is no longer the finished one
-            done.unlink()
-            write_run_config(out, cfg)
-            extending = False
-        # rows first: a kill between the writes leaves metrics.parquet ahead of the checkpoint,
-        # and a resume reads only the prefix the checkpoint names
-        log.write(out / "metrics.parquet", force=final)
-        states = {}
-        for hook in hooks:
-            hook.write(out, final)
-            states.update(hook.state())
-        ckpt.save(
-            latest,
-            {
-                **checkpoint_payload(cfg, learner_state(learner), gen, env, counters),
-                **log.state(),
-                **states,
-            },
-        )
-
-    def keep_milestones(final: bool) -> None:
-        for m in milestone_steps:
-            due = counters.env_steps >= m or (final and m >= cfg.steps)
-            if due and m not in counters.milestones_done:
-                counters.milestones_done.append(m)
-                ckpt.save(
-                    out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
-                    checkpoint_payload(cfg, learner_state(learner), gen, env, counters),
-                )
-
-    def eval_row(scheduled: bool = True) -> dict[str, Any]:
-        row = {
-            "kind": "eval",
-            "env_steps": counters.env_steps,
-            "update": counters.update,
-            "episodes": counters.episodes,
-            **evaluate(agent, cfg, counters.evals_done),
-        }
-        # the final evaluation is not on the schedule: a run continued to a larger budget
-        # then evaluates when, and with the seeds that, a run started with it does
-        counters.evals_done += scheduled
-        log.append(row)
-        return row
-
-    if not resuming:
-        keep_milestones(final=False)
-    else:
-        skip_missed_milestones(out, milestone_steps, counters)
-    bar = tqdm(
-        total=cfg.steps,
-        initial=min(counters.env_steps, cfg.steps),
-        unit="step",
-        disable=not (sys.stderr.isatty() if progress is None else progress),
-        desc=f"{cfg.agent} {cfg.env}",
-    )
-    start = time.perf_counter()
-    steps_at_start, wall_at_start = counters.env_steps, counters.wall_seconds
-    solved: dict[str, Any] | None = None  # the evaluation that confirmed a solve
-    while counters.env_steps < cfg.steps and solved is None:
-        batch = sample_episodes(
-            env, agent.frozen_policy_step(), agent.initial_hidden(env.num_envs), gen
-        )
-        # the A2C update's order (docs/training.md): the batch's steps are counted before the
-        # entropy weight and the target sync read the step count
-        counted = counters.env_steps + batch.num_steps
-        weight = entropy_weight(cfg, counted)
-        if (
-            counters.last_target_sync is None
-            or counted - counters.last_target_sync >= cfg.target_update_steps
-        ):
-            learner.sync_targets()
-            counters.last_target_sync = counted
-        for hook in hooks:
-            hook.before_update(learner, batch, counters.update, counters.env_steps)
-        metrics = update(learner, batch, cfg, weight)
-        counters.env_steps += batch.num_steps
-        counters.update += 1
-        counters.episodes += batch.batch_size
-        elapsed = time.perf_counter() - start
-        counters.wall_seconds = wall_at_start + elapsed
-        row = {
-            "kind": "train",
-            "env_steps": counters.env_steps,
-            "update": counters.update,
-            "episodes": counters.episodes,
-            "return_mean": float(batch.returns().mean()),
-            "length_mean": float(batch.lengths.float().mean()),
-            "entropy_weight": weight,
-            **metrics,
-            "wall_time": counters.wall_seconds,
-            # the rate of this attempt alone
-            "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9),
-        }
-        log.append(row)
-        if watch is not None:
-            watch.add_update(batch.batch_size, row["return_mean"])
-        if writer is not None:
-            for k, v in row.items():
-                if isinstance(v, float):
-                    writer.add_scalar(k, v, counters.env_steps)
-        if cfg.eval_every and counters.env_steps >= (counters.evals_done + 1) * cfg.eval_every:
-            evaluated = eval_row()
-            if watch is not None and watch.confirms(
-                evaluated["eval_return_sampled"], cfg.eval_episodes
-            ):
-                solved = evaluated
-        keep_milestones(final=False)
-        if counters.update % cfg.checkpoint_every == 0:
-            save_checkpoint()
-        bar.update(min(batch.num_steps, max(cfg.steps - bar.n, 0)))
-        bar.set_postfix(ret=f"{row['return_mean']:.2f}", sps=f"{row['steps_per_second']:.0f}")
-    bar.close()
-    # a solved run ends on the evaluation that confirmed it, which is its final one
-    final = solved if solved is not None else eval_row(scheduled=False)
-    if solved is None and watch is not None:
-        solved = final if watch.confirms(final["eval_return_sampled"], cfg.eval_episodes) else None
-    keep_milestones(final=True)
-    save_checkpoint(final=True)
-    if writer is not None:
-        writer.close()
-    summary = {
-        "env_steps": counters.env_steps,
-        "updates": counters.update,
-        "final_eval_return_greedy": final["eval_return_greedy"],
-        "final_eval_return_sampled": final["eval_return_sampled"],
-    }
-    if cfg.stop_when_solved:
-        summary["solved_at"] = solved["env_steps"] if solved is not None else None
-    atomic_write_text(out / "DONE", json.dumps(summary, indent=2))
+    run = open_run(cfg, device, out, found, hooks)
+    run.finish(run.train_to_budget(progress))
     return out
 
 
