@@ -53,13 +53,16 @@ from agents.train import (
     check_out_dir,
     check_resume,
     checkpoint_payload,
+    done_summary,
     entropy_weight,
-    evaluate,
+    eval_row,
     learner_state,
     skip_missed_milestones,
     solve_watch,
     start_run,
     stored_config,
+    take_due_milestones,
+    train_row,
     write_run_config,
 )
 
@@ -242,24 +245,10 @@ def train_lockstep(
         _recover_commit(outs)
     torch.set_num_threads(base.threads)
 
-    seeds: list[_Seed] = []
-    for cfg, out in zip(cfgs, outs):
-        seed = _open_seed(cfg, out, resume, device)
-        if seed is not None:
-            seeds.append(seed)
-    live = [s for s in seeds if s.summary is None]
-    for s in seeds:
-        if s.summary is not None:  # finished at the last group checkpoint, before its DONE
-            atomic_write_text(s.out / "DONE", json.dumps(s.summary, indent=2))
+    seeds = [_open_seed(cfg, out, resume, device) for cfg, out in zip(cfgs, outs)]
+    live = _unfinished([s for s in seeds if s is not None])
     if not live:
         return outs
-    updates = {s.counters.update for s in live}
-    if len(updates) != 1:
-        raise RunExistsError(
-            "the unfinished seeds' checkpoints are at different updates "
-            f"({ {str(s.out): s.counters.update for s in live} }): they do not come from one "
-            "lockstep run; resume them one by one with gradvar train --resume"
-        )
     for s in live:
         _begin(s)
     learner = _stacked_learner(base, [s.state for s in live], device)
@@ -274,68 +263,10 @@ def train_lockstep(
         desc=f"{base.agent} {base.env} x{len(live)}",
     )
     start = time.perf_counter()
-    E = base.episodes_per_update
+    updates_made = 0
     while live:
-        batch = sample_seed_blocks(
-            [s.env for s in live],
-            stacked_policy_step(learner.agent),
-            learner.agent.initial_hidden(len(live) * E),
-            [s.gen for s in live],
-        )
-        blocks = [slice(k * E, (k + 1) * E) for k in range(len(live))]
-        steps = [int(batch.lengths[b].sum()) for b in blocks]
-        # each seed's order of agents.train: its steps counted before its entropy weight and
-        # its target sync read them
-        counted = [s.counters.env_steps + n for s, n in zip(live, steps)]
-        weights = [entropy_weight(base, c) for c in counted]
-        sync = [
-            k
-            for k, s in enumerate(live)
-            if s.counters.last_target_sync is None
-            or counted[k] - s.counters.last_target_sync >= base.target_update_steps
-        ]
-        if sync:
-            _sync_seed_targets(learner, sync)
-            for k in sync:
-                live[k].counters.last_target_sync = counted[k]
-        metrics = update_seeds(
-            learner, batch, base, torch.tensor(weights, device=batch.rewards.device)
-        )
-        returns = batch.returns()
-        lengths = batch.lengths.float()
-        elapsed = time.perf_counter() - start
-        finishing: list[int] = []
-        for k, s in enumerate(live):
-            c = s.counters
-            c.env_steps += steps[k]
-            c.update += 1
-            c.episodes += E
-            c.wall_seconds = s.wall_at_start + elapsed
-            row = {
-                "kind": "train",
-                "env_steps": c.env_steps,
-                "update": c.update,
-                "episodes": c.episodes,
-                "return_mean": float(returns[blocks[k]].mean()),
-                "length_mean": float(lengths[blocks[k]].mean()),
-                "entropy_weight": weights[k],
-                **metrics[k],
-                "wall_time": c.wall_seconds,
-                "steps_per_second": (c.env_steps - s.steps_at_start) / max(elapsed, 1e-9),
-            }
-            s.log.append(row)
-            if s.watch is not None:
-                s.watch.add_update(E, row["return_mean"])
-            if s.cfg.eval_every and c.env_steps >= (c.evals_done + 1) * s.cfg.eval_every:
-                evaluated = _eval_row(s, learner, k)
-                if s.watch is not None and s.watch.confirms(
-                    evaluated["eval_return_sampled"], s.cfg.eval_episodes
-                ):
-                    s.solved = evaluated
-            _keep_milestones(s, learner, k, final=False)
-            if c.env_steps >= s.cfg.steps or s.solved is not None:
-                finishing.append(k)
-            bar.update(max(min(c.env_steps, s.cfg.steps) - (c.env_steps - steps[k]), 0))
+        finishing = _update_stack(live, learner, base, start, bar)
+        updates_made = live[0].counters.update
         for k in finishing:
             _finish(live[k], learner, k)
         # every seed has made the same number of updates: their checkpoints fall due together
@@ -344,19 +275,108 @@ def train_lockstep(
         for k in finishing:
             atomic_write_text(live[k].out / "DONE", json.dumps(live[k].summary, indent=2))
         if finishing:
-            # a finished seed leaves the stack, so it changes nothing of the others' updates
-            # (kept in it, its episodes and Adam steps would go on being computed for nothing);
-            # the others' state carries over unchanged
-            keep = [k for k in range(len(live)) if k not in finishing]
-            states = [_seed_learner_state(learner, k) for k in keep]
-            live = [live[k] for k in keep]
-            if live:
-                learner = _stacked_learner(base, states, device)
-                bar.set_description(f"{base.agent} {base.env} x{len(live)}")
+            live, learner = _without(live, learner, finishing, base, device)
+            bar.set_description(f"{base.agent} {base.env} x{len(live)}")
         if after_update is not None:
-            after_update(max((s.counters.update for s in seeds), default=0))
+            after_update(updates_made)
     bar.close()
     return outs
+
+
+def _unfinished(seeds: list[_Seed]) -> list[_Seed]:
+    """The seeds still to train. Those that finished at the last group checkpoint, before
+    their DONE, get it now; the others must be at one update, as a lockstep run leaves them."""
+    for s in seeds:
+        if s.summary is not None:
+            atomic_write_text(s.out / "DONE", json.dumps(s.summary, indent=2))
+    live = [s for s in seeds if s.summary is None]
+    if len({s.counters.update for s in live}) > 1:
+        raise RunExistsError(
+            "the unfinished seeds' checkpoints are at different updates "
+            f"({ {str(s.out): s.counters.update for s in live} }): they do not come from one "
+            "lockstep run; resume them one by one with gradvar train --resume"
+        )
+    return live
+
+
+def _update_stack(
+    live: list[_Seed], learner: Learner, base: TrainConfig, start: float, bar
+) -> list[int]:
+    """One stacked update of the ``live`` seeds and each seed's rows, evaluation and
+    milestones after it, as ``agents.train`` does them; returns the seeds (their index in the
+    stack) that have finished: their budget spent or a solve confirmed. ``start``: the
+    ``time.perf_counter()`` of this attempt's start."""
+    E = base.episodes_per_update
+    batch = sample_seed_blocks(
+        [s.env for s in live],
+        stacked_policy_step(learner.agent),
+        learner.agent.initial_hidden(len(live) * E),
+        [s.gen for s in live],
+    )
+    blocks = [slice(k * E, (k + 1) * E) for k in range(len(live))]
+    steps = [int(batch.lengths[b].sum()) for b in blocks]
+    # each seed's order of agents.train: its steps counted before its entropy weight and
+    # its target sync read them
+    counted = [s.counters.env_steps + n for s, n in zip(live, steps)]
+    weights = [entropy_weight(base, c) for c in counted]
+    sync = [
+        k
+        for k, s in enumerate(live)
+        if s.counters.last_target_sync is None
+        or counted[k] - s.counters.last_target_sync >= base.target_update_steps
+    ]
+    if sync:
+        _sync_seed_targets(learner, sync)
+        for k in sync:
+            live[k].counters.last_target_sync = counted[k]
+    metrics = update_seeds(learner, batch, base, torch.tensor(weights, device=batch.rewards.device))
+    returns = batch.returns()
+    lengths = batch.lengths.float()
+    elapsed = time.perf_counter() - start
+    finishing: list[int] = []
+    for k, s in enumerate(live):
+        c = s.counters
+        c.env_steps += steps[k]
+        c.update += 1
+        c.episodes += E
+        c.wall_seconds = s.wall_at_start + elapsed
+        row = train_row(
+            c,
+            float(returns[blocks[k]].mean()),
+            float(lengths[blocks[k]].mean()),
+            weights[k],
+            metrics[k],
+            s.steps_at_start,
+            elapsed,
+        )
+        s.log.append(row)
+        if s.watch is not None:
+            s.watch.add_update(E, row["return_mean"])
+        if s.cfg.eval_every and c.env_steps >= (c.evals_done + 1) * s.cfg.eval_every:
+            evaluated = _eval_row(s, learner, k)
+            if s.watch is not None and s.watch.confirms(
+                evaluated["eval_return_sampled"], s.cfg.eval_episodes
+            ):
+                s.solved = evaluated
+        _keep_milestones(s, learner, k, final=False)
+        if c.env_steps >= s.cfg.steps or s.solved is not None:
+            finishing.append(k)
+        bar.update(max(min(c.env_steps, s.cfg.steps) - (c.env_steps - steps[k]), 0))
+    return finishing
+
+
+def _without(
+    live: list[_Seed], learner: Learner, finishing: list[int], base: TrainConfig, device
+) -> tuple[list[_Seed], Learner]:
+    """The stack without its ``finishing`` seeds.
+
+    A finished seed leaves the stack, so it changes nothing of the others' updates (kept in
+    it, its episodes and Adam steps would go on being computed for nothing); the others' state
+    carries over unchanged."""
+    keep = [k for k in range(len(live)) if k not in finishing]
+    states = [_seed_learner_state(learner, k) for k in keep]
+    live = [live[k] for k in keep]
+    return live, (_stacked_learner(base, states, device) if live else learner)
 
 
 def _open_seed(cfg: TrainConfig, out: Path, resume: bool, device) -> _Seed | None:
@@ -426,30 +446,17 @@ def _payload(seed: _Seed, learner: Learner | None, k: int) -> dict[str, Any]:
 def _keep_milestones(seed: _Seed, learner: Learner | None, k: int, final: bool) -> None:
     """``agents.train``'s milestone checkpoints of one seed."""
     c = seed.counters
-    for m in seed.milestone_steps:
-        due = c.env_steps >= m or (final and m >= seed.cfg.steps)
-        if due and m not in c.milestones_done:
-            c.milestones_done.append(m)
-            ckpt.save(
-                seed.out / "checkpoints" / f"step_{c.env_steps:010d}.pt",
-                _payload(seed, learner, k),
-            )
+    if take_due_milestones(seed.milestone_steps, c, seed.cfg.steps, final):
+        ckpt.save(
+            seed.out / "checkpoints" / f"step_{c.env_steps:010d}.pt", _payload(seed, learner, k)
+        )
 
 
 def _eval_row(seed: _Seed, learner: Learner, k: int, scheduled: bool = True) -> dict[str, Any]:
     """``agents.train``'s evaluation of one seed, with its own agent (its weights out of the
     stack), so it samples exactly as a run of its own with these weights would."""
     seed.eval_agent.load_state_dict(seed_state(learner.agent.state_dict(), k))
-    c = seed.counters
-    row = {
-        "kind": "eval",
-        "env_steps": c.env_steps,
-        "update": c.update,
-        "episodes": c.episodes,
-        **evaluate(seed.eval_agent, seed.cfg, c.evals_done),
-    }
-    # the final evaluation is not on the schedule (as in agents.train)
-    c.evals_done += scheduled
+    row = eval_row(seed.eval_agent, seed.cfg, seed.counters, scheduled)
     seed.log.append(row)
     return row
 
@@ -461,16 +468,7 @@ def _finish(seed: _Seed, learner: Learner, k: int) -> None:
         confirmed = seed.watch.confirms(final["eval_return_sampled"], seed.cfg.eval_episodes)
         seed.solved = final if confirmed else None
     _keep_milestones(seed, learner, k, final=True)
-    c = seed.counters
-    summary: dict[str, Any] = {
-        "env_steps": c.env_steps,
-        "updates": c.update,
-        "final_eval_return_greedy": final["eval_return_greedy"],
-        "final_eval_return_sampled": final["eval_return_sampled"],
-    }
-    if seed.cfg.stop_when_solved:
-        summary["solved_at"] = seed.solved["env_steps"] if seed.solved is not None else None
-    seed.summary = summary
+    seed.summary = done_summary(seed.cfg, seed.counters, final, seed.solved)
 
 
 def _commit(live: list[_Seed], learner: Learner) -> None:

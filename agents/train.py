@@ -296,6 +296,83 @@ def start_run(
     return agent, learner, env, gen, log, counters
 
 
+def train_row(
+    counters: Counters,
+    return_mean: float,
+    length_mean: float,
+    weight: float,
+    metrics: dict[str, float],
+    steps_at_start: int,
+    elapsed: float,
+) -> dict[str, Any]:
+    """The ``kind="train"`` row of the update just counted in ``counters``: its batch's mean
+    return and length, its entropy weight and update ``metrics``, and the rate of this attempt
+    (``steps_at_start`` env steps, ``elapsed`` seconds ago)."""
+    return {
+        "kind": "train",
+        "env_steps": counters.env_steps,
+        "update": counters.update,
+        "episodes": counters.episodes,
+        "return_mean": return_mean,
+        "length_mean": length_mean,
+        "entropy_weight": weight,
+        **metrics,
+        "wall_time": counters.wall_seconds,
+        # the rate of this attempt alone
+        "steps_per_second": (counters.env_steps - steps_at_start) / max(elapsed, 1e-9),
+    }
+
+
+def eval_row(agent: Agent, cfg: TrainConfig, counters: Counters, scheduled: bool) -> dict:
+    """Evaluate ``agent`` now: the ``kind="eval"`` row. An evaluation off the schedule (the
+    final one) does not count as one of it."""
+    row = {
+        "kind": "eval",
+        "env_steps": counters.env_steps,
+        "update": counters.update,
+        "episodes": counters.episodes,
+        **evaluate(agent, cfg, counters.evals_done),
+    }
+    # the final evaluation is not on the schedule: a run continued to a larger budget
+    # then evaluates when, and with the seeds that, a run started with it does
+    counters.evals_done += scheduled
+    return row
+
+
+def take_due_milestones(
+    milestone_steps: list[int], counters: Counters, steps: int, final: bool
+) -> bool:
+    """Mark the milestones now due as done; whether any was (a checkpoint
+    ``step_<env steps>.pt`` is kept then). ``final``: the run ends now, below its budget
+    (a solve) or at it, so the milestones up to ``steps`` are due."""
+    due = [
+        m
+        for m in milestone_steps
+        if (counters.env_steps >= m or (final and m >= steps)) and m not in counters.milestones_done
+    ]
+    counters.milestones_done += due
+    return bool(due)
+
+
+def done_summary(
+    cfg: TrainConfig,
+    counters: Counters,
+    final: dict[str, Any],
+    solved: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """What ``DONE`` says of a run that ended with the evaluation ``final`` (``solved``: the
+    evaluation that confirmed a solve, if one did)."""
+    summary = {
+        "env_steps": counters.env_steps,
+        "updates": counters.update,
+        "final_eval_return_greedy": final["eval_return_greedy"],
+        "final_eval_return_sampled": final["eval_return_sampled"],
+    }
+    if cfg.stop_when_solved:
+        summary["solved_at"] = solved["env_steps"] if solved is not None else None
+    return summary
+
+
 @dataclass(frozen=True)
 class Resumption:
     """What a run directory gives a starting run."""
@@ -382,32 +459,19 @@ class TrainingRun:
         )
 
     def keep_milestones(self, final: bool) -> None:
-        """Keep a checkpoint ``step_<env steps>.pt`` of every milestone now due."""
+        """Keep a checkpoint ``step_<env steps>.pt`` if a milestone is now due."""
         counters = self.counters
-        for m in self.milestone_steps:
-            due = counters.env_steps >= m or (final and m >= self.cfg.steps)
-            if due and m not in counters.milestones_done:
-                counters.milestones_done.append(m)
-                ckpt.save(
-                    self.out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
-                    checkpoint_payload(
-                        self.cfg, learner_state(self.learner), self.gen, self.env, counters
-                    ),
-                )
+        if take_due_milestones(self.milestone_steps, counters, self.cfg.steps, final):
+            ckpt.save(
+                self.out / "checkpoints" / f"step_{counters.env_steps:010d}.pt",
+                checkpoint_payload(
+                    self.cfg, learner_state(self.learner), self.gen, self.env, counters
+                ),
+            )
 
     def eval_row(self, scheduled: bool = True) -> dict[str, Any]:
         """Evaluate the agent now and log the row."""
-        counters = self.counters
-        row = {
-            "kind": "eval",
-            "env_steps": counters.env_steps,
-            "update": counters.update,
-            "episodes": counters.episodes,
-            **evaluate(self.agent, self.cfg, counters.evals_done),
-        }
-        # the final evaluation is not on the schedule: a run continued to a larger budget
-        # then evaluates when, and with the seeds that, a run started with it does
-        counters.evals_done += scheduled
+        row = eval_row(self.agent, self.cfg, self.counters, scheduled)
         self.log.append(row)
         return row
 
@@ -439,19 +503,15 @@ class TrainingRun:
         counters.episodes += batch.batch_size
         elapsed = time.perf_counter() - attempt.start
         counters.wall_seconds = attempt.wall_at_start + elapsed
-        row = {
-            "kind": "train",
-            "env_steps": counters.env_steps,
-            "update": counters.update,
-            "episodes": counters.episodes,
-            "return_mean": float(batch.returns().mean()),
-            "length_mean": float(batch.lengths.float().mean()),
-            "entropy_weight": weight,
-            **metrics,
-            "wall_time": counters.wall_seconds,
-            # the rate of this attempt alone
-            "steps_per_second": (counters.env_steps - attempt.steps_at_start) / max(elapsed, 1e-9),
-        }
+        row = train_row(
+            counters,
+            float(batch.returns().mean()),
+            float(batch.lengths.float().mean()),
+            weight,
+            metrics,
+            attempt.steps_at_start,
+            elapsed,
+        )
         self.log.append(row)
         if self.watch is not None:
             self.watch.add_update(batch.batch_size, row["return_mean"])
@@ -509,14 +569,7 @@ class TrainingRun:
         self.save_checkpoint(final=True)
         if self.writer is not None:
             self.writer.close()
-        summary = {
-            "env_steps": self.counters.env_steps,
-            "updates": self.counters.update,
-            "final_eval_return_greedy": final["eval_return_greedy"],
-            "final_eval_return_sampled": final["eval_return_sampled"],
-        }
-        if cfg.stop_when_solved:
-            summary["solved_at"] = solved["env_steps"] if solved is not None else None
+        summary = done_summary(cfg, self.counters, final, solved)
         atomic_write_text(self.out / "DONE", json.dumps(summary, indent=2))
         return summary
 
