@@ -432,47 +432,30 @@ def _counted(
         progress(done)
 
 
-def measure_checkpoint(
-    loaded: LoadedAgent, mc: MeasureConfig, log: Log | None = None
-) -> dict[str, Any]:
-    """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict,
-    for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all), computed
-    on the device of ``loaded``'s agent (:func:`measure` puts it on ``mc.device``).
+@dataclass
+class GradientPass:
+    """What the one gradient pass over the measurement bank gives: every (form, weighting)'s
+    streaming statistics per minibatch size, and the weighting inputs they came from."""
 
-    ``log`` gets the plan before the stages, progress lines while they run and a line as
-    each ends (:class:`gradvar.measure.plan.Planner`)."""
-    mc.validate()
+    by_form: dict[str, dict[tuple[str, int], StreamingEstimates]]
+    """Per form, the statistics of every (weighting, M) reported."""
+    inputs: WeightInputs
+
+
+def _gradient_pass(
+    loaded: LoadedAgent,
+    mc: MeasureConfig,
+    names: tuple[str, ...],
+    hidden_ref: bool,
+    critics: dict[str, Critic],
+    ref: Reference,
+    bank: Bank,
+    plan: Planner,
+) -> GradientPass:
+    """Stream every (form, weighting)'s per-unit gradients of the bank into minibatch draws of
+    every M, once for all. ``hidden_ref``: the reference's estimator is streamed (at M = 1, for
+    the reference's own noise) but not reported."""
     cfg = loaded.config
-    names = measured_names(mc)
-    # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
-    # not reported when it is not among the estimators asked for
-    hidden_ref = mc.unit == "episodes" and mc.ref_estimator not in names
-    if hidden_ref:
-        names += (mc.ref_estimator,)
-    streams = measurement_streams(mc.seed, loaded)
-    kinds = needed_critics(names + (mc.ref_estimator,))
-    clock = _Stopwatch()
-    plan = Planner.make(loaded, mc, names, kinds, log)
-    clock.on_lap = plan.finished
-    clock.lap("plan")
-    if mc.critics == "fitted":
-        critics = fit_critic_sets(
-            loaded,
-            kinds,
-            mc.fit,
-            streams.fit,
-            progress=plan.progress("critics", mc.fit.updates, "updates"),
-        )
-        fit_record = critics.record.to_dict()
-    else:
-        critics, fit_record = _run_critics(loaded, kinds), None
-    clock.lap("critics")
-    ref = _reference(loaded, mc, critics, streams, plan)
-    clock.lap("reference")
-    bank = _bank(loaded, mc, names, ref, streams, plan)
-    clock.lap("bank and oracle")
-
-    # one gradient pass streams every (form, weighting)
     q_est = mc.q_estimator or cfg.q_estimator
     values = _critic_values(critics, bank.episodes)
     inputs = WeightInputs(
@@ -505,7 +488,6 @@ def measure_checkpoint(
             estimators=keys,
             reuse_buffers=True,
         )
-    clock.lap("gradients")
     by_form = {f: {(e, m): s for ((g, e), m), s in sinks.items() if g == f} for f in mc.forms}
     ref_noise = _ref_noise(mc, ref, by_form[mc.forms[0]].get((mc.ref_estimator, 1)))
     for s in sinks.values():
@@ -513,18 +495,11 @@ def measure_checkpoint(
     for f in mc.forms:  # reported only when asked for
         if hidden_ref:
             by_form[f].pop((mc.ref_estimator, 1))
+    return GradientPass(by_form, inputs)
 
-    meta = _meta(loaded, mc, ref, bank)
-    meta["critic_fit"] = fit_record
-    parts = [_form_results(by_form[f], f, mc, ref, bank, inputs, meta) for f in mc.forms]
-    if bank.oracle is not None:  # the critics' value errors do not depend on the form
-        parts[0]["decomposition"] = pd.concat(
-            [parts[0]["decomposition"], _value_error_rows(bank, inputs, mc, meta, mc.forms[0])],
-            ignore_index=True,
-        )
-    clock.lap("statistics")
-    meta["seconds"] = clock.laps
-    meta.update(plan.meta(clock.laps))
+
+def _all_forms(parts: list[dict[str, Any]], mc: MeasureConfig, meta: dict) -> dict[str, Any]:
+    """One checkpoint's results from every form's (:func:`_form_results`)."""
     first = parts[0]["verdict"]
     return {
         "summary": pd.concat([p["summary"] for p in parts], ignore_index=True),
@@ -544,6 +519,63 @@ def measure_checkpoint(
             else first["statement"],
         },
     }
+
+
+def measure_checkpoint(
+    loaded: LoadedAgent, mc: MeasureConfig, log: Log | None = None
+) -> dict[str, Any]:
+    """All results of one frozen policy: summary rows, per-draw rows, decomposition, verdict,
+    for every form of ``mc.forms`` (one bank, one oracle, one gradient pass for all), computed
+    on the device of ``loaded``'s agent (:func:`measure` puts it on ``mc.device``).
+
+    ``log`` gets the plan before the stages, progress lines while they run and a line as
+    each ends (:class:`gradvar.measure.plan.Planner`)."""
+    mc.validate()
+    names = measured_names(mc)
+    # the reference's own noise is its estimator's per-episode variance: streamed at M = 1 and
+    # not reported when it is not among the estimators asked for
+    hidden_ref = mc.unit == "episodes" and mc.ref_estimator not in names
+    if hidden_ref:
+        names += (mc.ref_estimator,)
+    streams = measurement_streams(mc.seed, loaded)
+    kinds = needed_critics(names + (mc.ref_estimator,))
+    clock = _Stopwatch()
+    plan = Planner.make(loaded, mc, names, kinds, log)
+    clock.on_lap = plan.finished
+    clock.lap("plan")
+    if mc.critics == "fitted":
+        critics = fit_critic_sets(
+            loaded,
+            kinds,
+            mc.fit,
+            streams.fit,
+            progress=plan.progress("critics", mc.fit.updates, "updates"),
+        )
+        fit_record = critics.record.to_dict()
+    else:
+        critics, fit_record = _run_critics(loaded, kinds), None
+    clock.lap("critics")
+    ref = _reference(loaded, mc, critics, streams, plan)
+    clock.lap("reference")
+    bank = _bank(loaded, mc, names, ref, streams, plan)
+    clock.lap("bank and oracle")
+    grads = _gradient_pass(loaded, mc, names, hidden_ref, critics, ref, bank, plan)
+    clock.lap("gradients")
+
+    meta = _meta(loaded, mc, ref, bank)
+    meta["critic_fit"] = fit_record
+    parts = [
+        _form_results(grads.by_form[f], f, mc, ref, bank, grads.inputs, meta) for f in mc.forms
+    ]
+    if bank.oracle is not None:  # the critics' value errors do not depend on the form
+        errors = _value_error_rows(bank, grads.inputs, mc, meta, mc.forms[0])
+        parts[0]["decomposition"] = pd.concat(
+            [parts[0]["decomposition"], errors], ignore_index=True
+        )
+    clock.lap("statistics")
+    meta["seconds"] = clock.laps
+    meta.update(plan.meta(clock.laps))
+    return _all_forms(parts, mc, meta)
 
 
 class _Stopwatch:
