@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -187,6 +188,85 @@ def sample_episodes(
     return sample_seed_blocks([env], policy_step, initial_hidden, [generator], greedy)
 
 
+@dataclass
+class _Block:
+    """One seed's env in :func:`sample_seed_blocks`: what its copies observe now."""
+
+    env: BatchedEnv
+    obs: np.ndarray
+    state: np.ndarray
+    belief: np.ndarray | None
+    active: bool = True
+    """Whether it still steps: some copy of it runs."""
+    rewards: np.ndarray | None = None
+    """Its last step's rewards."""
+
+
+class _Step(NamedTuple):
+    """One step of a block: rewards, terminations, truncations, and the observations, states
+    and beliefs that follow each transition (for a copy ending now: its final ones)."""
+
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    next_obs: np.ndarray
+    next_state: np.ndarray
+    next_belief: np.ndarray | None
+
+
+def _step_block(block: _Block, actions: np.ndarray) -> _Step:
+    """Step ``block``'s env with ``actions``, or, once none of its copies runs, repeat its last
+    outputs (nothing of them is kept, and its streams do not advance)."""
+    if not block.active:
+        return _Step(
+            np.zeros_like(block.rewards),
+            np.zeros(len(actions), dtype=bool),
+            np.zeros(len(actions), dtype=bool),
+            block.obs,
+            block.state,
+            block.belief,
+        )
+    o, rewards, term, trunc, info = block.env.step(actions)
+    done = term | trunc
+    # the copies ending now report their last observation and state in final_* entries
+    next_obs, next_state = o, info["state"]
+    next_belief = info.get("belief") if block.belief is not None else None
+    if done.any():
+        next_obs = np.where(_expand(done, o), info["final_obs"], o)
+        next_state = np.where(_expand(done, next_state), info["final_state"], next_state)
+        if block.belief is not None:
+            next_belief = np.where(done[:, None], info["final_belief"], next_belief)
+    block.obs, block.state, block.rewards = o, info["state"], rewards
+    if block.belief is not None:
+        block.belief = info["belief"]
+    return _Step(rewards, term, trunc, next_obs, next_state, next_belief)
+
+
+def _draw_actions(
+    logits: torch.Tensor,
+    greedy: bool,
+    generators: list[torch.Generator],
+    blocks: list[_Block],
+    rows: list[slice],
+) -> torch.Tensor:
+    """Actions from ``logits``: greedy, or sampled with each active block's own generator."""
+    if greedy:
+        return logits.argmax(-1)
+    # Gumbel-max: argmax(logits + G), G = -log E, E ~ Exp(1), is a draw from softmax(logits)
+    # in three small ops; multinomial over softmax cost twice as much. The noise is drawn
+    # where the generator is (CPU in training), so the random stream, and so a resume from a
+    # checkpoint, is the same whatever the policy's device
+    if len(blocks) == 1:
+        noise = torch.empty_like(logits, device=generators[0].device)
+        noise = noise.exponential_(generator=generators[0])
+    else:
+        noise = torch.ones(logits.shape, device=generators[0].device)
+        for k, gen in enumerate(generators):
+            if blocks[k].active:
+                noise[rows[k]].exponential_(generator=gen)
+    return (logits - noise.log_().to(logits.device)).argmax(-1)
+
+
 @torch.no_grad()
 def sample_seed_blocks(
     envs: list[BatchedEnv],
@@ -205,100 +285,52 @@ def sample_seed_blocks(
     lengths. Rows of a seed that has finished are fed its last observation; their outputs are
     ignored.
     """
-    blocks = len(envs)
     per = envs[0].num_envs
-    n = per * blocks
-    rows = [slice(k * per, (k + 1) * per) for k in range(blocks)]
+    n = per * len(envs)
+    rows = [slice(k * per, (k + 1) * per) for k in range(len(envs))]
     device = initial_hidden.device
     num_actions = int(envs[0].single_action_space.n)
     resets = [env.reset() for env in envs]
     track_belief = "belief" in resets[0][1]
+    blocks = [
+        _Block(env, o, info["state"], info["belief"] if track_belief else None)
+        for env, (o, info) in zip(envs, resets)
+    ]
 
     def joined(parts: list[np.ndarray]) -> np.ndarray:
-        return parts[0] if blocks == 1 else np.concatenate(parts)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
-    obs_parts = [o for o, _ in resets]
-    state_parts = [info["state"] for _, info in resets]
-    belief_parts = [info["belief"] for _, info in resets] if track_belief else []
-    obs = joined(obs_parts)
-    obs_buf, state_buf, act_buf, rew_buf = [obs], [joined(state_parts)], [], []
-    belief_buf = [joined(belief_parts)] if track_belief else []
+    obs = joined([b.obs for b in blocks])
+    obs_buf, state_buf, act_buf, rew_buf = [obs], [joined([b.state for b in blocks])], [], []
+    belief_buf = [joined([b.belief for b in blocks])] if track_belief else []
     lengths = np.zeros(n, dtype=np.int64)
     terminated = np.zeros(n, dtype=bool)
     truncated = np.zeros(n, dtype=bool)
     running = np.ones(n, dtype=bool)
-    active = [True] * blocks  # whose env still steps: some copy of that seed runs
-    last_rewards: list[np.ndarray] = []
     h = initial_hidden
     prev_a = torch.full((n,), num_actions, dtype=torch.long, device=device)
     prev_r = torch.zeros(n, device=device)
     while running.any():
         logits, h = policy_step(prev_a, as_tensor(obs, device=device), prev_r, h)
-        if greedy:
-            actions = logits.argmax(-1)
-        else:
-            # Gumbel-max: argmax(logits + G), G = -log E, E ~ Exp(1), is a draw from
-            # softmax(logits) in three small ops; multinomial over softmax cost twice as much.
-            # The noise is drawn where the generator is (CPU in training), so the random
-            # stream, and so a resume from a checkpoint, is the same whatever the policy's device
-            if blocks == 1:
-                noise = torch.empty_like(logits, device=generators[0].device)
-                noise = noise.exponential_(generator=generators[0])
-            else:
-                noise = torch.ones(logits.shape, device=generators[0].device)
-                for k, gen in enumerate(generators):
-                    if active[k]:
-                        noise[rows[k]].exponential_(generator=gen)
-            actions = (logits - noise.log_().to(device)).argmax(-1)
+        actions = _draw_actions(logits, greedy, generators, blocks, rows)
         actions_np = actions.cpu().numpy()
-        rew_parts, term_parts, trunc_parts = [], [], []
-        next_obs_parts, next_state_parts, next_belief_parts = [], [], []
-        for k, env in enumerate(envs):
-            if not active[k]:  # nothing of it is kept: repeat its last outputs
-                rew_parts.append(np.zeros_like(last_rewards[k]))
-                term_parts.append(np.zeros(per, dtype=bool))
-                trunc_parts.append(np.zeros(per, dtype=bool))
-                next_obs_parts.append(obs_parts[k])
-                next_state_parts.append(state_parts[k])
-                if track_belief:
-                    next_belief_parts.append(belief_parts[k])
-                continue
-            o, rewards, term, trunc, info = env.step(actions_np[rows[k]])
-            done = term | trunc
-            # the copies ending now report their last observation and state in final_* entries
-            next_obs, next_state = o, info["state"]
-            next_belief = info.get("belief")
-            if done.any():
-                next_obs = np.where(_expand(done, o), info["final_obs"], o)
-                next_state = np.where(_expand(done, next_state), info["final_state"], next_state)
-                if track_belief:
-                    next_belief = np.where(done[:, None], info["final_belief"], next_belief)
-            obs_parts[k], state_parts[k] = o, info["state"]
-            if track_belief:
-                belief_parts[k] = info["belief"]
-            rew_parts.append(rewards)
-            term_parts.append(term)
-            trunc_parts.append(trunc)
-            next_obs_parts.append(next_obs)
-            next_state_parts.append(next_state)
-            if track_belief:
-                next_belief_parts.append(next_belief)
-        last_rewards = rew_parts
-        obs, rewards = joined(obs_parts), joined(rew_parts)
-        term, trunc = joined(term_parts), joined(trunc_parts)
+        steps = [_step_block(b, actions_np[r]) for b, r in zip(blocks, rows)]
+        obs, rewards = joined([b.obs for b in blocks]), joined([s.rewards for s in steps])
+        term, trunc = joined([s.terminated for s in steps]), joined([s.truncated for s in steps])
         done = term | trunc
         act_buf.append(actions_np)
         rew_buf.append(rewards)
-        obs_buf.append(joined(next_obs_parts))
-        state_buf.append(joined(next_state_parts))
+        obs_buf.append(joined([s.next_obs for s in steps]))
+        state_buf.append(joined([s.next_state for s in steps]))
         if track_belief:
-            belief_buf.append(joined(next_belief_parts))
+            belief_buf.append(joined([s.next_belief for s in steps]))
         lengths += running
         ending = running & done
         terminated |= ending & term
         truncated |= ending & trunc & ~term
         running &= ~done
-        active = [bool(running[r].any()) for r in rows]
+        for b, r in zip(blocks, rows):
+            b.active = bool(running[r].any())
         prev_a, prev_r = actions, torch.from_numpy(rewards.astype(np.float32)).to(device)
     T = len(act_buf)
     valid_next = np.arange(T + 1)[None, :] <= lengths[:, None]
@@ -320,7 +352,7 @@ def sample_seed_blocks(
         truncated=torch.from_numpy(truncated).to(device),
         num_actions=num_actions,
         beliefs=stack(belief_buf, valid_next) if track_belief else None,
-        seeds=blocks,
+        seeds=len(blocks),
     )
 
 
