@@ -231,35 +231,15 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="overwrite finished results in --out")
 
 
-def _measure(args: argparse.Namespace) -> int:
+def _measure_config(args: argparse.Namespace, env: str):
+    """The measurement config of ``env``'s defaults with the flags given; returns it, the
+    changes the flags made (a default they set is not overridden later) and the env's default
+    training steps (for the policy trained when only --env is given)."""
     from dataclasses import replace
 
-    import torch
+    from gradvar.measure import defaults_for
+    from gradvar.measure.plan import parse_horizon
 
-    from gradvar.measure import check_out, checkpoint_paths, defaults_for, measure
-    from gradvar.measure.plan import (
-        EpisodeWork,
-        episode_work,
-        long_episode_defaults,
-        parse_horizon,
-    )
-    from gradvar.report.table import print_table
-
-    torch.set_num_threads(args.threads)
-    if args.checkpoint is not None:
-        paths = [args.checkpoint]
-        env = agents.load_file(args.checkpoint).config.env
-    elif args.run is not None:
-        paths = checkpoint_paths(args.run, args.checkpoints)
-        env = agents.load_file(paths[0]).config.env
-    else:
-        if args.env is None:
-            raise ConfigError(
-                "give --env (to train a short asym-ac policy first), --run or --checkpoint"
-            )
-        env = args.env
-    out = args.out or Path("results") / f"measure-{Path(env).stem}"
-    check_out(out, args.force)
     mc, train_steps = defaults_for(env)
     changes = {
         k: v
@@ -295,29 +275,56 @@ def _measure(args: argparse.Namespace) -> int:
     mc = replace(mc, **changes)
     if args.fit_updates is not None:
         mc = replace(mc, fit=replace(mc.fit, updates=args.fit_updates))
-    mc.validate()
+    return mc.validate(), changes, train_steps
+
+
+def _train_to_measure(args: argparse.Namespace, env: str, device: str, out: Path, steps: int):
+    """Train (or take up, from an earlier call) the asym-ac policy that ``gradvar measure
+    --env`` measures, into ``out/train``; returns its run directory."""
+    cfg = resolve(
+        env,
+        "asym-ac",
+        {"steps": steps, "seed": args.seed, "shadow_critic": True, "device": device},
+    )
+    run_dir = out / "train"
+    print(f"training asym-ac on {env} for {cfg.steps} env steps into {run_dir} ...")
+    try:
+        agents.train(cfg, run_dir, resume=True)
+    except agents.RunExistsError as err:  # trained here before, with other settings
+        if not args.force:
+            raise agents.RunExistsError(f"{err}. Pass --force to train it afresh") from err
+        agents.train(cfg, run_dir, force=True)
+    return run_dir
+
+
+def _measure(args: argparse.Namespace) -> int:
+    import torch
+
+    from gradvar.measure import check_out, checkpoint_paths, measure
+    from gradvar.measure.plan import EpisodeWork, episode_work, long_episode_defaults
+    from gradvar.report.table import print_table
+
+    torch.set_num_threads(args.threads)
+    if args.checkpoint is not None:
+        paths = [args.checkpoint]
+        env = agents.load_file(args.checkpoint).config.env
+    elif args.run is not None:
+        paths = checkpoint_paths(args.run, args.checkpoints)
+        env = agents.load_file(paths[0]).config.env
+    else:
+        if args.env is None:
+            raise ConfigError(
+                "give --env (to train a short asym-ac policy first), --run or --checkpoint"
+            )
+        env = args.env
+    out = args.out or Path("results") / f"measure-{Path(env).stem}"
+    check_out(out, args.force)
+    mc, changes, train_steps = _measure_config(args, env)
     resolve_device(mc.device)  # before any training or measuring
     # the thread count can change float rounding, so it is part of what a result depends on
     extra = {"threads": args.threads}
     if args.checkpoint is None and args.run is None:
-        cfg = resolve(
-            env,
-            "asym-ac",
-            {
-                "steps": args.train_steps or train_steps,
-                "seed": args.seed,
-                "shadow_critic": True,
-                "device": mc.device,
-            },
-        )
-        run_dir = out / "train"
-        print(f"training asym-ac on {env} for {cfg.steps} env steps into {run_dir} ...")
-        try:
-            agents.train(cfg, run_dir, resume=True)
-        except agents.RunExistsError as err:  # trained here before, with other settings
-            if not args.force:
-                raise agents.RunExistsError(f"{err}. Pass --force to train it afresh") from err
-            agents.train(cfg, run_dir, force=True)
+        run_dir = _train_to_measure(args, env, mc.device, out, args.train_steps or train_steps)
         paths = checkpoint_paths(run_dir, args.checkpoints)
         extra["trained_here"] = str(run_dir)
     works = [episode_work(agents.load_file(p), mc) for p in paths]
@@ -372,8 +379,6 @@ def _sweep_shorthand(argv: list[str]) -> list[str]:
 
 
 def _add_sweep(sub: argparse._SubParsersAction) -> None:
-    from gradvar.sweep.executors import EXECUTORS, SUBMITIT_CLUSTERS
-
     p = sub.add_parser(
         "sweep",
         help="run a grid of training (and measurement) jobs",
@@ -381,6 +386,14 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     actions = p.add_subparsers(dest="sweep_command", required=True, metavar="{run,status,export}")
+    _add_sweep_run(actions)
+    _add_sweep_status(actions)
+    _add_sweep_export(actions)
+
+
+def _add_sweep_run(actions: argparse._SubParsersAction) -> None:
+    from gradvar.sweep.executors import EXECUTORS, SUBMITIT_CLUSTERS
+
     r = actions.add_parser(
         "run",
         help="run or continue a sweep (the default action)",
@@ -484,6 +497,9 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--force", action="store_true", help="use --out although its manifest holds another spec"
     )
+
+
+def _add_sweep_status(actions: argparse._SubParsersAction) -> None:
     s = actions.add_parser(
         "status",
         help="print the state of every job of a sweep",
@@ -498,6 +514,9 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         help="show a progress bar, refreshed every SECONDS, until no job is left "
         "pending or running",
     )
+
+
+def _add_sweep_export(actions: argparse._SubParsersAction) -> None:
     e = actions.add_parser(
         "export",
         help="write finished runs' binned curves, solves and provenance to a folder",
