@@ -277,52 +277,76 @@ def _reference(
     cfg = loaded.config
     q_est = mc.q_estimator or cfg.q_estimator
     form = mc.forms[0]  # every form's estimators have the same mean G
-    ref_n = mc.ref_episodes or 100 * mc.max_batch
-    started = time.perf_counter()
     ref_critics = {k: critics[k] for k in needed_critics((mc.ref_estimator,))}
+
+    def weigh(chunk: EpisodeBatch, oracle: OracleValues | None = None) -> torch.Tensor:
+        values = _critic_values(ref_critics, chunk)  # only the critics its weights read
+        inputs = WeightInputs(chunk, cfg.gamma, values, oracle, q_est, cfg.td_n, cfg.td_lambda)
+        return weights((mc.ref_estimator,), inputs, form)
+
     if mc.streams_reference:
-        budget = ReferenceBudget(
-            target=mc.ref_target,
-            max_episodes=mc.ref_max_episodes,
-            max_seconds=mc.ref_max_seconds,
-            min_episodes=min(ref_n, mc.ref_max_episodes),
-        )
+        return _streamed_reference(loaded, mc, weigh, streams, plan)
+    return _fixed_reference(loaded, mc, weigh, streams, plan)
 
-        def weigh(chunk: EpisodeBatch) -> torch.Tensor:
-            values = _critic_values(ref_critics, chunk)  # only the critics its weights read
-            chunk_inputs = WeightInputs(
-                chunk, cfg.gamma, values, None, q_est, cfg.td_n, cfg.td_lambda
-            )
-            return weights((mc.ref_estimator,), chunk_inputs, form)
 
-        planned = plan.stages["reference"].episodes
-        progress = plan.progress("reference", planned, "episodes", upto=True)
-        streamed = stream_reference(loaded, weigh, budget, streams.reference, progress=progress)
-        half1, half2 = streamed.halves
-        n1 = int(streamed.group_episodes[: len(streamed.group_episodes) // 2].sum())
-        # per transition: each group's gradient sum over its own steps, g_ref over all steps
-        per = streamed.group_steps if mc.unit == "transitions" else streamed.group_episodes
-        units = streamed.steps if mc.unit == "transitions" else streamed.episodes
-        return Reference(
-            g_ref=streamed.group_sums.sum(0) / units,
-            episodes=streamed.episodes,
-            seconds=time.perf_counter() - started,
-            split_half_cos=streamed.split_half_cos,
-            resolved=streamed.resolved,
-            episodes_to_resolve=streamed.episodes_to_resolve(mc.ref_target),
-            streamed=True,
-            steps=streamed.steps,
-            longest=streamed.longest,
-            return_mean=streamed.returns_sum / streamed.episodes,
-            half_sizes=(n1, streamed.episodes - n1),
-            half_gap_sq=float((half1 - half2) @ (half1 - half2)),
-            groups=ReferenceGroups.of(streamed.group_sums / torch.from_numpy(per)[:, None]),
-            stopped_by="target"
-            if streamed.resolved
-            else "episodes"
-            if streamed.episodes >= budget.max_episodes
-            else "seconds",
-        )
+def _streamed_reference(
+    loaded: LoadedAgent,
+    mc: MeasureConfig,
+    weigh: Callable[[EpisodeBatch], torch.Tensor],
+    streams: Streams,
+    plan: Planner,
+) -> Reference:
+    """g_ref streamed in groups of episodes until its split-half cosine reaches
+    ``mc.ref_target`` or its budget is spent."""
+    started = time.perf_counter()
+    ref_n = mc.ref_episodes or 100 * mc.max_batch
+    budget = ReferenceBudget(
+        target=mc.ref_target,
+        max_episodes=mc.ref_max_episodes,
+        max_seconds=mc.ref_max_seconds,
+        min_episodes=min(ref_n, mc.ref_max_episodes),
+    )
+    planned = plan.stages["reference"].episodes
+    progress = plan.progress("reference", planned, "episodes", upto=True)
+    streamed = stream_reference(loaded, weigh, budget, streams.reference, progress=progress)
+    half1, half2 = streamed.halves
+    n1 = int(streamed.group_episodes[: len(streamed.group_episodes) // 2].sum())
+    # per transition: each group's gradient sum over its own steps, g_ref over all steps
+    per = streamed.group_steps if mc.unit == "transitions" else streamed.group_episodes
+    units = streamed.steps if mc.unit == "transitions" else streamed.episodes
+    return Reference(
+        g_ref=streamed.group_sums.sum(0) / units,
+        episodes=streamed.episodes,
+        seconds=time.perf_counter() - started,
+        split_half_cos=streamed.split_half_cos,
+        resolved=streamed.resolved,
+        episodes_to_resolve=streamed.episodes_to_resolve(mc.ref_target),
+        streamed=True,
+        steps=streamed.steps,
+        longest=streamed.longest,
+        return_mean=streamed.returns_sum / streamed.episodes,
+        half_sizes=(n1, streamed.episodes - n1),
+        half_gap_sq=float((half1 - half2) @ (half1 - half2)),
+        groups=ReferenceGroups.of(streamed.group_sums / torch.from_numpy(per)[:, None]),
+        stopped_by="target"
+        if streamed.resolved
+        else "episodes"
+        if streamed.episodes >= budget.max_episodes
+        else "seconds",
+    )
+
+
+def _fixed_reference(
+    loaded: LoadedAgent,
+    mc: MeasureConfig,
+    weigh: Callable[[EpisodeBatch, OracleValues | None], torch.Tensor],
+    streams: Streams,
+    plan: Planner,
+) -> Reference:
+    """g_ref of a bank of exactly ``mc.ref_episodes`` episodes (with oracle values where its
+    estimator needs them), its halves the two groups."""
+    started = time.perf_counter()
+    ref_n = mc.ref_episodes or 100 * mc.max_batch
     oracle_ref = needs_oracle((mc.ref_estimator,))
     ref_bank = loaded.sample(ref_n, seed=streams.reference, belief=oracle_ref)
     ref_oracle = (
@@ -330,12 +354,7 @@ def _reference(
         if oracle_ref
         else None
     )
-    values = _critic_values(ref_critics, ref_bank)
-    ref_inputs = WeightInputs(
-        ref_bank, cfg.gamma, values, ref_oracle, q_est, cfg.td_n, cfg.td_lambda
-    )
-    ref_w = weights((mc.ref_estimator,), ref_inputs, form)
-    ref = mean_gradient(loaded.agent, _strip_states(ref_bank), ref_w)
+    ref = mean_gradient(loaded.agent, _strip_states(ref_bank), weigh(ref_bank, ref_oracle))
     # the reference, like all the statistics, is kept on CPU in float64
     g_ref = ref.mean[0].double().cpu()
     halves = torch.stack([ref.half1[0], ref.half2[0]]).double().cpu()
