@@ -583,9 +583,7 @@ def measure_checkpoint(
 
     meta = _meta(loaded, mc, ref, bank)
     meta["critic_fit"] = fit_record
-    parts = [
-        _form_results(grads.by_form[f], f, mc, ref, bank, grads.inputs, meta) for f in mc.forms
-    ]
+    parts = [_form_results(grads.by_form[f], f, mc, ref, meta) for f in mc.forms]
     if bank.oracle is not None:  # the critics' value errors do not depend on the form
         errors = _value_error_rows(bank, grads.inputs, mc, meta, mc.forms[0])
         parts[0]["decomposition"] = pd.concat(
@@ -655,7 +653,7 @@ def _bias(sinks, e: str) -> tuple[float, float]:
 
 
 def _form_results(
-    sinks, form: str, mc: MeasureConfig, ref: Reference, bank: Bank, inputs, meta
+    sinks, form: str, mc: MeasureConfig, ref: Reference, meta: dict[str, Any]
 ) -> dict[str, Any]:
     """The summary, per-draw rows, decomposition and verdict of one form."""
     steps = meta["checkpoint_steps"]
@@ -702,7 +700,7 @@ def _form_results(
                 }
             )
         )
-    decomposition = _decomposition(sinks, bank, inputs, mc, steps, form)
+    decomposition = _decomposition(sinks, mc, steps, form)
     return {
         "summary": pd.DataFrame(rows),
         "estimates": pd.concat(draw_rows, ignore_index=True),
@@ -721,9 +719,11 @@ def _sq_mean_ci(
     return ci.estimate, ci.lo, ci.hi
 
 
-def _decomposition(
-    sinks, bank: Bank, inputs: WeightInputs, mc: MeasureConfig, steps: int, form: str
-) -> pd.DataFrame:
+Row = Callable[[str, float, float, float, str], None]
+"""Appends a decomposition row: term, value, interval, note."""
+
+
+def _decomposition(sinks, mc: MeasureConfig, steps: int, form: str) -> pd.DataFrame:
     """Var[shpg-oracle] - Var[hopg-oracle] against its terms; critic errors. Where the oracle
     had R >= 2 rollouts its Monte-Carlo noise is removed by the split-rollout pair form."""
     rows = []
@@ -742,68 +742,79 @@ def _decomposition(
             }
         )
 
+    if ("shpg-oracle", 1) in sinks and ("hopg-oracle", 1) in sinks:
+        _oracle_gap_terms(sinks, mc, row)
+    _critic_error_terms(sinks, mc, row)
+    return pd.DataFrame(rows)
+
+
+def _oracle_gap_terms(sinks, mc: MeasureConfig, row: Row) -> None:
+    """The oracle variance gap Var[shpg-oracle] - Var[hopg-oracle] and its terms."""
     noise_keys = [(NOISE_OF[e], 1) for e in ("shpg-oracle", "hopg-oracle")]
     corrected = all(k in sinks for k in noise_keys)
     exact = " (Monte-Carlo noise removed)" if corrected else ""
-    if ("shpg-oracle", 1) in sinks and ("hopg-oracle", 1) in sinks:
-        gap = paired_difference(
-            sinks[("shpg-oracle", 1)],
-            sinks[("hopg-oracle", 1)],
-            "trace_cov",
-            confidence=mc.confidence,
-            seed=mc.seed,
-            n_boot=mc.n_boot,
-            noise=tuple(sinks[k] for k in noise_keys) if corrected else None,
-        )
+    gap = paired_difference(
+        sinks[("shpg-oracle", 1)],
+        sinks[("hopg-oracle", 1)],
+        "trace_cov",
+        confidence=mc.confidence,
+        seed=mc.seed,
+        n_boot=mc.n_boot,
+        noise=tuple(sinks[k] for k in noise_keys) if corrected else None,
+    )
+    row(
+        "oracle_variance_gap",
+        gap["mean"],
+        gap["lo"],
+        gap["hi"],
+        f"Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1){exact}",
+    )
+    diff = _sq_mean_ci(sinks[("diff-oracle", 1)], mc, sinks.get(("diff-oracle-noise", 1)))
+    row(
+        "shpg_minus_hopg_sq",
+        *diff,
+        f"E||g_S - g_H||^2: the gap when the cross term vanishes (transitions){exact}",
+    )
+    noise_sink = sinks.get(("state-sampling-noise", 1))
+    # per transition the term is linear in Var_{s|h}, whose Monte-Carlo bias is exactly
+    # sum_s b(1-b) se_s^2 in expectation, so removing it draw by draw is unbiased; per
+    # episode the term is a squared norm of a sum of square roots, where it is not
+    removed = mc.unit == "transitions" and mc.noise_correction and noise_sink is not None
+    row(
+        "state_sampling_term",
+        *_sq_mean_ci(sinks[("state-sampling", 1)], mc, noise_sink if removed else None),
+        "E[||gamma^t grad log pi||^2 Var_{s|h} Qtilde] (exact per transition"
+        + (", Monte-Carlo noise removed)" if removed else ")")
+        if mc.unit == "transitions"
+        else "E||sum_t gamma^t grad log pi sqrt(Var_{s|h} Qtilde)||^2 (episode units: "
+        "not the gap, see shpg_minus_hopg_sq and the cross term; with the oracle's "
+        "Monte-Carlo noise in it, see oracle_noise_term)",
+    )
+    if noise_sink is not None:
         row(
-            "oracle_variance_gap",
-            gap["mean"],
-            gap["lo"],
-            gap["hi"],
-            f"Var[shpg-oracle] - Var[hopg-oracle] per unit (M = 1){exact}",
+            "oracle_noise_term",
+            *_sq_mean_ci(noise_sink, mc),
+            "the Monte-Carlo noise of the oracle values, E[||gamma^t grad log pi||^2 "
+            "sum_s b(1-b) se_s^2]"
+            + (
+                ", removed from state_sampling_term"
+                if removed
+                else ", expected in state_sampling_term"
+            ),
         )
-        diff = _sq_mean_ci(sinks[("diff-oracle", 1)], mc, sinks.get(("diff-oracle-noise", 1)))
+    if mc.unit == "episodes":
         row(
-            "shpg_minus_hopg_sq",
-            *diff,
-            f"E||g_S - g_H||^2: the gap when the cross term vanishes (transitions){exact}",
+            "cross_term",
+            gap["mean"] - diff[0],
+            math.nan,
+            math.nan,
+            "gap - E||g_S - g_H||^2 = 2 Cov(g_H, g_S - g_H): nonzero per episode because "
+            "later histories depend on s_t",
         )
-        noise_sink = sinks.get(("state-sampling-noise", 1))
-        # per transition the term is linear in Var_{s|h}, whose Monte-Carlo bias is exactly
-        # sum_s b(1-b) se_s^2 in expectation, so removing it draw by draw is unbiased; per
-        # episode the term is a squared norm of a sum of square roots, where it is not
-        removed = mc.unit == "transitions" and mc.noise_correction and noise_sink is not None
-        row(
-            "state_sampling_term",
-            *_sq_mean_ci(sinks[("state-sampling", 1)], mc, noise_sink if removed else None),
-            "E[||gamma^t grad log pi||^2 Var_{s|h} Qtilde] (exact per transition"
-            + (", Monte-Carlo noise removed)" if removed else ")")
-            if mc.unit == "transitions"
-            else "E||sum_t gamma^t grad log pi sqrt(Var_{s|h} Qtilde)||^2 (episode units: "
-            "not the gap, see shpg_minus_hopg_sq and the cross term; with the oracle's "
-            "Monte-Carlo noise in it, see oracle_noise_term)",
-        )
-        if noise_sink is not None:
-            row(
-                "oracle_noise_term",
-                *_sq_mean_ci(noise_sink, mc),
-                "the Monte-Carlo noise of the oracle values, E[||gamma^t grad log pi||^2 "
-                "sum_s b(1-b) se_s^2]"
-                + (
-                    ", removed from state_sampling_term"
-                    if removed
-                    else ", expected in state_sampling_term"
-                ),
-            )
-        if mc.unit == "episodes":
-            row(
-                "cross_term",
-                gap["mean"] - diff[0],
-                math.nan,
-                math.nan,
-                "gap - E||g_S - g_H||^2 = 2 Cov(g_H, g_S - g_H): nonzero per episode because "
-                "later histories depend on s_t",
-            )
+
+
+def _critic_error_terms(sinks, mc: MeasureConfig, row: Row) -> None:
+    """Every critic fit's error E||g - g_exact||^2 and squared bias ||E g - G||^2."""
     for est in ("hopg", "shpg"):
         for fit in range(1, mc.refits + 1):
             key = (with_fit(f"{est}-critic-error", fit), 1)
@@ -825,7 +836,6 @@ def _decomposition(
                     f"||E g_{est} - G||^2 from independent pairs of g_{est} - g_exact "
                     f"(critic fit {fit}; normal interval)",
                 )
-    return pd.DataFrame(rows)
 
 
 def _value_error_rows(
