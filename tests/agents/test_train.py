@@ -19,7 +19,7 @@ import agents
 from agents.a2c import Learner
 from agents.checkpoint import save as save_checkpoint
 from agents.config import AGENTS, ConfigError, TrainConfig, resolve
-from agents.train import entropy_weight
+from agents.train import Counters, entropy_weight, take_due_milestones
 from gradvar.cli import main
 
 TIMING = ["wall_time", "steps_per_second"]
@@ -400,3 +400,20 @@ def test_package_version_is_the_running_source_trees(tmp_path, monkeypatch):
         assert io.package_version() == importlib.metadata.version("gradvar")
     finally:
         io.package_version.cache_clear()
+
+
+def test_milestones_fall_due_once_and_all_at_a_solve():
+    # milestones at 0, 10%, 50% and 100% of a 1,000-step budget
+    steps, milestones = 1000, [0, 100, 500, 1000]
+    counters = Counters()
+    assert take_due_milestones(milestones, counters, steps, final=False)  # 0 at the start
+    assert counters.milestones_done == [0]
+    counters.env_steps = 90
+    assert not take_due_milestones(milestones, counters, steps, final=False)
+    counters.env_steps = 530  # an update crosses 100 and 500 at once: one checkpoint for both
+    assert take_due_milestones(milestones, counters, steps, final=False)
+    assert counters.milestones_done == [0, 100, 500]
+    assert not take_due_milestones(milestones, counters, steps, final=False)  # never twice
+    counters.env_steps = 700  # a run that ends on a solve, below its budget: 100% is due
+    assert take_due_milestones(milestones, counters, steps, final=True)
+    assert counters.milestones_done == [0, 100, 500, 1000]
