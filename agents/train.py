@@ -339,6 +339,11 @@ def eval_row(agent: Agent, cfg: TrainConfig, counters: Counters, scheduled: bool
     return row
 
 
+def milestone_steps(cfg: TrainConfig) -> list[int]:
+    """The env steps of ``cfg``'s milestones (fractions of its budget), in order."""
+    return sorted({int(round(m * cfg.steps)) for m in cfg.milestones})
+
+
 def take_due_milestones(
     milestone_steps: list[int], counters: Counters, steps: int, final: bool
 ) -> bool:
@@ -469,7 +474,7 @@ class TrainingRun:
                 ),
             )
 
-    def eval_row(self, scheduled: bool = True) -> dict[str, Any]:
+    def log_eval(self, scheduled: bool = True) -> dict[str, Any]:
         """Evaluate the agent now and log the row."""
         row = eval_row(self.agent, self.cfg, self.counters, scheduled)
         self.log.append(row)
@@ -521,7 +526,7 @@ class TrainingRun:
                     self.writer.add_scalar(k, v, counters.env_steps)
         solved = None
         if cfg.eval_every and counters.env_steps >= (counters.evals_done + 1) * cfg.eval_every:
-            evaluated = self.eval_row()
+            evaluated = self.log_eval()
             if self.watch is not None and self.watch.confirms(
                 evaluated["eval_return_sampled"], cfg.eval_episodes
             ):
@@ -561,7 +566,7 @@ class TrainingRun:
         says. ``solved`` is :meth:`train_to_budget`'s."""
         cfg = self.cfg
         # a solved run ends on the evaluation that confirmed it, which is its final one
-        final = solved if solved is not None else self.eval_row(scheduled=False)
+        final = solved if solved is not None else self.log_eval(scheduled=False)
         if solved is None and self.watch is not None:
             confirmed = self.watch.confirms(final["eval_return_sampled"], cfg.eval_episodes)
             solved = final if confirmed else None
@@ -618,7 +623,7 @@ def open_run(
         hooks=hooks,
         watch=watch,
         writer=_tensorboard(out) if cfg.tensorboard else None,
-        milestone_steps=sorted({int(round(m * cfg.steps)) for m in cfg.milestones}),
+        milestone_steps=milestone_steps(cfg),
         extending=found.extending,
     )
     if found.data is None:
