@@ -28,6 +28,7 @@ from gradvar.choices import (
 )
 
 if TYPE_CHECKING:  # the sweep package is imported when a sweep command runs
+    from gradvar.sweep.executors import ExecutorOptions
     from gradvar.sweep.export import Export
 
 
@@ -587,13 +588,8 @@ def _export_lines(done: Export, merged: Path | None = None) -> str:
     return "\n".join(lines)
 
 
-def _sweep_run(args: argparse.Namespace) -> int:
-    from tqdm.auto import tqdm
-
-    from gradvar import sweep
-    from gradvar.sweep.executors import ExecutorOptions
-    from gradvar.sweep.export import export
-
+def _sweep_changes(args: argparse.Namespace) -> dict:
+    """The sweep file's settings that ``gradvar sweep run``'s flags change."""
     flags = {
         "envs": args.envs and list(args.envs),
         "agents": args.agents and list(args.agents),
@@ -617,10 +613,13 @@ def _sweep_run(args: argparse.Namespace) -> int:
             measure[key] = value
     if measure:
         changes["measure"] = measure
-    spec, out, executor = sweep.load_spec(args.spec, changes)
-    out = args.out or out
-    if out is None:
-        raise sweep.SweepError('give the sweep folder: --out DIR, or out = "DIR" in the sweep file')
+    return changes
+
+
+def _executor_options(args: argparse.Namespace, executor: dict) -> ExecutorOptions:
+    """The sweep file's executor settings with ``gradvar sweep run``'s flags over them."""
+    from gradvar.sweep.executors import ExecutorOptions
+
     where = {
         "kind": args.executor,
         "workers": args.workers,
@@ -635,9 +634,22 @@ def _sweep_run(args: argparse.Namespace) -> int:
         "device": args.device,
         "lockstep": args.lockstep,
     }
-    options = ExecutorOptions.from_dict(
+    return ExecutorOptions.from_dict(
         {**executor, **{k: v for k, v in where.items() if v is not None}}
     )
+
+
+def _sweep_run(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    from gradvar import sweep
+    from gradvar.sweep.export import export
+
+    spec, out, executor = sweep.load_spec(args.spec, _sweep_changes(args))
+    out = args.out or out
+    if out is None:
+        raise sweep.SweepError('give the sweep folder: --out DIR, or out = "DIR" in the sweep file')
+    options = _executor_options(args, executor)
     if options.kind == "local" and options.device is not None:
         resolve_device(options.device)  # the jobs run here: fail once, not once per job
     if args.export_to is not None and (args.export_to / sweep.MANIFEST).exists():
