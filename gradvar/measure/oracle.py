@@ -346,6 +346,81 @@ def _mean_se(returns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, returns.std(axis=1, ddof=1) / math.sqrt(R)
 
 
+@dataclass
+class _BankTables:
+    """Turns per-point values into (B, T) tables of the bank: summed over a step's candidate
+    states, or taken at its true state (zero at padded steps)."""
+
+    flat: np.ndarray  # (P,) the point's step as episode * T + step
+    is_true: np.ndarray  # (P,) bool
+    shape: tuple[int, int]
+    device: torch.device
+
+    def summed(self, values: np.ndarray) -> np.ndarray:
+        """(B * T,) per step, the sum of ``values`` over its candidate states."""
+        out = np.zeros(self.shape[0] * self.shape[1])
+        np.add.at(out, self.flat, values)
+        return out
+
+    def at_true(self, values: np.ndarray) -> np.ndarray:
+        """(B * T,) per step, ``values`` at its true state."""
+        out = np.zeros(self.shape[0] * self.shape[1])
+        out[self.flat[self.is_true]] = values[self.is_true]
+        return out
+
+    def table(self, x: np.ndarray) -> torch.Tensor:
+        """(B, T) on the bank's device, as the weights need it."""
+        return torch.from_numpy(x.reshape(self.shape)).to(self.device)
+
+
+def _point_returns(
+    loaded: LoadedAgent,
+    batch: EpisodeBatch,
+    pts: dict[str, np.ndarray],
+    num_rollouts: int,
+    gamma: float,
+    seed: int,
+    chunk: int,
+    horizon: int | None,
+    progress: Callable[[int], None] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 2, R) returns, Q (forced a_t) then V (sampled first action), and every job's length."""
+    R = num_rollouts
+    features = loaded.agent.features(batch)  # (B, T+1, H): memory of h_t after reading o_t
+    memories = features[torch.from_numpy(pts["episode"]), torch.from_numpy(pts["step"])]
+    taken = batch.actions.cpu().numpy()[pts["episode"], pts["step"]].astype(np.int64)
+
+    # Job j: point j // (2R), kind (j // R) % 2 (0 = Q: forced a_t, 1 = V: sampled), copy j % R.
+    def job_info(jobs: np.ndarray):
+        p = jobs // (2 * R)
+        is_v = (jobs // R) % 2 == 1
+        first_actions = np.where(is_v, -1, taken[p])
+        return pts["state"][p], pts["step"][p], memories[torch.from_numpy(p)], first_actions
+
+    P = pts["episode"].shape[0]
+    returns, lengths = rollout_returns(
+        loaded, P * 2 * R, job_info, gamma, seed, chunk, horizon, progress
+    )
+    return returns.reshape(P, 2, R), lengths
+
+
+def _split_noise(returns: np.ndarray, w: np.ndarray, tables: _BankTables) -> OracleNoise | None:
+    """The split-rollout noise tables of (P, 2, R) returns (None with one rollout)."""
+    R = returns.shape[2]
+    if R < 2:
+        return None
+    n1 = R // 2
+    c = math.sqrt(n1 * (R - n1)) / R
+    q_half = c * (returns[:, 0, :n1].mean(axis=1) - returns[:, 0, n1:].mean(axis=1))
+    v_half = c * (returns[:, 1, :n1].mean(axis=1) - returns[:, 1, n1:].mean(axis=1))
+    return OracleNoise(
+        q_state=tables.table(tables.at_true(q_half)),
+        q_hist=tables.table(tables.summed(w * q_half)),
+        v_state=tables.table(tables.at_true(v_half)),
+        v_hist=tables.table(tables.summed(w * v_half)),
+    )
+
+
 @torch.no_grad()
 def oracle_values(
     loaded: LoadedAgent,
@@ -374,68 +449,26 @@ def oracle_values(
     R = int(num_rollouts)
     probe = make_env(loaded.config, 1, seed=0, belief=False)
     pts = _starting_points(probe, batch)
-    P = pts["episode"].shape[0]
-    features = loaded.agent.features(batch)  # (B, T+1, H): memory of h_t after reading o_t
-    memories = features[torch.from_numpy(pts["episode"]), torch.from_numpy(pts["step"])]
-    taken = batch.actions.cpu().numpy()[pts["episode"], pts["step"]].astype(np.int64)
-
-    # Job j: point j // (2R), kind (j // R) % 2 (0 = Q: forced a_t, 1 = V: sampled), copy j % R.
-    def job_info(jobs: np.ndarray):
-        p = jobs // (2 * R)
-        is_v = (jobs // R) % 2 == 1
-        first_actions = np.where(is_v, -1, taken[p])
-        return pts["state"][p], pts["step"][p], memories[torch.from_numpy(p)], first_actions
-
-    returns, lengths = rollout_returns(
-        loaded, P * 2 * R, job_info, gamma, seed, chunk, horizon, progress
-    )
-    returns = returns.reshape(P, 2, R)
+    returns, lengths = _point_returns(loaded, batch, pts, R, gamma, seed, chunk, horizon, progress)
     q, q_se = _mean_se(returns[:, 0])
     v, v_se = _mean_se(returns[:, 1])
 
-    B, T = batch.batch_size, batch.horizon
     ep, st, w = pts["episode"], pts["step"], pts["weight"]
+    T = batch.horizon
     flat = ep * T + st
-
-    def scatter(values: np.ndarray) -> np.ndarray:
-        out = np.zeros(B * T)
-        np.add.at(out, flat, values)
-        return out
-
-    def at_true(values: np.ndarray) -> np.ndarray:
-        out = np.zeros(B * T)
-        out[flat[pts["is_true"]]] = values[pts["is_true"]]
-        return out
-
-    q_hist = scatter(w * q)
-    v_hist = scatter(w * v)
-    q_var = scatter(w * (q - q_hist[flat]) ** 2)
-    q_hist_se = np.sqrt(scatter(w**2 * q_se**2))
-    v_hist_se = np.sqrt(scatter(w**2 * v_se**2))
-    a_var = scatter(w * ((q - v) - (q_hist - v_hist)[flat]) ** 2)
+    tables = _BankTables(flat, pts["is_true"], (batch.batch_size, T), batch.lengths.device)
+    q_hist = tables.summed(w * q)
+    v_hist = tables.summed(w * v)
+    q_var = tables.summed(w * (q - q_hist[flat]) ** 2)
+    q_hist_se = np.sqrt(tables.summed(w**2 * q_se**2))
+    v_hist_se = np.sqrt(tables.summed(w**2 * v_se**2))
+    a_var = tables.summed(w * ((q - v) - (q_hist - v_hist)[flat]) ** 2)
     spread = w * (1.0 - w)
 
     def noise_of(se_sq: np.ndarray) -> np.ndarray:  # 0 * an unknown error is 0, not NaN
-        return scatter(np.where(spread > 0, spread * se_sq, 0.0))
+        return tables.summed(np.where(spread > 0, spread * se_sq, 0.0))
 
-    noise, a_noise = noise_of(q_se**2), noise_of(q_se**2 + v_se**2)
-
-    def table(x: np.ndarray) -> torch.Tensor:  # on the bank's device, as the weights need it
-        return torch.from_numpy(x.reshape(B, T)).to(batch.lengths.device)
-
-    split = None
-    if R >= 2:
-        n1 = R // 2
-        c = math.sqrt(n1 * (R - n1)) / R
-        q_half = c * (returns[:, 0, :n1].mean(axis=1) - returns[:, 0, n1:].mean(axis=1))
-        v_half = c * (returns[:, 1, :n1].mean(axis=1) - returns[:, 1, n1:].mean(axis=1))
-        split = OracleNoise(
-            q_state=table(at_true(q_half)),
-            q_hist=table(scatter(w * q_half)),
-            v_state=table(at_true(v_half)),
-            v_hist=table(scatter(w * v_half)),
-        )
-
+    table = tables.table
     points = OraclePoints(
         episode=torch.from_numpy(ep.astype(np.int64)),
         step=torch.from_numpy(st.astype(np.int64)),
@@ -448,23 +481,23 @@ def oracle_values(
         v_se=torch.from_numpy(v_se),
     )
     return OracleValues(
-        q_state=table(at_true(q)),
+        q_state=table(tables.at_true(q)),
         q_hist=table(q_hist),
-        v_state=table(at_true(v)),
+        v_state=table(tables.at_true(v)),
         v_hist=table(v_hist),
         q_var_state=table(q_var),
-        q_state_se=table(at_true(q_se)),
+        q_state_se=table(tables.at_true(q_se)),
         q_hist_se=table(q_hist_se),
-        v_state_se=table(at_true(v_se)),
+        v_state_se=table(tables.at_true(v_se)),
         v_hist_se=table(v_hist_se),
-        q_var_state_noise=table(noise),
+        q_var_state_noise=table(noise_of(q_se**2)),
         a_var_state=table(a_var),
-        a_var_state_noise=table(a_noise),
+        a_var_state_noise=table(noise_of(q_se**2 + v_se**2)),
         mask=batch.mask.double(),
         num_rollouts=R,
         gamma=gamma,
         points=points,
         rollout_steps=int(lengths.sum()),
-        noise=split,
+        noise=_split_noise(returns, w, tables),
         horizon=horizon,
     )
