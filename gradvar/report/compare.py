@@ -8,7 +8,10 @@ Mann-Whitney U test; the two agents differ on it when the interval excludes 0 or
 
 A run that never reached a figure (NaN, e.g. it never solved) ranks after every run that did in
 the rank test and in the medians (inf where half or more never reached it), and is left out of
-the means: an unsolved run has no steps to solve, only "more than its budget". The largest drop
+the means: an unsolved run has no steps to solve, only "more than its budget". Where some run
+never reached it, the means and their interval cover only the runs that did, a subset selected
+by success (an agent that solves 2 seeds of 5 early by luck has the smaller mean), so they are
+shown but only the rank test decides. The largest drop
 after first reaching 90% is different: a run that never reached 90% has no such drop (it is not
 the least stable run, it is one that never got there), so it is left out of that comparison.
 
@@ -81,21 +84,33 @@ class TwoSamples:
     mean_diff_hi: float
     mann_whitney_p: float
     """Exact two-sided Mann-Whitney U p-value, runs without a value ranked last."""
+    b_above_a: float
+    """Share of the compared pairs (one run of each) where ``b``'s value is the higher, ties
+    counting one half: the Mann-Whitney U of ``b`` over the number of pairs."""
+    interval_decides: bool
+    """Whether the interval may decide: every compared run has a value. Otherwise it covers only
+    the runs that reached the figure, a subset selected by success, and only the rank test
+    decides."""
+
+    @property
+    def interval_excludes_zero(self) -> bool:
+        """Whether the interval decides and excludes 0."""
+        return self.interval_decides and (self.mean_diff_lo > 0 or self.mean_diff_hi < 0)
 
     @property
     def differ(self) -> bool:
-        """Whether the interval excludes 0 or the rank test rejects at 5%."""
-        excluded = self.mean_diff_lo > 0 or self.mean_diff_hi < 0
-        return bool(excluded or self.mann_whitney_p < 0.05)
+        """Whether the interval decides and excludes 0, or the rank test rejects at 5%."""
+        return bool(self.interval_excludes_zero or self.mann_whitney_p < 0.05)
 
     @property
     def higher(self) -> str | None:
-        """ "a" or "b", whichever is higher where they differ; None where they do not."""
+        """ "a" or "b", whichever is higher where they differ; None where they do not. Read
+        from the mean difference where the interval decides, else from the rank statistic."""
         if not self.differ:
             return None
-        if self.mean_diff_lo > 0 or self.mean_diff_hi < 0:
+        if self.interval_excludes_zero:
             return "b" if self.mean_diff > 0 else "a"
-        return "b" if self.median_b > self.median_a else "a"
+        return "b" if self.b_above_a > 0.5 else "a"
 
 
 def compare_samples(
@@ -114,11 +129,12 @@ def compare_samples(
         a, b = a[~np.isnan(a)], b[~np.isnan(b)]
         if not len(a) or not len(b):
             nan = math.nan
-            return TwoSamples(*runs, len(a), len(b), nan, nan, nan, nan, nan, nan)
+            return TwoSamples(*runs, len(a), len(b), nan, nan, nan, nan, nan, nan, nan, False)
         return replace(compare_samples(a, b, confidence), runs_a=runs[0], runs_b=runs[1])
     worst = np.nanmax(np.r_[a, b, 0.0]) + 1.0
+    # b first: u.statistic counts the pairs where b is the higher
     u = stats.mannwhitneyu(
-        np.where(np.isnan(a), worst, a), np.where(np.isnan(b), worst, b), method="exact"
+        np.where(np.isnan(b), worst, b), np.where(np.isnan(a), worst, a), method="exact"
     )
     medians = [float(np.median(np.where(np.isnan(x), np.inf, x))) for x in (a, b)]
     reached_a, reached_b = a[~np.isnan(a)], b[~np.isnan(b)]
@@ -134,6 +150,8 @@ def compare_samples(
         diff.lo,
         diff.hi,
         float(u.pvalue),
+        float(u.statistic) / (len(a) * len(b)),
+        bool(len(reached_a) == len(a) and len(reached_b) == len(b)),
     )
 
 
@@ -181,9 +199,10 @@ def statements(table: pd.DataFrame) -> list[str]:
             said = f"no difference resolved in {r.figure}"
         else:
             said = f"{r.other} {higher if r.higher == r.other else lower} than {r.baseline}"
+        subset = "" if r.interval_decides else ", of the runs that reached it"
         interval = (
             f"mean difference {r.mean_diff:.3g} (95% CI {r.mean_diff_lo:.3g} to "
-            f"{r.mean_diff_hi:.3g})"
+            f"{r.mean_diff_hi:.3g}{subset})"
             if math.isfinite(r.mean_diff_lo)
             else "no interval"
         )

@@ -44,9 +44,28 @@ def test_unreached_runs_rank_last_and_stay_out_of_the_means():
     assert found.mean_diff == pytest.approx(700.0 - 300.0)
     # every b ranks above every a: the exact two-sided p of complete separation, 2 / C(10, 5)
     assert found.mann_whitney_p == pytest.approx(2 / math.comb(10, 5))
-    assert found.differ and found.higher == "b"
+    assert found.differ and found.higher == "b" and found.b_above_a == 1.0
+    assert not found.interval_decides  # two b runs have no value
     # half or more never reached it: the median is inf
     assert compare_samples(a, [1.0, nan, nan, nan, nan]).median_b == math.inf
+
+
+def test_means_of_the_runs_that_solved_do_not_decide_where_some_never_did():
+    nan = float("nan")
+    a = [100.0, 200.0, 300.0, 400.0, 500.0]
+    b = [50.0, 60.0, nan, nan, nan]  # two lucky early solves, three never
+    found = compare_samples(a, b)
+    # the solved b runs' mean is far below a's, and Welch's interval of them excludes 0 ...
+    assert found.mean_diff == pytest.approx(55.0 - 300.0) and found.mean_diff_hi < 0
+    # ... but it covers a subset selected by success; ranked with the unsolved runs last, b is
+    # above a in 3 * 5 of the 25 pairs, and the exact rank test does not reject
+    assert not found.interval_decides and found.b_above_a == pytest.approx(15 / 25)
+    exact = stats.mannwhitneyu([50, 60, 501, 501, 501], a, method="exact").pvalue
+    assert found.mann_whitney_p == pytest.approx(exact) and exact > 0.05
+    assert not found.differ and found.higher is None
+    # every run solved: the interval decides
+    full = compare_samples(a, [50.0, 60.0, 70.0, 80.0, 90.0])
+    assert full.interval_decides and full.differ and full.higher == "a"
 
 
 def test_samples_of_one_distribution_do_not_differ_and_the_test_can_fail():

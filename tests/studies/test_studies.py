@@ -131,14 +131,17 @@ def test_agent_comparison_tables_are_the_export_s_solve_figures(tmp_path, execut
     assert (solved["reached_a"], solved["reached_b"]) == (3, 2)
     # every sym-ac run ranks after every asym-ac run: p = 2 / C(6, 3) = 0.1, not resolved alone
     assert solved["mann_whitney_p"] == pytest.approx(0.1)
-    assert solved["mean_diff_lo"] > 0  # but the Welch interval of the solved runs excludes 0
-    # so Sec. 3.3's claim holds partly: sym-ac solves later, the drops (alike) are not resolved
-    # apart; no asym-ac-ais runs: no Figure 2 claim
+    # the Welch interval of the solved runs excludes 0, but a sym-ac run never solved: that
+    # interval covers a subset selected by success, so it does not decide
+    assert solved["mean_diff_lo"] > 0 and not solved["interval_decides"]
+    assert pd.isna(solved["higher"])
+    # so Sec. 3.3's claim is not resolved on these 3 seeds; no asym-ac-ais runs: no Figure 2
+    # claim
     claims = pd.read_csv(tables / "claims.csv")
     assert list(claims["claim"]) == ["Sec. 3.3: asym-ac learns faster and more stably than sym-ac"]
-    assert list(claims["holds"]) == ["partly"]
+    assert list(claims["holds"]) == ["not resolved"]
     assert list(claims["parts"]) == [
-        "sym-ac solves later: its way; sym-ac drops further: not resolved"
+        "sym-ac solves later: not resolved; sym-ac drops further: not resolved"
     ]
 
 
