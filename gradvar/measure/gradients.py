@@ -233,6 +233,52 @@ def default_chunk(
 # --- the fused engine ------------------------------------------------------------------------
 
 
+class _Packing(NamedTuple):
+    """A chunk's episodes sorted by length, longest first, as the fused engine runs them."""
+
+    order: torch.Tensor
+    """Chunk row of each sorted episode."""
+    sorted_len: torch.Tensor
+    lengths: list[int]
+    """Sorted lengths, as Python ints."""
+    rows: list[int]
+    """``order`` as Python ints."""
+    starts: list[int]
+    """Where each sorted episode's real steps start among all real steps, packed."""
+    active: list[int]
+    """Episodes still going at step t (a prefix of the sorted ones)."""
+    valid: torch.Tensor
+    """(b, T) real steps, in sorted order."""
+
+    @classmethod
+    def of(cls, lengths: torch.Tensor, T: int) -> _Packing:
+        order = torch.argsort(lengths, descending=True, stable=True)
+        sorted_len = lengths[order]
+        Ls = sorted_len.tolist()
+        starts = [0] * len(Ls)
+        for k in range(1, len(Ls)):
+            starts[k] = starts[k - 1] + Ls[k - 1]
+        steps = torch.arange(T, device=lengths.device)
+        active = (sorted_len[:, None] > steps[None, :]).sum(0).tolist()
+        valid = steps[None, :] < sorted_len[:, None]
+        return cls(order, sorted_len, Ls, order.tolist(), starts, active, valid)
+
+
+class _GruTape(NamedTuple):
+    """What the GRU's backward needs from its forward, all (b, T[+1], H) in sorted order."""
+
+    hs: torch.Tensor
+    """Hidden states h_{-1} .. h_{T-1} (b, T + 1, H), 0 past an episode's end."""
+    r: torch.Tensor
+    z: torch.Tensor
+    c_n: torch.Tensor
+    """d a_n / d h_t = (1 - z)(1 - n^2)."""
+    c_z: torch.Tensor
+    """d a_z / d h_t = (h_prev - n) z (1 - z)."""
+    c_r: torch.Tensor
+    """d a_r / d a_n = h_n r (1 - r)."""
+
+
 class _FusedActor:
     """The actor's forward and a hand-written backward, batched over estimators.
 
@@ -347,33 +393,55 @@ class _FusedActor:
         the recurrence only runs the episodes still going (like packed sequences); the MLP
         head runs on the packed real steps only. Results are written back in chunk order.
         """
-        dtype, H = self.dtype, self.hidden
         E, b, T = w.shape
-        lengths = chunk.lengths
-        order = torch.argsort(lengths, descending=True, stable=True)
-        sorted_len = lengths[order]
-        Ls = sorted_len.tolist()
-        rows = order.tolist()
-        steps = torch.arange(T, device=lengths.device)
-        active = (sorted_len[:, None] > steps[None, :]).sum(0).tolist()  # episodes alive at t
-        valid = steps[None, :] < sorted_len[:, None]  # (b, T), sorted order
-        starts = [0] * b
-        for k in range(1, b):
-            starts[k] = starts[k - 1] + Ls[k - 1]
+        pack = _Packing.of(chunk.lengths, T)
+        x, prev_a, obs = self._inputs(chunk, pack, T)
+        tape = self._gru_forward(x, pack)
+        out = (
+            self.workspace.get("out", (E, b, self.num_params), self.dtype)
+            if self.reuse_output
+            else x.new_empty(E, b, self.num_params)
+        )
+        dfeat = self._head_backward(out, chunk, pack, tape.hs, w)
+        dgi, dgh = self._gru_backward(dfeat, tape, pack)
+        del dfeat
+        name_ih, name_hh, name_bih, name_bhh = self.gru_names
+        by_row = [(row, k, L) for k, (row, L) in enumerate(zip(pack.rows, pack.lengths))]
+        self._linear_grads(out, name_ih, name_bih, dgi, x, by_row, padded=True)
+        self._linear_grads(out, name_hh, name_bhh, dgh, tape.hs[:, :T], by_row, padded=True)
+        del dgh
+        if self.emb_a is not None or self.emb_o is not None:
+            dgi_real = dgi[:, pack.valid]  # (E, n, 3H)
+            episode = torch.repeat_interleave(pack.order, pack.sorted_len)  # its chunk row
+            if self.emb_a is not None:
+                self._embedding_grad(out, self.emb_a, 0, prev_a[pack.valid], episode, dgi_real)
+            if self.emb_o is not None:
+                self._embedding_grad(
+                    out, self.emb_o, self.size_a, obs[pack.valid], episode, dgi_real
+                )
+        return out
 
-        # -- forward: inputs, GRU (keeping what the backward needs), policy on real steps --
-        prev_a = chunk.prev_actions[order, :T]
-        obs = chunk.obs[order, :T]
-        parts = []
+    def _inputs(
+        self, chunk: EpisodeBatch, pack: _Packing, T: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The GRU's inputs (b, T, in) in sorted order, with the sorted previous actions and
+        observations that the embedding gradients index."""
+        prev_a = chunk.prev_actions[pack.order, :T]
+        obs = chunk.obs[pack.order, :T]
+        dtype, parts = self.dtype, []
         if self.emb_a is None:
             parts.append(F.one_hot(prev_a, self.num_actions + 1)[..., : self.num_actions].to(dtype))
         else:
             parts.append(F.embedding(prev_a, self.emb_a[0], padding_idx=self.emb_a[1]))
         parts.append(obs.to(dtype) if self.emb_o is None else F.embedding(obs, self.emb_o[0]))
         if self.with_reward:
-            parts.append(chunk.prev_rewards[order, :T].unsqueeze(-1).to(dtype))
-        x = torch.cat(parts, dim=-1)  # (b, T, in)
+            parts.append(chunk.prev_rewards[pack.order, :T].unsqueeze(-1).to(dtype))
+        return torch.cat(parts, dim=-1), prev_a, obs
 
+    def _gru_forward(self, x: torch.Tensor, pack: _Packing) -> _GruTape:
+        """The GRU over the sorted episodes, keeping what the backward needs."""
+        dtype, H = self.dtype, self.hidden
+        b, T = x.shape[:2]
         ws = self.workspace
         gi = ws.get("gi", (b, T, 3 * H), dtype)  # input projections of all steps at once
         torch.addmm(self.b_ih, x.view(b * T, -1), self.w_ih.t(), out=gi.view(b * T, 3 * H))
@@ -384,7 +452,7 @@ class _FusedActor:
         w_hh_t = self.w_hh.t()
         h = hs[:, 0]
         for t in range(T):
-            m = active[t]
+            m = pack.active[t]
             h = h[:m]
             gh = torch.addmm(self.b_hh, h, w_hh_t)
             rz = torch.sigmoid(gi[:m, t, : 2 * H] + gh[:, : 2 * H])
@@ -403,9 +471,22 @@ class _FusedActor:
         torch.sub(h_prev, n_all, out=c_z).mul_(z_all).mul_(1 - z_all)
         c_r = ws.get("c_r", (b, T, H), dtype)  # d a_r / d a_n = h_n r (1 - r)
         torch.mul(hn_all, r_all, out=c_r).mul_(1 - r_all)
-        del n_all, hn_all
+        return _GruTape(hs, r_all, z_all, c_n, c_z, c_r)
 
-        acts = [hs[:, 1:][valid]]  # (n, H): the real steps, episode after episode
+    def _head_backward(
+        self,
+        out: torch.Tensor,
+        chunk: EpisodeBatch,
+        pack: _Packing,
+        hs: torch.Tensor,
+        w: torch.Tensor,
+    ) -> torch.Tensor:
+        """The policy head forward on the real steps and its backward, batched over
+        estimators: writes the head's per-episode gradients into ``out`` and returns the
+        cotangents of the GRU's outputs (E, b, T, H), 0 on padded steps."""
+        E, b, T = w.shape
+        dtype, ws = self.dtype, self.workspace
+        acts = [hs[:, 1:][pack.valid]]  # (n, H): the real steps, episode after episode
         a = acts[0]
         for i, (W, bias, _, _) in enumerate(self.layers):
             a = F.linear(a, W, bias)
@@ -413,17 +494,9 @@ class _FusedActor:
                 a = torch.relu(a)
                 acts.append(a)
         probs = torch.softmax(a, dim=-1)  # (n, A)
-
-        # -- backward, batched over estimators --
-        out = (
-            ws.get("out", (E, b, self.num_params), dtype)
-            if self.reuse_output
-            else x.new_empty(E, b, self.num_params)
-        )
-        packed = list(zip(rows, starts, Ls))
-        onehot = F.one_hot(chunk.actions[order, :T][valid], probs.shape[-1]).to(dtype)
-        w_sorted = w[:, order]
-        d = w_sorted[:, valid].unsqueeze(-1) * (onehot - probs)  # d/d logits, (E, n, A)
+        packed = list(zip(pack.rows, pack.starts, pack.lengths))
+        onehot = F.one_hot(chunk.actions[pack.order, :T][pack.valid], probs.shape[-1]).to(dtype)
+        d = w[:, pack.order][:, pack.valid].unsqueeze(-1) * (onehot - probs)  # d/d logits
         del onehot, probs
         for i in range(len(self.layers) - 1, -1, -1):
             W, _, w_name, b_name = self.layers[i]
@@ -431,39 +504,32 @@ class _FusedActor:
             d = torch.matmul(d, W, out=ws.get(f"d{i}", (E, d.shape[1], W.shape[1]), dtype))
             if i > 0:
                 d.mul_(acts[i] > 0)
-        del acts
-        dfeat = ws.get("dfeat", (E, b, T, H), dtype, zero=True)
-        dfeat[:, valid] = d
-        del d
+        dfeat = ws.get("dfeat", (E, b, T, self.hidden), dtype, zero=True)
+        dfeat[:, pack.valid] = d
+        return dfeat
 
-        dgi = ws.get("dgi", (E, b, T, 3 * H), dtype)  # written (and read) on real steps only
+    def _gru_backward(
+        self, dfeat: torch.Tensor, tape: _GruTape, pack: _Packing
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """BPTT batched over estimators: the cotangents (E, b, T, 3H) of the input and the
+        hidden projections, written (and read) on real steps only."""
+        E, b, T, H = dfeat.shape
+        dtype, ws = self.dtype, self.workspace
+        dgi = ws.get("dgi", (E, b, T, 3 * H), dtype)
         dgh = ws.get("dgh", (E, b, T, 3 * H), dtype)
         carry = ws.get("carry", (E, b, H), dtype, zero=True)
         w_hh = self.w_hh
         for t in range(T - 1, -1, -1):
-            m = active[t]
+            m = pack.active[t]
             dh = dfeat[:, :m, t] + carry[:, :m]
             gi_t, gh_t = dgi[:, :m, t], dgh[:, :m, t]
-            dan = torch.mul(dh, c_n[:m, t], out=gi_t[..., 2 * H :])
-            torch.mul(dan, c_r[:m, t], out=gi_t[..., :H])
-            torch.mul(dh, c_z[:m, t], out=gi_t[..., H : 2 * H])
+            dan = torch.mul(dh, tape.c_n[:m, t], out=gi_t[..., 2 * H :])
+            torch.mul(dan, tape.c_r[:m, t], out=gi_t[..., :H])
+            torch.mul(dh, tape.c_z[:m, t], out=gi_t[..., H : 2 * H])
             gh_t[..., : 2 * H] = gi_t[..., : 2 * H]
-            torch.mul(dan, r_all[:m, t], out=gh_t[..., 2 * H :])
-            carry[:, :m] = torch.matmul(gh_t, w_hh).addcmul_(dh, z_all[:m, t])
-        del dfeat, carry
-        name_ih, name_hh, name_bih, name_bhh = self.gru_names
-        by_row = [(row, k, L) for k, (row, L) in enumerate(zip(rows, Ls))]
-        self._linear_grads(out, name_ih, name_bih, dgi, x, by_row, padded=True)
-        self._linear_grads(out, name_hh, name_bhh, dgh, h_prev, by_row, padded=True)
-        del dgh
-        if self.emb_a is not None or self.emb_o is not None:
-            dgi_real = dgi[:, valid]  # (E, n, 3H)
-            episode = torch.repeat_interleave(order, sorted_len)  # chunk row of each real step
-            if self.emb_a is not None:
-                self._embedding_grad(out, self.emb_a, 0, prev_a[valid], episode, dgi_real)
-            if self.emb_o is not None:
-                self._embedding_grad(out, self.emb_o, self.size_a, obs[valid], episode, dgi_real)
-        return out
+            torch.mul(dan, tape.r[:m, t], out=gh_t[..., 2 * H :])
+            carry[:, :m] = torch.matmul(gh_t, w_hh).addcmul_(dh, tape.z[:m, t])
+        return dgi, dgh
 
     def _embedding_grad(
         self,
