@@ -159,6 +159,30 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="results directory (default results/measure-<env>)")
     p.add_argument("--batch-sizes", type=_ints, help="minibatch sizes, e.g. 1,2,4,8,16")
     p.add_argument("--draws", type=int, help="minibatch draws at the largest size")
+    _add_measure_reference(p)
+    p.add_argument("--unit", choices=UNITS, help="minibatch unit")
+    p.add_argument("--estimators", type=split_list, help=f"subset of {', '.join(ESTIMATORS)}")
+    _add_measure_critics(p)
+    _add_measure_oracle(p)
+    p.add_argument("--train-steps", type=int, help="budget of the default training run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=min(os.cpu_count() or 1, 4),
+        help="torch threads (default: the machine's cores, at most 4; recorded in config.json)",
+    )
+    p.add_argument(
+        "--device",
+        choices=DEVICES,
+        help="where the agent, critic fits, oracle rollouts and gradients run, and the "
+        "default training run (default cpu)",
+    )
+    p.add_argument("--force", action="store_true", help="overwrite finished results in --out")
+
+
+def _add_measure_reference(p: argparse.ArgumentParser) -> None:
+    """measure's flags of the reference gradient g_ref."""
     p.add_argument("--ref-episodes", type=int, help="episodes of the reference bank")
     p.add_argument(
         "--ref-estimator",
@@ -181,8 +205,10 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
         type=float,
         help="streaming reference: time budget in seconds (default 1800)",
     )
-    p.add_argument("--unit", choices=UNITS, help="minibatch unit")
-    p.add_argument("--estimators", type=split_list, help=f"subset of {', '.join(ESTIMATORS)}")
+
+
+def _add_measure_critics(p: argparse.ArgumentParser) -> None:
+    """measure's flags of psi and the learned critics."""
     p.add_argument(
         "--form",
         choices=FORM_CHOICES,
@@ -201,6 +227,10 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--fit-updates", type=int, help="gradient steps of each fitted critic")
     p.add_argument("--refits", type=int, help="independent fits of the learned critics (default 3)")
+
+
+def _add_measure_oracle(p: argparse.ArgumentParser) -> None:
+    """measure's flags of the exact critics' Monte-Carlo oracle."""
     p.add_argument("--oracle-rollouts", type=int, help="MC rollouts per oracle value")
     p.add_argument(
         "--oracle-horizon",
@@ -215,21 +245,6 @@ def _add_measure(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="keep the oracle's Monte-Carlo noise in the exact-critic numbers (allows 1 rollout)",
     )
-    p.add_argument("--train-steps", type=int, help="budget of the default training run")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=min(os.cpu_count() or 1, 4),
-        help="torch threads (default: the machine's cores, at most 4; recorded in config.json)",
-    )
-    p.add_argument(
-        "--device",
-        choices=DEVICES,
-        help="where the agent, critic fits, oracle rollouts and gradients run, and the "
-        "default training run (default cpu)",
-    )
-    p.add_argument("--force", action="store_true", help="overwrite finished results in --out")
 
 
 def _measure_config(args: argparse.Namespace, env: str):
@@ -393,8 +408,6 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_sweep_run(actions: argparse._SubParsersAction) -> None:
-    from gradvar.sweep.executors import EXECUTORS, SUBMITIT_CLUSTERS
-
     r = actions.add_parser(
         "run",
         help="run or continue a sweep (the default action)",
@@ -402,7 +415,17 @@ def _add_sweep_run(actions: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     r.add_argument("spec", nargs="?", type=Path, help="a sweep TOML file (README: Sweeps)")
-    what = r.add_argument_group("what to run (each overrides the spec's field)")
+    _add_sweep_what(r.add_argument_group("what to run (each overrides the spec's field)"))
+    _add_sweep_where(
+        r.add_argument_group("where to run it (each overrides the spec's [executor] table)")
+    )
+    r.add_argument(
+        "--force", action="store_true", help="use --out although its manifest holds another spec"
+    )
+
+
+def _add_sweep_what(what: argparse._ArgumentGroup) -> None:
+    """sweep run's flags that change what the sweep runs."""
     what.add_argument(
         "--envs", type=split_list, help=f"comma-separated: {', '.join(envs.names())}, .pomdp paths"
     )
@@ -453,7 +476,12 @@ def _add_sweep_run(actions: argparse._SubParsersAction) -> None:
         help="after each job that finishes, export the sweep's finished runs into DIR "
         "(as gradvar sweep export): a machine that goes away keeps its finished work there",
     )
-    where = r.add_argument_group("where to run it (each overrides the spec's [executor] table)")
+
+
+def _add_sweep_where(where: argparse._ArgumentGroup) -> None:
+    """sweep run's flags that choose where and how its jobs run."""
+    from gradvar.sweep.executors import EXECUTORS, SUBMITIT_CLUSTERS
+
     where.add_argument("--executor", choices=EXECUTORS, help="default local")
     where.add_argument(
         "--workers",
@@ -494,9 +522,6 @@ def _add_sweep_run(actions: argparse._SubParsersAction) -> None:
         metavar="K",
         help="local: train up to K jobs that differ only in their seed in one process, as one "
         "seed-stacked agent (default 1: one process per job)",
-    )
-    r.add_argument(
-        "--force", action="store_true", help="use --out although its manifest holds another spec"
     )
 
 
