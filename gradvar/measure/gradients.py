@@ -239,6 +239,7 @@ class _Packing(NamedTuple):
     order: torch.Tensor
     """Chunk row of each sorted episode."""
     sorted_len: torch.Tensor
+    """``lengths[order]``."""
     lengths: list[int]
     """Sorted lengths, as Python ints."""
     rows: list[int]
@@ -246,7 +247,7 @@ class _Packing(NamedTuple):
     starts: list[int]
     """Where each sorted episode's real steps start among all real steps, packed."""
     active: list[int]
-    """Episodes still going at step t (a prefix of the sorted ones)."""
+    """Number of episodes still going at each step t (a prefix of the sorted ones)."""
     valid: torch.Tensor
     """(b, T) real steps, in sorted order."""
 
@@ -272,11 +273,11 @@ class _GruTape(NamedTuple):
     r: torch.Tensor
     z: torch.Tensor
     c_n: torch.Tensor
-    """d a_n / d h_t = (1 - z)(1 - n^2)."""
+    """d h_t / d a_n = (1 - z)(1 - n^2), a_n the candidate's pre-activation."""
     c_z: torch.Tensor
-    """d a_z / d h_t = (h_prev - n) z (1 - z)."""
+    """d h_t / d a_z = (h_prev - n) z (1 - z)."""
     c_r: torch.Tensor
-    """d a_r / d a_n = h_n r (1 - r)."""
+    """d a_n / d a_r = h_n r (1 - r), h_n the hidden projection of the candidate."""
 
 
 class _FusedActor:
@@ -402,7 +403,7 @@ class _FusedActor:
             if self.reuse_output
             else x.new_empty(E, b, self.num_params)
         )
-        dfeat = self._head_backward(out, chunk, pack, tape.hs, w)
+        dfeat = self._head_pass(out, chunk, pack, tape.hs, w)
         dgi, dgh = self._gru_backward(dfeat, tape, pack)
         del dfeat
         name_ih, name_hh, name_bih, name_bhh = self.gru_names
@@ -465,15 +466,15 @@ class _FusedActor:
         h_prev = hs[:, :T]
         r_all, z_all = rz_all[..., :H], rz_all[..., H:]
         # backward coefficients, shared by all estimators
-        c_n = ws.get("c_n", (b, T, H), dtype)  # d a_n / d h_t = (1 - z)(1 - n^2)
+        c_n = ws.get("c_n", (b, T, H), dtype)  # d h_t / d a_n = (1 - z)(1 - n^2)
         torch.mul(n_all, n_all, out=c_n).neg_().add_(1).mul_(1 - z_all)
-        c_z = ws.get("c_z", (b, T, H), dtype)  # d a_z / d h_t = (h_prev - n) z (1 - z)
+        c_z = ws.get("c_z", (b, T, H), dtype)  # d h_t / d a_z = (h_prev - n) z (1 - z)
         torch.sub(h_prev, n_all, out=c_z).mul_(z_all).mul_(1 - z_all)
-        c_r = ws.get("c_r", (b, T, H), dtype)  # d a_r / d a_n = h_n r (1 - r)
+        c_r = ws.get("c_r", (b, T, H), dtype)  # d a_n / d a_r = h_n r (1 - r)
         torch.mul(hn_all, r_all, out=c_r).mul_(1 - r_all)
         return _GruTape(hs, r_all, z_all, c_n, c_z, c_r)
 
-    def _head_backward(
+    def _head_pass(
         self,
         out: torch.Tensor,
         chunk: EpisodeBatch,

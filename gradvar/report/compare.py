@@ -4,7 +4,8 @@ The seed is the unit: each run gives one value of a figure (steps to a confirmed
 largest drop after first reaching the threshold, the final windowed return; see
 :mod:`gradvar.report.solve`), and two agents' values are two independent samples. A figure is
 compared by the difference of the means with a Welch interval and by the exact two-sided
-Mann-Whitney U test; the two agents differ on it when the interval excludes 0 or p < 0.05.
+Mann-Whitney U test; the two agents differ on it when p < 0.05, or when the interval excludes 0
+and every run reached the figure.
 
 A run that never reached a figure (NaN, e.g. it never solved) ranks after every run that did in
 the rank test and in the medians (inf where half or more never reached it), and is left out of
