@@ -183,6 +183,89 @@ class OracleValues:
 JobInfo = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, torch.Tensor, np.ndarray]]
 
 
+class _RolloutPool:
+    """The env copies of :func:`rollout_returns`: the job each copy runs (-1: free), that job's
+    return, discount and steps so far, and the policy's memory and last inputs per copy."""
+
+    def __init__(self, loaded: LoadedAgent, n: int, seed: int):
+        self.agent = loaded.agent
+        self.device = module_device(self.agent)
+        self.env = make_env(loaded.config, n, seed=seed, belief=False)
+        obs_np, _ = self.env.reset(seed=seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.n = n
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.slot_job = np.full(n, -1, dtype=np.int64)
+        self.first = np.zeros(n, dtype=bool)
+        self.forced = np.full(n, -1, dtype=np.int64)
+        self.ret = np.zeros(n)
+        self.disc = np.ones(n)
+        self.h = self.agent.initial_hidden(n)
+        self.prev_a = torch.zeros(n, dtype=torch.long, device=self.device)
+        self.prev_r = torch.zeros(n, device=self.device)
+        self.obs = as_tensor(obs_np, device=self.device)
+        self.actions = np.zeros(n, dtype=np.int64)
+
+    def start(self, jobs: np.ndarray, job_info: JobInfo) -> None:
+        """Start ``jobs`` on the first free copies (there must be as many)."""
+        take = np.flatnonzero(self.slot_job < 0)[: jobs.size]
+        states, elapsed, memories, first_actions = job_info(jobs)
+        self.env.set_state(states, elapsed, idx=take)
+        self.slot_job[take] = jobs
+        self.first[take] = True
+        self.forced[take] = first_actions
+        self.ret[take] = 0.0
+        self.disc[take] = 1.0
+        self.steps[take] = 0
+        self.h[torch.from_numpy(take)] = memories.to(self.h.dtype)
+
+    def _sample(self, logits: torch.Tensor) -> np.ndarray:
+        # on CPU, where the generator is: the same random stream whatever the policy's device
+        probs = torch.softmax(logits, -1).cpu()
+        return torch.multinomial(probs, 1, generator=self.gen)[:, 0].numpy()
+
+    def choose_actions(self, active: np.ndarray) -> np.ndarray:
+        """Every active copy's action: a starting job's forced first action, or one sampled
+        from the policy (0 on free copies)."""
+        actions, h = self.actions, self.h
+        actions[:] = 0
+        # First step of a job: its memory already holds o_t, so no GRU step; pi(. | h_t) directly.
+        starting = np.flatnonzero(self.first)
+        chosen = self.forced[starting]
+        actions[starting] = chosen
+        to_sample = starting[chosen < 0]
+        if to_sample.size:
+            actions[to_sample] = self._sample(self.agent.policy(h[torch.from_numpy(to_sample)]))
+        running = np.flatnonzero(active & ~self.first)
+        if running.size == self.n:  # the common case: every copy mid-rollout, no gathers needed
+            logits, self.h = self.agent.policy_step(self.prev_a, self.obs, self.prev_r, h)
+            actions[:] = self._sample(logits)
+        elif running.size:
+            idx = torch.from_numpy(running)
+            logits, h_next = self.agent.policy_step(
+                self.prev_a[idx], self.obs[idx], self.prev_r[idx], h[idx]
+            )
+            h[idx] = h_next
+            actions[running] = self._sample(logits)
+        return actions
+
+    def step(self, active: np.ndarray, gamma: float, horizon: int | None) -> np.ndarray:
+        """One env step of every copy with the chosen actions; the active copies whose job
+        ended (terminated, truncated, or at ``horizon`` steps), with their jobs still set."""
+        obs_np, rewards, terminated, truncated, _ = self.env.step(self.actions)
+        self.ret[active] += self.disc[active] * rewards[active]
+        self.disc[active] *= gamma
+        self.steps[active] += 1
+        ended = active & (terminated | truncated)
+        if horizon is not None:
+            ended |= active & (self.steps >= horizon)
+        self.first[:] = False
+        self.prev_a = torch.from_numpy(self.actions.copy()).to(self.device)
+        self.prev_r = torch.from_numpy(rewards.astype(np.float32)).to(self.device)
+        self.obs = as_tensor(obs_np, device=self.device)
+        return ended
+
+
 @torch.no_grad()
 def rollout_returns(
     loaded: LoadedAgent,
@@ -204,85 +287,28 @@ def rollout_returns(
     """
     if num_jobs == 0:
         return np.zeros(0), np.zeros(0, dtype=np.int64)
-    agent = loaded.agent
-    device = module_device(agent)
-    n = int(min(chunk, num_jobs))
-    env = make_env(loaded.config, n, seed=seed, belief=False)
-    obs_np, _ = env.reset(seed=seed)
-    gen = torch.Generator().manual_seed(seed)
+    pool = _RolloutPool(loaded, int(min(chunk, num_jobs)), seed)
     out = np.full(num_jobs, np.nan)
     lengths = np.zeros(num_jobs, dtype=np.int64)
-    steps = np.zeros(n, dtype=np.int64)
-    slot_job = np.full(n, -1, dtype=np.int64)
-    first = np.zeros(n, dtype=bool)
-    forced = np.full(n, -1, dtype=np.int64)
-    ret = np.zeros(n)
-    disc = np.ones(n)
-    h = agent.initial_hidden(n)
-    prev_a = torch.zeros(n, dtype=torch.long, device=device)
-    prev_r = torch.zeros(n, device=device)
-    obs = as_tensor(obs_np, device=device)
     next_job = 0
-    actions = np.zeros(n, dtype=np.int64)
     done_steps = 0
-
-    def sample(logits: torch.Tensor) -> np.ndarray:
-        # on CPU, where the generator is: the same random stream whatever the policy's device
-        probs = torch.softmax(logits, -1).cpu()
-        return torch.multinomial(probs, 1, generator=gen)[:, 0].numpy()
-
     while True:
-        free = np.flatnonzero(slot_job < 0)
-        if free.size and next_job < num_jobs:
-            take = free[: num_jobs - next_job]
-            jobs = np.arange(next_job, next_job + take.size)
-            next_job += take.size
-            states, elapsed, memories, first_actions = job_info(jobs)
-            env.set_state(states, elapsed, idx=take)
-            slot_job[take] = jobs
-            first[take] = True
-            forced[take] = first_actions
-            ret[take] = 0.0
-            disc[take] = 1.0
-            steps[take] = 0
-            h[torch.from_numpy(take)] = memories.to(h.dtype)
-        active = slot_job >= 0
+        free = int((pool.slot_job < 0).sum())
+        if free and next_job < num_jobs:
+            jobs = np.arange(next_job, min(next_job + free, num_jobs))
+            next_job += jobs.size
+            pool.start(jobs, job_info)
+        active = pool.slot_job >= 0
         if not active.any():
             break
-        actions[:] = 0
-        # First step of a job: its memory already holds o_t, so no GRU step; pi(. | h_t) directly.
-        starting = np.flatnonzero(first)
-        chosen = forced[starting]
-        actions[starting] = chosen
-        to_sample = starting[chosen < 0]
-        if to_sample.size:
-            actions[to_sample] = sample(agent.policy(h[torch.from_numpy(to_sample)]))
-        running = np.flatnonzero(active & ~first)
-        if running.size == n:  # the common case: every copy mid-rollout, no gathers needed
-            logits, h = agent.policy_step(prev_a, obs, prev_r, h)
-            actions[:] = sample(logits)
-        elif running.size:
-            idx = torch.from_numpy(running)
-            logits, h_next = agent.policy_step(prev_a[idx], obs[idx], prev_r[idx], h[idx])
-            h[idx] = h_next
-            actions[running] = sample(logits)
-        obs_np, rewards, terminated, truncated, _ = env.step(actions)
-        ret[active] += disc[active] * rewards[active]
-        disc[active] *= gamma
-        steps[active] += 1
-        ended = active & (terminated | truncated)
-        if horizon is not None:
-            ended |= active & (steps >= horizon)
+        pool.choose_actions(active)
+        ended = pool.step(active, gamma, horizon)
         if progress is not None:
             done_steps += int(active.sum())
             progress(done_steps)
-        out[slot_job[ended]] = ret[ended]
-        lengths[slot_job[ended]] = steps[ended]
-        slot_job[ended] = -1
-        first[:] = False
-        prev_a = torch.from_numpy(actions.copy()).to(device)
-        prev_r = torch.from_numpy(rewards.astype(np.float32)).to(device)
-        obs = as_tensor(obs_np, device=device)
+        out[pool.slot_job[ended]] = pool.ret[ended]
+        lengths[pool.slot_job[ended]] = pool.steps[ended]
+        pool.slot_job[ended] = -1
     return out, lengths
 
 
