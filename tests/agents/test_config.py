@@ -1,6 +1,10 @@
 """Config resolution: the shipped per-env configs, and `--reference` (agents.config.resolve)."""
 
-from agents.config import REFERENCE_STEPS, TrainConfig, resolve
+import re
+from pathlib import Path
+
+from agents.config import REFERENCE_STEPS, TrainConfig, env_defaults, resolve
+from envs import names
 
 
 def test_reference_runs_the_reference_hyper_parameters_and_quirks():
@@ -53,3 +57,23 @@ def test_reference_runs_the_reference_hyper_parameters_and_quirks():
     )
     assert hh.max_episode_steps == 100 and hh.steps == 1000 and hh.actor_lr == 3e-4
     assert hh.entropy_end == 0.1 and hh.detach_ais_targets is False  # the AIS script's
+
+
+def _env_steps(text: str) -> int:
+    """'3M' or '300k' (the docs' way of writing env steps) as an int."""
+    scale = {"k": 1_000, "M": 1_000_000}[text[-1]]
+    return int(float(text[:-1]) * scale)
+
+
+def test_the_docs_table_of_shipped_configs_states_each_config_s_budget_and_schedule():
+    docs = Path(__file__).parents[2] / "docs" / "training.md"
+    rows = {}
+    for line in docs.read_text().splitlines():
+        m = re.match(r"\| `([a-z0-9-]+)` \| (\S+) \| first (\S+) steps", line)
+        if m:
+            rows[m.group(1)] = (_env_steps(m.group(2)), _env_steps(m.group(3)))
+    assert set(rows) == set(names()), "docs/training.md's table lists every built-in env"
+    for env, (budget, decay) in rows.items():
+        shipped = resolve(env, "asym-ac")
+        assert (budget, decay) == (shipped.steps, shipped.entropy_steps), env
+        assert env_defaults(env), env  # each row is a shipped file, not TrainConfig's defaults
