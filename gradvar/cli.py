@@ -415,12 +415,14 @@ def _add_sweep_run(actions: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     r.add_argument("spec", nargs="?", type=Path, help="a sweep TOML file (README: Sweeps)")
-    _add_sweep_what(r.add_argument_group("what to run (each overrides the spec's field)"))
+    _add_sweep_what(r.add_argument_group("what to run (each overrides the sweep spec's field)"))
     _add_sweep_where(
-        r.add_argument_group("where to run it (each overrides the spec's [executor] table)")
+        r.add_argument_group("where to run it (each overrides the sweep spec's [executor] table)")
     )
     r.add_argument(
-        "--force", action="store_true", help="use --out although its manifest holds another spec"
+        "--force",
+        action="store_true",
+        help="use --out although its manifest holds another sweep spec",
     )
 
 

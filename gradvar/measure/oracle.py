@@ -206,9 +206,8 @@ class _RolloutPool:
         self.obs = as_tensor(obs_np, device=self.device)
         self.actions = np.zeros(n, dtype=np.int64)
 
-    def start(self, jobs: np.ndarray, job_info: JobInfo) -> None:
-        """Start ``jobs`` on the first free copies (there must be as many)."""
-        take = np.flatnonzero(self.slot_job < 0)[: jobs.size]
+    def start(self, take: np.ndarray, jobs: np.ndarray, job_info: JobInfo) -> None:
+        """Start ``jobs`` on the free copies ``take``, one each."""
         states, elapsed, memories, first_actions = job_info(jobs)
         self.env.set_state(states, elapsed, idx=take)
         self.slot_job[take] = jobs
@@ -224,9 +223,9 @@ class _RolloutPool:
         probs = torch.softmax(logits, -1).cpu()
         return torch.multinomial(probs, 1, generator=self.gen)[:, 0].numpy()
 
-    def choose_actions(self, active: np.ndarray) -> np.ndarray:
-        """Every active copy's action: a starting job's forced first action, or one sampled
-        from the policy (0 on free copies)."""
+    def choose_actions(self, active: np.ndarray) -> None:
+        """Set every active copy's action: a starting job's forced first action, or one
+        sampled from the policy (0 on free copies)."""
         actions, h = self.actions, self.h
         actions[:] = 0
         # First step of a job: its memory already holds o_t, so no GRU step; pi(. | h_t) directly.
@@ -247,7 +246,6 @@ class _RolloutPool:
             )
             h[idx] = h_next
             actions[running] = self._sample(logits)
-        return actions
 
     def step(self, active: np.ndarray, gamma: float, horizon: int | None) -> np.ndarray:
         """One env step of every copy with the chosen actions; the active copies whose job
@@ -293,11 +291,12 @@ def rollout_returns(
     next_job = 0
     done_steps = 0
     while True:
-        free = int((pool.slot_job < 0).sum())
-        if free and next_job < num_jobs:
-            jobs = np.arange(next_job, min(next_job + free, num_jobs))
-            next_job += jobs.size
-            pool.start(jobs, job_info)
+        free = np.flatnonzero(pool.slot_job < 0)
+        if free.size and next_job < num_jobs:
+            take = free[: num_jobs - next_job]
+            jobs = np.arange(next_job, next_job + take.size)
+            next_job += take.size
+            pool.start(take, jobs, job_info)
         active = pool.slot_job >= 0
         if not active.any():
             break
